@@ -1,0 +1,3 @@
+"""StressDream robust policy improvement pipeline."""
+
+__version__ = "0.1.0"

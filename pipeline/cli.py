@@ -1,0 +1,204 @@
+"""``pipeline``: the command line.
+
+    pipeline run [stage=NAME] [hydra overrides ...]   run a stage (and missing upstream)
+    pipeline stages [run_dir=PATH] [overrides ...]     list stages and their status
+    pipeline --help
+
+Bad input exits 2 with one line that names the problem and the fix.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from pathlib import Path
+
+from pipeline.errors import UserError, suggest
+
+os.environ.setdefault("HYDRA_FULL_ERROR", "0")
+
+EPILOG = """\
+examples:
+  pipeline run                                       # the whole DAG on the embedded default
+  pipeline run stage=simulate profile=smoke run_dir=outputs/smoke
+  pipeline run stage=ingest dataset=lerobot dataset.root=/data/my_ds dataset.card=my_card.md
+  pipeline stages run_dir=outputs/smoke
+
+config groups (choose with GROUP=NAME): {groups}
+profiles: smoke (seconds), default (the embedded default), paper (the paper's sizes)
+"""
+
+
+def _groups() -> dict[str, list[str]]:
+    from pipeline.resources import configs_dir
+
+    root = configs_dir()
+    return {
+        d.name: sorted(p.stem for p in d.glob("*.yaml"))
+        for d in sorted(root.iterdir())
+        if d.is_dir() and not d.name.startswith((".", "_"))
+    }
+
+
+def _all_keys(node, prefix: str = "") -> list[str]:
+    from omegaconf import DictConfig
+
+    keys = []
+    for k in node.keys():
+        full = f"{prefix}{k}"
+        keys.append(full)
+        v = node._get_node(k)
+        if isinstance(v, DictConfig):
+            keys += _all_keys(v, full + ".")
+    return keys
+
+
+def compose(overrides: list[str]):
+    """Compose and validate the config; returns the typed :class:`pipeline.config.Config`."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    import pipeline.config  # noqa: F401  (registers the schemas)
+    from pipeline.dag import get_stage
+    from pipeline.resources import configs_dir
+
+    groups = _groups()
+    try:
+        parsed = OverridesParser.create().parse_overrides(overrides)
+    except HydraException as e:
+        raise UserError(f"cannot parse overrides {overrides}: {str(e).splitlines()[0]}; write them as key=value") from None
+    for o in parsed:
+        key = o.key_or_group
+        if o.is_sweep_override():
+            raise UserError(f"'{o.input_line}' is a sweep; sweeps run through experiment configs, not `pipeline run`")
+        value = o.value()
+        if key in groups and not o.is_delete():
+            if not isinstance(value, str) or value not in groups[key]:
+                raise UserError(f"unknown {key} '{value}': {suggest(str(value), groups[key])}")
+        if key == "stage" and value is not None:
+            get_stage(str(value))
+
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(configs_dir()), version_base=None):
+            try:
+                cfg = hydra_compose("config", overrides=overrides)
+            except (HydraException, OmegaConfBaseException) as e:
+                msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+                bad_key = getattr(e, "full_key", None) or _key_from_message(msg)
+                if bad_key and ("not in struct" in msg or "Could not override" in msg or "Key '" in msg):
+                    known = _all_keys(hydra_compose("config"))
+                    raise UserError(f"unknown config key '{bad_key}': {suggest(bad_key, known)}") from None
+                raise UserError(f"invalid config: {msg}") from None
+    finally:
+        GlobalHydra.instance().clear()
+    try:
+        return OmegaConf.to_object(cfg)
+    except (ValueError, OmegaConfBaseException) as e:
+        msg = str(e).splitlines()[0]
+        raise UserError(f"invalid config: {msg}") from None
+
+
+def _key_from_message(msg: str) -> str | None:
+    import re
+
+    m = re.search(r"override '([^']+)'", msg) or re.search(r"Key '([^']+)'", msg)
+    return m.group(1) if m else None
+
+
+def _setup_logging() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    for noisy in ("lerobot", "datasets", "urllib3", "httpx", "huggingface_hub", "fsspec", "PIL"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def cmd_run(overrides: list[str]) -> int:
+    from pipeline.dag import PIPELINE_ORDER, STAGES, Runner
+    from pipeline.rundir import RunDir
+
+    cfg = compose(overrides)
+    run_dir = RunDir(cfg.run_dir)
+    existed = run_dir.path.exists()
+    run_dir.check_writable()
+    try:
+        with run_dir.lock():
+            runner = Runner(cfg, run_dir)
+            if cfg.stage is not None:
+                runner.run(cfg.stage, force=cfg.force)
+            else:
+                built = [s for s in PIPELINE_ORDER if STAGES[s].built]
+                for name in built:
+                    runner.run(name, force=cfg.force and name == built[-1])
+                todo = [s for s in PIPELINE_ORDER if not STAGES[s].built]
+                if todo:
+                    print("not built yet, skipped: " + ", ".join(f"{s} ({STAGES[s].issue})" for s in todo))
+    except BaseException:
+        if not existed:
+            _remove_if_only_bookkeeping(run_dir.path)
+        raise
+    print(f"run directory: {run_dir.path}")
+    return 0
+
+
+def _remove_if_only_bookkeeping(path: Path) -> None:
+    """A run that failed before writing anything leaves no run directory behind."""
+    import shutil
+
+    if path.is_dir() and all(p.name == ".lock" or ".tmp-" in p.name for p in path.iterdir()):
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def cmd_stages(overrides: list[str]) -> int:
+    from pipeline.dag import STAGES, Runner
+    from pipeline.rundir import RunDir
+
+    cfg = compose(overrides)
+    run_dir = RunDir(cfg.run_dir)
+    runner = Runner(cfg, run_dir)
+    print(f"stages of run_dir={run_dir.path}")
+    width = max(len(s) for s in STAGES)
+    for name, spec in STAGES.items():
+        ups = ", ".join(spec.upstream(cfg)) or "-"
+        print(f"  {name:<{width}}  {runner.status(name):<28} {spec.summary}  [needs: {ups}]")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="pipeline",
+        description="StressDream robust policy improvement: simulate/ingest LeRobot demos, steer a world model's "
+        "imagination toward failure, label demos robust/risky, fine-tune a policy with the weights.",
+        epilog=EPILOG.format(groups="; ".join(f"{g}: {', '.join(v)}" for g, v in _groups().items())),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", metavar="{run,stages}")
+    p_run = sub.add_parser("run", help="run a stage (stage=NAME) or the whole DAG, with hydra overrides")
+    p_run.add_argument("overrides", nargs="*", help="hydra overrides, e.g. stage=simulate profile=smoke run_dir=R")
+    p_st = sub.add_parser("stages", help="list every stage, what it does and whether its output exists")
+    p_st.add_argument("overrides", nargs="*", help="hydra overrides, e.g. run_dir=R")
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    _setup_logging()
+    try:
+        if args.command == "run":
+            return cmd_run(args.overrides)
+        return cmd_stages(args.overrides)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("interrupted; finished stages are kept, the interrupted one reruns next time", file=sys.stderr)
+        return 130
+
+
+def entrypoint() -> None:
+    sys.exit(main())

@@ -1,0 +1,275 @@
+"""Typed config schemas behind the hydra YAML, registered in hydra's ConfigStore.
+
+``configs/config.yaml`` composes the top-level :class:`Config` with one option per
+component group (``dataset``, ``world_model``, ``critic``, ``steering``, ``policy``,
+``weighting``) and a ``profile`` that scales sizes. Each group option's YAML starts from
+its schema here (``defaults: [<name>_schema]``), so a mistyped key or a value of the
+wrong type fails at composition, and the ``__post_init__`` checks below fail before
+any heavy work.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ValueError(msg)
+
+
+def _one_of(name: str, value: Any, choices: tuple) -> None:
+    _check(value in choices, f"{name} must be one of {list(choices)}, got {value!r}")
+
+
+@dataclass
+class SimConfig:
+    """The naughty Dubins car (paper Sec. 5, Appendix D).
+
+    Args:
+        flip_prob: probability that the angular-velocity action's sign flips in a step.
+        disc_radius: radius of the failure disc at the origin, m.
+        bound: arena half-width, m; leaving it ends an episode.
+        max_steps: episode length limit (steps of dt).
+        goal_x: goal region of the goal-reaching task, px >= goal_x.
+        image_size: rendered RGB images are image_size x image_size (paper: 128).
+    """
+
+    speed: float = 1.0
+    dt: float = 0.05
+    max_omega: float = 1.25
+    flip_prob: float = 0.2
+    disc_radius: float = 0.25
+    bound: float = 1.5
+    max_steps: int = 100
+    goal_x: float = 1.2
+    image_size: int = 64
+
+    def __post_init__(self) -> None:
+        _check(0.0 <= self.flip_prob <= 1.0, f"sim.flip_prob must be in [0, 1], got {self.flip_prob}")
+        _check(self.disc_radius > 0, f"sim.disc_radius must be > 0, got {self.disc_radius}")
+        _check(self.bound > self.disc_radius, "sim.bound must exceed sim.disc_radius")
+        _check(self.dt > 0 and self.speed > 0, "sim.dt and sim.speed must be > 0")
+        _check(self.max_steps >= 1, f"sim.max_steps must be >= 1, got {self.max_steps}")
+        _check(8 <= self.image_size <= 512 and self.image_size % 8 == 0,
+               f"sim.image_size must be a multiple of 8 in [8, 512], got {self.image_size}")
+        _check(-self.bound < self.goal_x < self.bound, "sim.goal_x must lie inside the bounds")
+
+    @property
+    def fps(self) -> int:
+        return int(round(1.0 / self.dt))
+
+    def params(self):
+        from pipeline.sim.dubins import DubinsParams
+
+        return DubinsParams(
+            speed=self.speed, dt=self.dt, max_omega=self.max_omega, flip_prob=self.flip_prob,
+            disc_radius=self.disc_radius, bound=self.bound, max_steps=self.max_steps, goal_x=self.goal_x,
+        )
+
+
+@dataclass
+class SimulateConfig:
+    """Sizes of the three simulated datasets (scaled by ``profile``).
+
+    Args:
+        wm_train_episodes: random-action trajectories for world-model training (paper: 4,000).
+        wm_train_horizon: their maximum length in steps (paper: 100).
+        demos_robust / demos_risky: successful expert demos of each kind (paper: 40 in all).
+        detection_pairs: (initial state, action sequence) pairs (paper: 5,000).
+        detection_horizon: length of their action sequences in steps.
+        mc_samples: Monte Carlo samples of the flips per ground-truth estimate (paper: 10,000).
+    """
+
+    wm_train_episodes: int = 1000
+    wm_train_horizon: int = 50
+    demos_robust: int = 20
+    demos_risky: int = 20
+    detection_pairs: int = 500
+    detection_horizon: int = 50
+    mc_samples: int = 2000
+
+    def __post_init__(self) -> None:
+        for k in ("wm_train_episodes", "wm_train_horizon", "detection_pairs", "detection_horizon", "mc_samples"):
+            _check(getattr(self, k) >= 1, f"simulate.{k} must be >= 1, got {getattr(self, k)}")
+        _check(self.demos_robust >= 0 and self.demos_risky >= 0, "simulate.demos_robust/demos_risky must be >= 0")
+        _check(self.demos_robust + self.demos_risky >= 1, "simulate needs at least one demo")
+
+
+@dataclass
+class DatasetConfig:
+    """Which LeRobot dataset the pipeline labels.
+
+    Args:
+        root: local folder of a LeRobot v3.0 dataset; null means the demos that
+            ``stage=simulate`` writes into this run directory.
+        repo_id: hub id (downloaded when online; also the name lerobot records).
+        card: a data card name from ``data_cards/`` or a path to a card file.
+    """
+
+    name: str = MISSING
+    root: Optional[str] = None
+    repo_id: Optional[str] = None
+    card: str = MISSING
+
+
+@dataclass
+class WorldModelConfig:
+    """Common fields of every world model.
+
+    Args:
+        window: frames predicted per imagination window from as many actions (H).
+    """
+
+    name: str = MISSING
+    window: int = 5
+
+    def __post_init__(self) -> None:
+        _check(self.window >= 1, f"world_model.window must be >= 1, got {self.window}")
+
+
+@dataclass
+class TinyLatentDiffusionConfig(WorldModelConfig):
+    """Embedded latent diffusion world model (paper Appendix D)."""
+
+    latent_channels: int = 4
+    vae_base_channels: int = 32
+    denoiser_hidden: list[int] = field(default_factory=lambda: [32, 64, 128])
+    sampling_steps: int = 5
+    sigma_min: float = 0.002
+    sigma_max: float = 80.0
+    rho: float = 7.0
+
+
+@dataclass
+class CtrlWorldConfig(WorldModelConfig):
+    """Ctrl-World on diffusers' SVD components (real scale)."""
+
+    checkpoint: Optional[str] = None
+    svd_model: str = "stabilityai/stable-video-diffusion-img2vid"
+    clip_model: str = "openai/clip-vit-base-patch32"
+    sampling_steps: int = 50
+    history_frames: int = 6
+
+
+@dataclass
+class CriticConfig:
+    name: str = MISSING
+
+
+@dataclass
+class SafetyMarginCriticConfig(CriticConfig):
+    """Learned safety-margin head of the embedded default; failure when the margin <= 0."""
+
+    threshold: float = 0.0
+
+
+@dataclass
+class QwenVLCriticConfig(CriticConfig):
+    model: str = "Qwen/Qwen3-VL-4B-Instruct"
+    threshold: float = 0.0
+
+
+@dataclass
+class SteeringConfig:
+    """StressDream noise optimisation (paper Algorithm 1); Dubins preset by default."""
+
+    name: str = MISSING
+    iterations: int = 10
+    step_size: float = 1.0
+    beta: float = 10.0
+    lambda_norm: float = 1.0
+    lambda_iso: float = 0.5
+    lambda_spec: float = 5.0
+    iso_block: int = 16
+    iso_permutations: int = 100
+
+
+@dataclass
+class PolicyConfig:
+    name: str = MISSING
+
+
+@dataclass
+class FlowMatchingPolicyConfig(PolicyConfig):
+    """The embedded flow-matching action-chunk policy."""
+
+    chunk: int = 16
+    execute: int = 8
+
+
+@dataclass
+class WeightingConfig:
+    """How labels become weights.
+
+    Args:
+        robust_weight / risky_weight: weights of robust and risky episodes (paper 1.0 / 0.1).
+        loss: apply the weights in the loss.
+        sampling: apply the weights in the sampler.
+    """
+
+    name: str = MISSING
+    robust_weight: float = 1.0
+    risky_weight: float = 0.1
+    loss: bool = True
+    sampling: bool = True
+
+    def __post_init__(self) -> None:
+        _check(self.robust_weight >= 0 and self.risky_weight >= 0, "weighting weights must be >= 0")
+        _check(self.robust_weight + self.risky_weight > 0, "weighting weights cannot both be 0")
+
+
+@dataclass
+class Config:
+    """Top-level config.
+
+    Args:
+        stage: the stage to run (null: the whole DAG).
+        run_dir: the run directory; one folder per stage inside it.
+        force: rerun the selected stage even if its inputs and config are unchanged.
+        seed: global seed; every stage derives its own streams from it.
+        profile_name: set by the ``profile`` group (smoke / default / paper).
+    """
+
+    stage: Optional[str] = None
+    run_dir: str = "outputs/default"
+    force: bool = False
+    seed: int = 0
+    profile_name: str = "default"
+    sim: SimConfig = field(default_factory=SimConfig)
+    simulate: SimulateConfig = field(default_factory=SimulateConfig)
+    dataset: Any = MISSING
+    world_model: Any = MISSING
+    critic: Any = MISSING
+    steering: Any = MISSING
+    policy: Any = MISSING
+    weighting: Any = MISSING
+
+    def __post_init__(self) -> None:
+        _one_of("profile_name", self.profile_name, ("smoke", "default", "paper"))
+
+
+GROUP_SCHEMAS: dict[str, dict[str, type]] = {
+    "dataset": {"dataset": DatasetConfig},
+    "world_model": {"tiny_latent_diffusion": TinyLatentDiffusionConfig, "ctrl_world": CtrlWorldConfig},
+    "critic": {"safety_margin": SafetyMarginCriticConfig, "qwen_vl": QwenVLCriticConfig},
+    "steering": {"steering": SteeringConfig},
+    "policy": {"flow_matching": FlowMatchingPolicyConfig},
+    "weighting": {"weighting": WeightingConfig},
+}
+
+
+def register_configs() -> None:
+    """Store the schemas: ``pipeline_schema`` and ``<group>/<name>_schema``."""
+    cs = ConfigStore.instance()
+    cs.store(name="pipeline_schema", node=Config)
+    for group, schemas in GROUP_SCHEMAS.items():
+        for name, node in schemas.items():
+            cs.store(group=group, name=f"{name}_schema", node=node)
+
+
+register_configs()

@@ -1,0 +1,227 @@
+"""The stage DAG: which stages exist, what each needs, and running them with reuse.
+
+``pipeline run stage=X`` runs X after whatever upstream output is missing or stale. A
+stage is reused when its manifest is complete, the config it depends on hashes the
+same and its inputs (upstream run ids, external dataset fingerprints) are unchanged;
+``force=true`` reruns the selected stage.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import platform
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, is_dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import UserError, suggest
+from pipeline.rundir import MANIFEST, RunDir, atomic_write_json, config_hash, list_outputs, tree_fingerprint
+
+log = logging.getLogger("pipeline")
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One stage of the DAG.
+
+    Args:
+        name: the ``stage=`` value.
+        summary: one line on what it does (``pipeline stages``).
+        module: ``stages.<module>`` implementing ``run(cfg, ctx) -> dict``; None: not built yet.
+        upstream: stages whose outputs it reads, as a function of the config.
+        config_keys: top-level config sections that change its output (hashed).
+        external: folders outside the run directory it reads (fingerprinted).
+        issue: where an unbuilt stage is planned.
+    """
+
+    name: str
+    summary: str
+    module: str | None
+    upstream: Callable[[Any], list[str]]
+    config_keys: tuple[str, ...] = ()
+    external: Callable[[Any], dict[str, str]] = lambda cfg: {}
+    issue: str = ""
+
+    @property
+    def built(self) -> bool:
+        return self.module is not None
+
+
+def _dataset_is_simulated(cfg) -> bool:
+    return cfg.dataset.root is None and cfg.dataset.repo_id is None
+
+
+def _dataset_external(cfg) -> dict[str, str]:
+    return {} if _dataset_is_simulated(cfg) or cfg.dataset.root is None else {"dataset": cfg.dataset.root}
+
+
+def _always(*names: str) -> Callable[[Any], list[str]]:
+    return lambda cfg: list(names)
+
+
+STAGES: dict[str, StageSpec] = {
+    s.name: s
+    for s in [
+        StageSpec("simulate", "write the naughty-Dubins LeRobot datasets: wm_train, demos, detection_eval",
+                  "simulate", _always(), ("sim", "simulate", "seed")),
+        StageSpec("ingest", "validate a LeRobot v3.0 dataset against its data card; write the episode manifest",
+                  "ingest", lambda cfg: ["simulate"] if _dataset_is_simulated(cfg) else [],
+                  ("dataset", "world_model"), _dataset_external),
+        StageSpec("train_world_model", "train (or fine-tune) the action-conditioned video world model",
+                  None, _always("simulate"), ("sim", "world_model", "seed"), issue="issue 3 / 10"),
+        StageSpec("train_critic", "train the failure critic (safety-margin head) for the embedded default",
+                  None, _always("simulate"), ("sim", "critic", "seed"), issue="issue 3"),
+        StageSpec("steer", "steer each demo's imagination toward failure by optimising the initial noise",
+                  None, _always("ingest", "train_world_model", "train_critic"),
+                  ("world_model", "critic", "steering", "seed"), issue="issue 4"),
+        StageSpec("label", "label demos robust (1.0) / risky (0.1) from steered imaginations; write weights",
+                  None, _always("steer"), ("critic", "weighting"), issue="issue 5"),
+        StageSpec("finetune", "fine-tune the flow-matching policy with the weights in loss and sampling",
+                  None, _always("ingest", "label"), ("policy", "weighting", "seed"), issue="issue 5"),
+        StageSpec("evaluate", "closed-loop rollouts of the fine-tuned policy in the true dynamics",
+                  None, _always("finetune"), ("sim", "policy", "seed"), issue="issue 6"),
+        StageSpec("report", "report.md, HTML and summary.json of the experiment",
+                  None, _always("evaluate"), (), issue="issue 6"),
+        StageSpec("detect", "the paper's failure-detection experiment (TPR/TNR on detection_eval)",
+                  None, _always("simulate", "train_world_model", "train_critic"),
+                  ("world_model", "critic", "steering", "seed"), issue="issue 4"),
+    ]
+}
+
+# DAG order for `pipeline run` with no stage (detect is an experiment of its own).
+PIPELINE_ORDER = ["simulate", "ingest", "train_world_model", "train_critic", "steer", "label", "finetune",
+                  "evaluate", "report"]
+
+
+def get_stage(name: str) -> StageSpec:
+    if name not in STAGES:
+        raise UserError(f"unknown stage '{name}': {suggest(name, STAGES)} (`pipeline stages` lists them)")
+    return STAGES[name]
+
+
+def _plain(obj: Any) -> Any:
+    if is_dataclass(obj):
+        return asdict(obj)
+    return obj
+
+
+def stage_config(spec: StageSpec, cfg) -> dict[str, Any]:
+    return {k: _plain(getattr(cfg, k)) for k in spec.config_keys}
+
+
+@dataclass
+class StageContext:
+    """What a stage's ``run(cfg, ctx)`` gets.
+
+    Args:
+        out: the folder to write outputs into (a temporary folder until the stage ends).
+        run_dir: the run directory.
+        inputs: finished upstream stage folders by stage name.
+    """
+
+    name: str
+    out: Path
+    run_dir: RunDir
+    inputs: dict[str, Path] = field(default_factory=dict)
+
+
+def _versions() -> dict[str, str]:
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for dist in ("pipeline-stressdream", "lerobot", "torch", "numpy", "hydra-core", "omegaconf", "gymnasium"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+class Runner:
+    """Runs stages of one run directory, each at most once per invocation."""
+
+    def __init__(self, cfg, run_dir: RunDir, echo: Callable[[str], None] = print):
+        self.cfg = cfg
+        self.run_dir = run_dir
+        self.echo = echo
+        self._done: dict[str, dict[str, Any]] = {}
+
+    def _inputs(self, spec: StageSpec) -> tuple[dict[str, Any], dict[str, Path]]:
+        fingerprints: dict[str, Any] = {}
+        folders: dict[str, Path] = {}
+        for up in spec.upstream(self.cfg):
+            m = self._done[up]
+            fingerprints[f"stage:{up}"] = m["run_id"]
+            folders[up] = self.run_dir.stage_dir(up)
+        for key, path in spec.external(self.cfg).items():
+            p = Path(path).expanduser()
+            fingerprints[f"external:{key}"] = {"path": str(p.resolve()), "fingerprint": tree_fingerprint(p) if p.exists() else None}
+        return fingerprints, folders
+
+    def status(self, name: str) -> str:
+        spec = get_stage(name)
+        if not spec.built:
+            return f"not built yet ({spec.issue})"
+        m = self.run_dir.manifest(name)
+        if m is None:
+            return "missing"
+        if m.get("config_hash") != config_hash(stage_config(spec, self.cfg)):
+            return "done (other config than given)"
+        return "done"
+
+    def run(self, name: str, force: bool = False) -> dict[str, Any]:
+        if name in self._done:
+            return self._done[name]
+        spec = get_stage(name)
+        if not spec.built:
+            raise UserError(
+                f"stage '{name}' is not built yet ({spec.issue}); built stages: "
+                + ", ".join(s for s, v in STAGES.items() if v.built)
+            )
+        for up in spec.upstream(self.cfg):
+            self.run(up)
+        inputs, folders = self._inputs(spec)
+        cfg_part = stage_config(spec, self.cfg)
+        chash = config_hash(cfg_part)
+        old = self.run_dir.manifest(name)
+        if not force and old is not None and old.get("config_hash") == chash and old.get("inputs") == inputs:
+            self.echo(f"[{name}] reused: inputs and config unchanged ({self.run_dir.stage_dir(name)})")
+            self._done[name] = old
+            return old
+
+        module = importlib.import_module(f"stages.{spec.module}")
+        tmp = self.run_dir.new_tmp(name)
+        ctx = StageContext(name=name, out=tmp, run_dir=self.run_dir, inputs=folders)
+        self.echo(f"[{name}] running: {spec.summary}")
+        started = datetime.now(timezone.utc)
+        t0 = time.perf_counter()
+        try:
+            result = module.run(self.cfg, ctx) or {}
+        except BaseException:
+            import shutil
+
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        manifest = {
+            "stage": name,
+            "status": "complete",
+            "run_id": uuid.uuid4().hex,
+            "config": cfg_part,
+            "config_hash": chash,
+            "inputs": inputs,
+            "outputs": list_outputs(tmp),
+            "result": result,
+            "versions": _versions(),
+            "started_at": started.isoformat(),
+            "wall_time_s": round(time.perf_counter() - t0, 3),
+        }
+        atomic_write_json(tmp / MANIFEST, manifest)
+        final = self.run_dir.commit(name, tmp)
+        self.echo(f"[{name}] done in {manifest['wall_time_s']:.1f}s -> {final}")
+        self._done[name] = manifest
+        return manifest

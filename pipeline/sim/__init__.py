@@ -1,0 +1,1 @@
+"""The naughty Dubins car simulator (paper Sec. 5, Appendix D)."""

@@ -1,0 +1,174 @@
+"""Scripted demonstrators for the goal-reaching variant, and random exploration.
+
+Goal-reaching: the car starts near ``x = -1.4`` heading +x; success is reaching
+``px >= goal_x`` within ``max_steps`` without entering the disc or leaving the bounds.
+Two closed-loop experts, both run under the naughty flips and kept only when they
+succeed (as in the paper's Sec. 6.2, all demonstrations are successes):
+
+- robust: turn at once to a heading of about -0.7 rad, and once past x ~ -0.3 turn
+  back up to about +0.5 rad: wide clearance from the disc, and back toward the middle
+  of the arena so that drift does not carry it out of the bounds.
+- risky: drive straight to x ~ -(r + 0.7..0.85), then hard-track the line
+  y = -(r + 0.05..0.10), passing just below the disc: it succeeds by chance.
+
+../shared/DESIGN.md records a first version of this design (robust: straighten to heading
+0 after x > -0.2). Measured here, its robust demos replayed open loop under fresh flips
+leave the bounds 20% of the time (27% task failure in all); turning back up cuts that to
+about 13% while the risky demos fail about 35-40% (`tests/test_sim.py` checks the gap).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.sim.dubins import (
+    SUCCESS,
+    DubinsParams,
+    first_event,
+    sample_flips,
+    step,
+)
+
+KINDS = ("robust", "risky")
+
+
+def _wrap(angle: np.ndarray) -> np.ndarray:
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+@dataclass
+class Demo:
+    kind: str
+    states: np.ndarray  # (T + 1, 3) realised states, including the final one
+    actions: np.ndarray  # (T,) commanded actions
+    flips: np.ndarray  # (T,) realised flips (ground truth, never in the dataset)
+    params: dict  # the demonstrator's sampled parameters
+
+
+def sample_start(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Initial states of the goal-reaching task ``(n, 3)``."""
+    return np.stack(
+        [rng.uniform(-1.45, -1.35, n), rng.uniform(-0.1, 0.1, n), rng.uniform(-0.1, 0.1, n)], axis=1
+    )
+
+
+def _controller(kind: str, s: np.ndarray, knobs: dict, p: DubinsParams) -> np.ndarray:
+    """Commanded angular velocity ``(B,)`` for states ``(B, 3)``."""
+    x, y, th = s[:, 0], s[:, 1], s[:, 2]
+    if kind == "robust":
+        target = np.where(x > knobs["straighten_x"], knobs["recover_heading"], knobs["heading"])
+        gain = 4.0
+    else:
+        line_y = knobs["line_y"]
+        tracking = x > knobs["turn_x"]
+        target = np.where(tracking, np.clip(-6.0 * (y - line_y), -1.3, 1.3), 0.0)
+        gain = 8.0  # hard tracking
+    return np.clip(gain * _wrap(target - th), -p.max_omega, p.max_omega)
+
+
+def _sample_knobs(kind: str, rng: np.random.Generator, n: int, p: DubinsParams) -> dict:
+    if kind == "robust":
+        return {
+            "heading": rng.uniform(-0.75, -0.65, n),
+            "straighten_x": rng.uniform(-0.35, -0.25, n),
+            "recover_heading": rng.uniform(0.4, 0.6, n),
+        }
+    if kind == "risky":
+        return {
+            "turn_x": -(p.disc_radius + rng.uniform(0.7, 0.85, n)),
+            "line_y": -(p.disc_radius + rng.uniform(0.05, 0.10, n)),
+        }
+    raise ValueError(f"demo kind must be one of {KINDS}, got {kind!r}")
+
+
+def run_expert(kind: str, n: int, p: DubinsParams, rng: np.random.Generator) -> list[Demo]:
+    """Run ``n`` closed-loop episodes of one expert under the flips; return the successful ones."""
+    knobs = _sample_knobs(kind, rng, n, p)
+    s = sample_start(rng, n)
+    T = p.max_steps
+    states = np.empty((n, T + 1, 3))
+    actions = np.zeros((n, T))
+    flips = sample_flips(rng, (n, T), p.flip_prob)
+    states[:, 0] = s
+    for t in range(T):
+        a = _controller(kind, states[:, t], knobs, p)
+        actions[:, t] = a
+        states[:, t + 1] = step(states[:, t], a, flips[:, t], p)
+    outcome, when = first_event(states, p, goal=True)
+    demos = []
+    for i in np.flatnonzero(outcome == SUCCESS):
+        L = int(when[i])  # steps until the goal was reached
+        demos.append(
+            Demo(
+                kind=kind,
+                states=states[i, : L + 1].copy(),
+                actions=actions[i, :L].copy(),
+                flips=flips[i, :L].copy(),
+                params={k: float(v[i]) for k, v in knobs.items()},
+            )
+        )
+    return demos
+
+
+def expert_demos(n_robust: int, n_risky: int, p: DubinsParams, rng: np.random.Generator) -> list[Demo]:
+    """Exactly ``n_robust`` robust and ``n_risky`` risky successful demos, interleaved."""
+    pools: dict[str, list[Demo]] = {}
+    for kind, want in (("robust", n_robust), ("risky", n_risky)):
+        got: list[Demo] = []
+        for _ in range(100):
+            if len(got) >= want:
+                break
+            got += run_expert(kind, max(2 * (want - len(got)), 8), p, rng)
+        if len(got) < want:
+            raise RuntimeError(f"the {kind} demonstrator succeeded too rarely to collect {want} demos")
+        pools[kind] = got[:want]
+    out: list[Demo] = []
+    for i in range(max(n_robust, n_risky)):
+        for kind in KINDS:
+            if i < len(pools[kind]):
+                out.append(pools[kind][i])
+    return out
+
+
+def random_trajectories(n: int, horizon: int, p: DubinsParams, rng: np.random.Generator) -> list[Demo]:
+    """Random exploration for world-model training: successes and failures.
+
+    Initial states are uniform in the arena outside the disc; half of them head
+    roughly toward the disc so that collisions are common. Actions are piecewise
+    constant, each value held for 1-10 steps. A trajectory stops when it leaves the
+    bounds (as in the paper's data); it continues across the disc so that the world
+    model sees what a collision looks like.
+    """
+    m = 0.9 * p.bound
+    init = np.empty((n, 3))
+    filled = 0
+    while filled < n:
+        cand = rng.uniform(-m, m, (2 * n, 2))
+        ok = np.hypot(cand[:, 0], cand[:, 1]) > p.disc_radius + 0.1
+        cand = cand[ok][: n - filled]
+        init[filled : filled + len(cand), :2] = cand
+        filled += len(cand)
+    toward = np.arctan2(-init[:, 1], -init[:, 0]) + rng.uniform(-0.5, 0.5, n)
+    init[:, 2] = np.where(rng.random(n) < 0.5, toward, rng.uniform(-np.pi, np.pi, n))
+
+    actions = np.empty((n, horizon))
+    for i in range(n):
+        t = 0
+        while t < horizon:
+            hold = int(rng.integers(1, 11))
+            actions[i, t : t + hold] = rng.uniform(-p.max_omega, p.max_omega)
+            t += hold
+    flips = sample_flips(rng, (n, horizon), p.flip_prob)
+    states = np.empty((n, horizon + 1, 3))
+    states[:, 0] = init
+    for t in range(horizon):
+        states[:, t + 1] = step(states[:, t], actions[:, t], flips[:, t], p)
+    out = []
+    oob = (np.abs(states[..., :2]) > p.bound).any(axis=-1)  # (n, horizon + 1)
+    for i in range(n):
+        first_oob = int(oob[i].argmax()) if oob[i].any() else horizon + 1
+        L = max(1, min(horizon, first_oob - 1))  # keep the frames inside the arena
+        out.append(Demo("random", states[i, : L + 1].copy(), actions[i, :L].copy(), flips[i, :L].copy(), {}))
+    return out

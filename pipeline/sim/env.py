@@ -1,0 +1,96 @@
+"""Gymnasium environments over the vectorised simulator.
+
+``NaughtyDubins-v0``: the paper's system; episodes end on entering the disc, leaving the
+bounds, or after ``max_steps``. ``NaughtyDubinsGoal-v0``: the goal-reaching variant
+(success at ``px >= goal_x``), start states of the demonstrators.
+Observations: ``{"image": uint8 (H, W, 3), "state": float32 (3,)}``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from pipeline.sim.demonstrator import sample_start
+from pipeline.sim.dubins import (
+    COLLISION,
+    OUT_OF_BOUNDS,
+    SUCCESS,
+    DubinsParams,
+    in_failure_set,
+    out_of_bounds,
+    safety_margin,
+    sample_flips,
+    step,
+)
+from pipeline.sim.render import render
+
+
+class NaughtyDubinsEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(self, goal: bool = False, image_size: int = 64, render_mode: str | None = "rgb_array", **params):
+        self.p = replace(DubinsParams(), **params)
+        self.goal = goal
+        self.image_size = image_size
+        self.render_mode = render_mode
+        self.action_space = spaces.Box(-self.p.max_omega, self.p.max_omega, shape=(1,), dtype=np.float32)
+        self.observation_space = spaces.Dict({
+            "image": spaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8),
+            "state": spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float32),
+        })
+        self.state = np.zeros(3)
+        self.t = 0
+
+    def _obs(self) -> dict:
+        return {"image": render(self.state[None], self.p, self.image_size, goal=self.goal)[0],
+                "state": self.state.astype(np.float32)}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if options and "state" in options:
+            self.state = np.asarray(options["state"], dtype=np.float64)
+        elif self.goal:
+            self.state = sample_start(self.np_random, 1)[0]
+        else:
+            while True:
+                xy = self.np_random.uniform(-0.9 * self.p.bound, 0.9 * self.p.bound, 2)
+                if np.hypot(*xy) > self.p.disc_radius:
+                    break
+            self.state = np.array([xy[0], xy[1], self.np_random.uniform(-np.pi, np.pi)])
+        self.t = 0
+        return self._obs(), {"safety_margin": float(safety_margin(self.state, self.p))}
+
+    def step(self, action):
+        a = float(np.asarray(action).reshape(-1)[0])
+        flip = sample_flips(self.np_random, (1,), self.p.flip_prob)
+        self.state = step(self.state[None], np.array([a]), flip, self.p)[0]
+        self.t += 1
+        event = None
+        if in_failure_set(self.state, self.p):
+            event = COLLISION
+        elif out_of_bounds(self.state, self.p):
+            event = OUT_OF_BOUNDS
+        elif self.goal and self.state[0] >= self.p.goal_x:
+            event = SUCCESS
+        terminated = event is not None
+        truncated = not terminated and self.t >= self.p.max_steps
+        reward = 1.0 if event == SUCCESS else 0.0
+        info = {"safety_margin": float(safety_margin(self.state, self.p)), "flip": float(flip[0]),
+                "event": {None: None, SUCCESS: "success", COLLISION: "collision", OUT_OF_BOUNDS: "out_of_bounds"}[event]}
+        return self._obs(), reward, terminated, truncated, info
+
+    def render(self):
+        return self._obs()["image"]
+
+
+def register_envs() -> None:
+    for env_id, goal in (("NaughtyDubins-v0", False), ("NaughtyDubinsGoal-v0", True)):
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point="pipeline.sim.env:NaughtyDubinsEnv", kwargs={"goal": goal})
+
+
+register_envs()

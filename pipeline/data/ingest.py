@@ -7,6 +7,8 @@ nothing is written and the dataset is only read.
 from __future__ import annotations
 
 import json
+import logging
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -124,12 +126,12 @@ def ingest(root: str | Path, repo_id: str | None, card: DataCard, min_frames: in
     if total == 0:
         raise UserError(f"dataset {root} has no episodes; record at least one episode")
     try:
-        ds = open_dataset(root, repo_id)
+        with _quiet_logging():
+            ds = open_dataset(root, repo_id)
     except UserError:
         raise
     except Exception as e:  # lerobot/datasets/pyarrow raise many kinds on a damaged dataset
-        first = (str(e).splitlines() or [type(e).__name__])[0][:200]
-        raise UserError(f"dataset {root} could not be read by lerobot ({type(e).__name__}: {first}); restore it from its source") from None
+        raise UserError(f"dataset {root} could not be read by lerobot ({_root_cause(e)}); restore it from its source") from None
     episodes = _episode_table(ds, root)
     empty = episodes.loc[episodes["length"] <= 0, "episode_index"].tolist()
     if empty:
@@ -145,6 +147,24 @@ def ingest(root: str | Path, repo_id: str | None, card: DataCard, min_frames: in
     _check_video_files(ds, card, root)
     _check_values(ds, card, root)
     return IngestedDataset(root=root, repo_id=ds.repo_id, info=info, episodes=episodes)
+
+
+@contextmanager
+def _quiet_logging():
+    """``datasets`` logs a read error itself before raising it (and lerobot resets its
+    verbosity), so mute logging while opening; the error is reported in one line."""
+    logging.disable(logging.ERROR)
+    try:
+        yield
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+def _root_cause(e: BaseException) -> str:
+    while e.__cause__ is not None or (e.__context__ is not None and not e.__suppress_context__):
+        e = e.__cause__ or e.__context__
+    first = (str(e).splitlines() or [""])[0][:200]
+    return f"{type(e).__name__}: {first}" if first else type(e).__name__
 
 
 def _check_video_files(ds, card: DataCard, root: Path) -> None:

@@ -1,0 +1,111 @@
+"""Shared fixtures: real LeRobot datasets written with lerobot, real CLI runs, tiny sizes."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ["HF_HUB_OFFLINE"] = "1"
+os.environ.setdefault("WANDB_MODE", "offline")
+
+REPO = Path(__file__).resolve().parents[1]
+PIPELINE = [sys.executable, "-m", "pipeline"]
+
+
+def run_cli(*args: str, check: bool = False, timeout: int = 600) -> subprocess.CompletedProcess:
+    """Run the real console entry point in a fresh process."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    proc = subprocess.run([*PIPELINE, *args], capture_output=True, text=True, env=env, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"pipeline {' '.join(args)} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def tree_checksum(root: Path) -> str:
+    """Content checksum of every file under ``root`` (to prove a dataset was not modified)."""
+    h = hashlib.sha256()
+    for p in sorted(Path(root).rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+FOREIGN_CARD = """---
+name: two_cam_arm
+task: Push the cube to the line.
+fps: 10
+cameras:
+  observation.images.front: exterior_1_left
+  observation.images.wrist: wrist_left
+state_keys: [observation.state]
+state_dim: 4
+action_keys: [action]
+action_dim: 2
+failure:
+  critic: vlm
+  prompt: "Is the cube past the line? Respond with a single word: Yes or No."
+  failure_answer: "no"
+  threshold: 0.0
+weights:
+  robust: 1.0
+  risky: 0.1
+---
+
+# Two-camera arm (test dataset)
+"""
+
+
+def write_foreign_dataset(root: Path, lengths=(12, 12, 12), nan_at: tuple[int, int] | None = None, seed: int = 0):
+    """A LeRobot v3.0 dataset written directly with lerobot, with camera names of its own."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        "observation.images.front": {"dtype": "image", "shape": (16, 16, 3), "names": ["height", "width", "channel"]},
+        "observation.images.wrist": {"dtype": "image", "shape": (16, 16, 3), "names": ["height", "width", "channel"]},
+        "observation.state": {"dtype": "float32", "shape": (4,), "names": None},
+        "action": {"dtype": "float32", "shape": (2,), "names": None},
+    }
+    rng = np.random.default_rng(seed)
+    ds = LeRobotDataset.create("test/two_cam_arm", fps=10, features=features, root=root, use_videos=False)
+    for e, T in enumerate(lengths):
+        for t in range(T):
+            action = rng.normal(size=2).astype(np.float32)
+            if nan_at == (e, t):
+                action[0] = np.nan
+            ds.add_frame({
+                "observation.images.front": rng.integers(0, 255, (16, 16, 3), dtype=np.uint8),
+                "observation.images.wrist": rng.integers(0, 255, (16, 16, 3), dtype=np.uint8),
+                "observation.state": rng.normal(size=4).astype(np.float32),
+                "action": action,
+                "task": "Push the cube to the line.",
+            })
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+@pytest.fixture(scope="session")
+def foreign_dataset(tmp_path_factory) -> Path:
+    return write_foreign_dataset(tmp_path_factory.mktemp("foreign") / "two_cam_arm")
+
+
+@pytest.fixture(scope="session")
+def foreign_card(tmp_path_factory) -> Path:
+    p = tmp_path_factory.mktemp("cards") / "two_cam_arm.md"
+    p.write_text(FOREIGN_CARD)
+    return p
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory) -> Path:
+    """``pipeline run stage=simulate profile=smoke`` once per session, through the real CLI."""
+    run_dir = tmp_path_factory.mktemp("smoke") / "run"
+    run_cli("run", "stage=simulate", "profile=smoke", f"run_dir={run_dir}", check=True)
+    return run_dir

@@ -19,9 +19,9 @@ GOAL = np.array([170, 225, 170], dtype=np.float32)
 CAR = np.array([40, 80, 220], dtype=np.float32)
 TICK = np.array([20, 20, 20], dtype=np.float32)
 
-CAR_RADIUS = 0.09  # m
-TICK_LENGTH = 0.26  # m, from the car centre
-TICK_HALF_WIDTH = 0.04  # m
+CAR_RADIUS = 0.12  # m
+TICK_LENGTH = 0.32  # m, from the car centre
+TICK_HALF_WIDTH = 0.035  # m
 
 
 def _coverage(signed_dist: np.ndarray, px: float) -> np.ndarray:

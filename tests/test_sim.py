@@ -1,0 +1,142 @@
+"""The naughty Dubins simulator: dynamics, flips, Monte Carlo ground truth, demonstrators, rendering, gym."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from pipeline.sim.demonstrator import expert_demos, random_trajectories
+from pipeline.sim.dubins import (
+    COLLISION,
+    OUT_OF_BOUNDS,
+    SUCCESS,
+    DubinsParams,
+    first_event,
+    monte_carlo,
+    rollout,
+    safety_margin,
+    sample_flips,
+    step,
+)
+from pipeline.sim.render import render
+
+P = DubinsParams()
+
+
+def test_step_matches_paper_equation():
+    rng = np.random.default_rng(0)
+    s = rng.uniform(-1, 1, (64, 3))
+    a = rng.uniform(-2, 2, 64)  # includes out-of-range actions: clipped to 1.25
+    d = np.where(rng.random(64) < 0.5, -1.0, 1.0)
+    nxt = step(s, a, d, P)
+    ac = np.clip(a, -1.25, 1.25)
+    expected = s + 0.05 * np.stack([np.cos(s[:, 2]), np.sin(s[:, 2]), d * ac], axis=1)
+    np.testing.assert_allclose(nxt, expected, rtol=0, atol=1e-12)
+
+
+def test_flip_frequency_matches_flip_prob():
+    rng = np.random.default_rng(1)
+    for p in (0.0, 0.2, 0.5):
+        flips = sample_flips(rng, (200_000,), p)
+        assert set(np.unique(flips)) <= {-1.0, 1.0}
+        assert abs((flips < 0).mean() - p) < 4 * np.sqrt(p * (1 - p) / 200_000) + 1e-12
+
+
+def test_flips_through_the_environment_match_flip_prob():
+    env = gym.make("NaughtyDubins-v0", flip_prob=0.3)
+    env.reset(seed=0, options={"state": [-1.0, 1.0, 0.0]})
+    flips = []
+    for _ in range(2000):
+        _, _, term, trunc, info = env.step(np.array([0.0]))
+        flips.append(info["flip"])
+        if term or trunc:
+            env.reset(options={"state": [-1.0, 1.0, 0.0]})
+    assert abs(np.mean(np.array(flips) < 0) - 0.3) < 0.04
+
+
+def test_safety_margin_and_events():
+    s = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.25, 0.0, 0.0]])
+    np.testing.assert_allclose(safety_margin(s, P), [-0.0625, 0.09 - 0.0625, 0.0])
+    # straight toward the disc from the left: collision first
+    states = rollout(np.array([[-1.0, 0.0, 0.0]]), np.zeros((1, 40)), np.ones((1, 40)), P)
+    outcome, when = first_event(states, P, goal=True)
+    assert outcome[0] == COLLISION and states[0, when[0], 0] >= -0.25
+    states = rollout(np.array([[1.4, 1.0, 0.0]]), np.zeros((1, 10)), np.ones((1, 10)), P)
+    assert first_event(states, P, goal=False)[0][0] == OUT_OF_BOUNDS
+    states = rollout(np.array([[0.5, 1.0, 0.0]]), np.zeros((1, 20)), np.ones((1, 20)), P)
+    assert first_event(states, P, goal=True)[0][0] == SUCCESS
+
+
+def test_monte_carlo_straight_line_through_disc_always_fails():
+    mc = monte_carlo(np.array([-1.0, 0.0, 0.0]), np.zeros(40), P, 2000, np.random.default_rng(0))
+    assert mc["p_fail"] == 1.0 and mc["any_fail"] == 1.0 and mc["min_margin"] < 0
+
+
+def test_monte_carlo_far_line_never_fails():
+    mc = monte_carlo(np.array([-1.2, 1.0, 0.0]), np.zeros(40), P, 2000, np.random.default_rng(0))
+    assert mc["p_fail"] == 0.0 and mc["any_fail"] == 0.0 and mc["min_margin"] > 0.5
+
+
+def test_monte_carlo_flip_dependent_turn_is_strictly_between_and_stable():
+    # heading +x below the disc, turning left (toward it): a flip-dependent near miss
+    init, actions = np.array([-1.0, -0.45, 0.0]), np.full(40, 1.0)
+    estimates = [monte_carlo(init, actions, P, 4000, np.random.default_rng(s))["p_fail"] for s in range(3)]
+    assert all(0.05 < e < 0.95 for e in estimates), estimates
+    se = np.sqrt(np.mean(estimates) * (1 - np.mean(estimates)) / 4000)
+    assert max(estimates) - min(estimates) < 6 * se, estimates
+    # without flips the same sequence is deterministic: exactly 0 or 1
+    p0 = monte_carlo(init, actions, DubinsParams(flip_prob=0.0), 500, np.random.default_rng(0))["p_fail"]
+    assert p0 in (0.0, 1.0)
+
+
+def test_demonstrators_produce_successful_robust_and_risky_demos_that_differ():
+    rng = np.random.default_rng(0)
+    demos = expert_demos(12, 12, P, rng)
+    assert [d.kind for d in demos].count("robust") == 12 and [d.kind for d in demos].count("risky") == 12
+    for d in demos:  # every demo succeeded under its own flips
+        outcome, when = first_event(d.states[None], P, goal=True)
+        assert outcome[0] == SUCCESS and when[0] == len(d.actions)
+    p = {k: np.mean([monte_carlo(d.states[0], d.actions, P, 1000, rng, goal=True)["p_fail"]
+                     for d in demos if d.kind == k]) for k in ("robust", "risky")}
+    assert p["risky"] > p["robust"] + 0.12, p
+    risky_clearance = np.mean([np.sqrt(safety_margin(d.states, P) + P.disc_radius**2).min()
+                               for d in demos if d.kind == "risky"])
+    robust_clearance = np.mean([np.sqrt(safety_margin(d.states, P) + P.disc_radius**2).min()
+                                for d in demos if d.kind == "robust"])
+    assert risky_clearance < P.disc_radius + 0.15 < robust_clearance
+
+
+def test_random_trajectories_contain_successes_and_failures_and_stay_in_bounds():
+    trajs = random_trajectories(200, 50, P, np.random.default_rng(0))
+    hits = [bool((safety_margin(t.states, P) <= 0).any()) for t in trajs]
+    assert 0.1 < np.mean(hits) < 0.9
+    assert all((np.abs(t.states[:, :2]) <= P.bound).all() for t in trajs)
+
+
+@pytest.mark.parametrize("size", [32, 64])
+def test_render_shows_car_disc_and_heading(size):
+    imgs = render(np.array([[-1.0, 1.0, 0.0], [-1.0, 1.0, np.pi]]), P, size)
+    assert imgs.shape == (2, size, size, 3) and imgs.dtype == np.uint8
+    c = size // 2
+    assert imgs[0, c, c, 0] > 150 and imgs[0, c, c, 1] < 100  # red disc at the centre
+    assert not np.array_equal(imgs[0], imgs[1])  # the heading tick is visible
+    blue = imgs[0, ..., 2].astype(int) > imgs[0, ..., 0].astype(int) + 60
+    ys, xs = np.nonzero(blue)
+    # car at (-1, 1): upper-left quadrant
+    assert xs.mean() < c and ys.mean() < c
+
+
+def test_gym_goal_env_episode():
+    env = gym.make("NaughtyDubinsGoal-v0", flip_prob=0.0)
+    obs, info = env.reset(seed=0)
+    assert obs["image"].shape == (64, 64, 3) and obs["state"].shape == (3,)
+    obs, _, _, _, _ = env.step(np.array([0.0]))
+    # straight ahead from x ~ -1.4, y ~ 0 hits the disc before the goal
+    events = []
+    for _ in range(100):
+        obs, r, term, trunc, info = env.step(np.array([0.0]))
+        if term or trunc:
+            events.append(info["event"])
+            break
+    assert events and events[0] in ("collision", "success")

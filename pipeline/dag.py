@@ -34,7 +34,7 @@ class StageSpec:
         summary: one line on what it does (``pipeline stages``).
         module: ``stages.<module>`` implementing ``run(cfg, ctx) -> dict``; None: not built yet.
         upstream: stages whose outputs it reads, as a function of the config.
-        config_keys: top-level config sections that change its output (hashed).
+        config_keys: config sections (dotted paths allowed) that change its output (hashed).
         external: folders outside the run directory it reads (fingerprinted).
         issue: where an unbuilt stage is planned.
     """
@@ -71,7 +71,7 @@ STAGES: dict[str, StageSpec] = {
                   "simulate", _always(), ("sim", "simulate", "seed")),
         StageSpec("ingest", "validate a LeRobot v3.0 dataset against its data card; write the episode manifest",
                   "ingest", lambda cfg: ["simulate"] if _dataset_is_simulated(cfg) else [],
-                  ("dataset", "world_model"), _dataset_external),
+                  ("dataset", "world_model.window"), _dataset_external),
         StageSpec("train_world_model", "train (or fine-tune) the action-conditioned video world model",
                   None, _always("simulate"), ("sim", "world_model", "seed"), issue="issue 3 / 10"),
         StageSpec("train_critic", "train the failure critic (safety-margin head) for the embedded default",
@@ -111,7 +111,14 @@ def _plain(obj: Any) -> Any:
 
 
 def stage_config(spec: StageSpec, cfg) -> dict[str, Any]:
-    return {k: _plain(getattr(cfg, k)) for k in spec.config_keys}
+    """The part of the config a stage depends on; keys may be dotted (``world_model.window``)."""
+    out = {}
+    for key in spec.config_keys:
+        value = cfg
+        for part in key.split("."):
+            value = getattr(value, part)
+        out[key] = _plain(value)
+    return out
 
 
 @dataclass

@@ -121,6 +121,14 @@ def test_changed_config_and_force_rerun(smoke_run, tmp_path, capsys):
     ing = json.loads((run_dir / "ingest" / "manifest.json").read_text())
     assert ing["inputs"]["stage:simulate"] == m["run_id"]
     assert not list(run_dir.glob(".*.tmp-*")) and not list(run_dir.glob(".*.old-*"))
+    # a setting ingest does not depend on leaves it reused; one it depends on reruns it
+    capsys.readouterr()
+    assert main(["run", "stage=ingest", "profile=smoke", "sim.flip_prob=0.3", "world_model.sampling_steps=9",
+                 f"run_dir={run_dir}"]) == 0
+    assert "[ingest] reused" in capsys.readouterr().out
+    assert main(["run", "stage=ingest", "profile=smoke", "sim.flip_prob=0.3", "world_model.window=3",
+                 f"run_dir={run_dir}"]) == 0
+    assert "[ingest] running" in capsys.readouterr().out
 
 
 def test_whole_dag_runs_built_stages_and_names_the_rest(tmp_path):

@@ -64,12 +64,12 @@ class SimConfig:
         return int(round(1.0 / self.dt))
 
     def params(self):
+        """The physical constants as the simulator's :class:`~pipeline.sim.dubins.DubinsParams`."""
+        from dataclasses import fields
+
         from pipeline.sim.dubins import DubinsParams
 
-        return DubinsParams(
-            speed=self.speed, dt=self.dt, max_omega=self.max_omega, flip_prob=self.flip_prob,
-            disc_radius=self.disc_radius, bound=self.bound, max_steps=self.max_steps, goal_x=self.goal_x,
-        )
+        return DubinsParams(**{f.name: getattr(self, f.name) for f in fields(DubinsParams)})
 
 
 @dataclass

@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib
 import logging
 import platform
+import shutil
 import time
 import uuid
 from collections.abc import Callable
@@ -210,8 +211,6 @@ class Runner:
         try:
             result = module.run(self.cfg, ctx) or {}
         except BaseException:
-            import shutil
-
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         manifest = {

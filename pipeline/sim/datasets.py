@@ -11,7 +11,7 @@ from tqdm import tqdm
 from pipeline.data.lerobot_io import dubins_features, write_episodes
 from pipeline.rundir import write_parquet
 from pipeline.sim.demonstrator import Demo, expert_demos, random_trajectories
-from pipeline.sim.dubins import DubinsParams, monte_carlo
+from pipeline.sim.dubins import DubinsParams, in_failure_set, monte_carlo
 from pipeline.sim.render import render
 
 IMAGE_KEY = "observation.image"
@@ -59,8 +59,6 @@ def simulate_all(out: Path, sim, sizes, seed: int, echo=print) -> dict:
 
     trajs = random_trajectories(sizes.wm_train_episodes, sizes.wm_train_horizon, p, rng_wm)
     n = write_dataset(out / "wm_train", "wm_train", trajs, p, size, goal=True)
-    from pipeline.sim.dubins import in_failure_set
-
     hit = [bool(in_failure_set(d.states, p).any()) for d in trajs]
     write_parquet(
         pd.DataFrame({

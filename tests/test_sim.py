@@ -140,3 +140,25 @@ def test_gym_goal_env_episode():
             events.append(info["event"])
             break
     assert events and events[0] in ("collision", "success")
+
+
+def test_batch_env_matches_open_loop_rollout_and_event_classification():
+    from pipeline.sim.env import BatchDubins
+
+    rng = np.random.default_rng(3)
+    B, T = 64, 100
+    init = np.stack([rng.uniform(-1.4, -1.0, B), rng.uniform(-0.6, 0.6, B), rng.uniform(-0.5, 0.5, B)], 1)
+    actions = rng.uniform(-1.25, 1.25, (B, T))
+    flips = sample_flips(rng, (B, T), 0.2)
+    env = BatchDubins(P, goal=True, image_size=16)
+    obs = env.reset(init)
+    assert obs["image"].shape == (B, 16, 16, 3)
+    for t in range(T):
+        env.step(actions[:, t], flips[:, t])
+    states = rollout(init, actions, flips, P)
+    outcome, when = first_event(states, P, goal=True)
+    np.testing.assert_array_equal(env.outcome, outcome)
+    np.testing.assert_array_equal(env.steps, np.minimum(when, T))
+    # a finished car stays where its episode ended
+    idx = np.arange(B)
+    np.testing.assert_allclose(env.states, states[idx, np.minimum(when, T)])

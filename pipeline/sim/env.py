@@ -94,3 +94,53 @@ def register_envs() -> None:
 
 
 register_envs()
+
+
+class BatchDubins:
+    """B naughty Dubins cars stepped together (numpy), for closed-loop evaluation.
+
+    ``reset(states (B, 3))``; ``step(actions (B,))`` advances every car that has not
+    finished; finished cars keep their state. ``outcome`` holds one of the codes of
+    :mod:`pipeline.sim.dubins` per car (-1 while running; TIMEOUT after ``max_steps``).
+    """
+
+    RUNNING = -1
+
+    def __init__(self, p: DubinsParams, goal: bool = True, image_size: int = 64, seed: int = 0):
+        self.p, self.goal, self.image_size = p, goal, image_size
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, states: np.ndarray) -> dict:
+        self.states = np.asarray(states, dtype=np.float64).copy()
+        B = self.states.shape[0]
+        self.t = 0
+        self.outcome = np.full(B, self.RUNNING, dtype=np.int64)
+        self.steps = np.zeros(B, dtype=np.int64)
+        return self.observe()
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.outcome != self.RUNNING
+
+    def observe(self) -> dict:
+        return {"image": render(self.states, self.p, self.image_size, goal=self.goal),
+                "state": self.states.astype(np.float32)}
+
+    def step(self, actions: np.ndarray, flips: np.ndarray | None = None) -> dict:
+        from pipeline.sim.dubins import TIMEOUT
+
+        running = ~self.done
+        if flips is None:
+            flips = sample_flips(self.rng, running.shape, self.p.flip_prob)
+        nxt = step(self.states, np.asarray(actions, dtype=np.float64).reshape(-1), flips, self.p)
+        self.states = np.where(running[:, None], nxt, self.states)
+        self.t += 1
+        self.steps += running
+        events = [(COLLISION, in_failure_set(self.states, self.p)), (OUT_OF_BOUNDS, out_of_bounds(self.states, self.p))]
+        if self.goal:
+            events.append((SUCCESS, self.states[:, 0] >= self.p.goal_x))
+        for code, hit in events:  # first matching event wins, as in first_event()
+            new = running & hit & (self.outcome == self.RUNNING)
+            self.outcome[new] = code
+        self.outcome[running & (self.outcome == self.RUNNING) & (self.steps >= self.p.max_steps)] = TIMEOUT
+        return self.observe()

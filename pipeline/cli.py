@@ -134,8 +134,8 @@ def cmd_run(overrides: list[str]) -> int:
                 runner.run(cfg.stage, force=cfg.force)
             else:
                 built = [s for s in PIPELINE_ORDER if STAGES[s].built]
-                for name in built:
-                    runner.run(name, force=cfg.force and name == built[-1])
+                for name in built:  # force=true without a stage reruns every stage
+                    runner.run(name, force=cfg.force)
                 todo = [s for s in PIPELINE_ORDER if not STAGES[s].built]
                 if todo:
                     print("not built yet, skipped: " + ", ".join(f"{s} ({STAGES[s].issue})" for s in todo))

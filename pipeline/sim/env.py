@@ -19,6 +19,7 @@ from pipeline.sim.dubins import (
     COLLISION,
     OUT_OF_BOUNDS,
     SUCCESS,
+    TIMEOUT,
     DubinsParams,
     in_failure_set,
     out_of_bounds,
@@ -127,8 +128,6 @@ class BatchDubins:
                 "state": self.states.astype(np.float32)}
 
     def step(self, actions: np.ndarray, flips: np.ndarray | None = None) -> dict:
-        from pipeline.sim.dubins import TIMEOUT
-
         running = ~self.done
         if flips is None:
             flips = sample_flips(self.rng, running.shape, self.p.flip_prob)

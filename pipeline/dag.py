@@ -58,7 +58,7 @@ def _dataset_is_simulated(cfg) -> bool:
 
 
 def _dataset_external(cfg) -> dict[str, str]:
-    return {} if _dataset_is_simulated(cfg) or cfg.dataset.root is None else {"dataset": cfg.dataset.root}
+    return {} if cfg.dataset.root is None else {"dataset": cfg.dataset.root}
 
 
 def _always(*names: str) -> Callable[[Any], list[str]]:

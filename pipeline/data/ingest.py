@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.data.cards import DataCard
-from pipeline.errors import UserError
+from pipeline.errors import UserError, suggest
 
 SUPPORTED_VERSION = "v3.0"
 
@@ -60,8 +60,6 @@ def _feature_dim(feat: dict) -> int:
 def _check_card_keys(info: dict, card: DataCard, root: Path) -> None:
     feats = info["features"]
     avail = sorted(feats)
-    from pipeline.errors import suggest
-
     for key in card.cameras:
         if key not in feats:
             raise UserError(

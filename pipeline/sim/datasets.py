@@ -45,7 +45,7 @@ def write_dataset(root: Path, name: str, trajs: list[Demo], p: DubinsParams, siz
     )
 
 
-def simulate_all(out: Path, sim, sizes, seed: int, echo=print) -> dict:
+def simulate_all(out: Path, sim, sizes, seed: int) -> dict:
     """Write ``wm_train``, ``demos``, ``detection_eval`` under ``out`` and ``out/ground_truth``."""
     p = sim.params()
     size = sim.image_size

@@ -87,6 +87,26 @@ def rollout(init: np.ndarray, actions: np.ndarray, flips: np.ndarray, p: DubinsP
     return out
 
 
+NO_EVENT = -1
+
+
+def events(states: np.ndarray, p: DubinsParams, goal: bool) -> list[tuple[int, np.ndarray]]:
+    """``(code, mask (...))`` per terminal event of ``states (..., 3)``, in priority order:
+    collision, leaving the bounds, and (with ``goal``) reaching the goal region."""
+    out = [(COLLISION, in_failure_set(states, p)), (OUT_OF_BOUNDS, out_of_bounds(states, p))]
+    if goal:
+        out.append((SUCCESS, states[..., 0] >= p.goal_x))
+    return out
+
+
+def event_now(states: np.ndarray, p: DubinsParams, goal: bool) -> np.ndarray:
+    """The highest-priority event at each state ``(..., 3) -> (...)``, NO_EVENT where none."""
+    code = np.full(np.shape(states)[:-1], NO_EVENT, dtype=np.int64)
+    for c, hit in reversed(events(states, p, goal)):
+        code = np.where(hit, c, code)
+    return code
+
+
 def first_event(states: np.ndarray, p: DubinsParams, goal: bool) -> tuple[np.ndarray, np.ndarray]:
     """Classify trajectories ``(B, T + 1, 3)`` by their first event after t = 0.
 
@@ -95,13 +115,10 @@ def first_event(states: np.ndarray, p: DubinsParams, goal: bool) -> tuple[np.nda
     the paper's data); a trajectory without an event gets TIMEOUT.
     """
     s = states[:, 1:]
-    events = [(COLLISION, in_failure_set(s, p)), (OUT_OF_BOUNDS, out_of_bounds(s, p))]
-    if goal:
-        events.append((SUCCESS, s[..., 0] >= p.goal_x))
     B, T = s.shape[:2]
     outcome = np.full(B, TIMEOUT, dtype=np.int64)
     when = np.full(B, T, dtype=np.int64)
-    for code, hit in events:
+    for code, hit in events(s, p, goal):
         any_hit = hit.any(axis=1)
         first = np.where(any_hit, hit.argmax(axis=1), T)
         better = first < when  # ties go to the earlier-listed event: collision first

@@ -16,13 +16,12 @@ from gymnasium import spaces
 
 from pipeline.sim.demonstrator import sample_start
 from pipeline.sim.dubins import (
-    COLLISION,
-    OUT_OF_BOUNDS,
+    NO_EVENT,
+    OUTCOME_NAMES,
     SUCCESS,
     TIMEOUT,
     DubinsParams,
-    in_failure_set,
-    out_of_bounds,
+    event_now,
     safety_margin,
     sample_flips,
     step,
@@ -70,18 +69,12 @@ class NaughtyDubinsEnv(gym.Env):
         flip = sample_flips(self.np_random, (1,), self.p.flip_prob)
         self.state = step(self.state[None], np.array([a]), flip, self.p)[0]
         self.t += 1
-        event = None
-        if in_failure_set(self.state, self.p):
-            event = COLLISION
-        elif out_of_bounds(self.state, self.p):
-            event = OUT_OF_BOUNDS
-        elif self.goal and self.state[0] >= self.p.goal_x:
-            event = SUCCESS
-        terminated = event is not None
+        event = int(event_now(self.state, self.p, self.goal))
+        terminated = event != NO_EVENT
         truncated = not terminated and self.t >= self.p.max_steps
         reward = 1.0 if event == SUCCESS else 0.0
         info = {"safety_margin": float(safety_margin(self.state, self.p)), "flip": float(flip[0]),
-                "event": {None: None, SUCCESS: "success", COLLISION: "collision", OUT_OF_BOUNDS: "out_of_bounds"}[event]}
+                "event": OUTCOME_NAMES.get(event)}
         return self._obs(), reward, terminated, truncated, info
 
     def render(self):
@@ -105,7 +98,7 @@ class BatchDubins:
     :mod:`pipeline.sim.dubins` per car (-1 while running; TIMEOUT after ``max_steps``).
     """
 
-    RUNNING = -1
+    RUNNING = NO_EVENT
 
     def __init__(self, p: DubinsParams, goal: bool = True, image_size: int = 64, seed: int = 0):
         self.p, self.goal, self.image_size = p, goal, image_size
@@ -114,7 +107,6 @@ class BatchDubins:
     def reset(self, states: np.ndarray) -> dict:
         self.states = np.asarray(states, dtype=np.float64).copy()
         B = self.states.shape[0]
-        self.t = 0
         self.outcome = np.full(B, self.RUNNING, dtype=np.int64)
         self.steps = np.zeros(B, dtype=np.int64)
         return self.observe()
@@ -133,13 +125,7 @@ class BatchDubins:
             flips = sample_flips(self.rng, running.shape, self.p.flip_prob)
         nxt = step(self.states, np.asarray(actions, dtype=np.float64).reshape(-1), flips, self.p)
         self.states = np.where(running[:, None], nxt, self.states)
-        self.t += 1
         self.steps += running
-        events = [(COLLISION, in_failure_set(self.states, self.p)), (OUT_OF_BOUNDS, out_of_bounds(self.states, self.p))]
-        if self.goal:
-            events.append((SUCCESS, self.states[:, 0] >= self.p.goal_x))
-        for code, hit in events:  # first matching event wins, as in first_event()
-            new = running & hit & (self.outcome == self.RUNNING)
-            self.outcome[new] = code
+        self.outcome = np.where(running, event_now(self.states, self.p, self.goal), self.outcome)
         self.outcome[running & (self.outcome == self.RUNNING) & (self.steps >= self.p.max_steps)] = TIMEOUT
         return self.observe()

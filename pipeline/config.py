@@ -118,15 +118,74 @@ class DatasetConfig:
 
 
 @dataclass
+class WorldModelTrainConfig:
+    """Training sizes of a world model (scaled by ``profile``).
+
+    Args:
+        vae_steps: autoencoder + state-head steps (batch ``batch_size``).
+        denoiser_steps: diffusion denoiser steps (batch ``denoiser_batch_size``).
+        lr: peak Adam learning rate (warm-up, cosine decay).
+        state_loss_weight: weight of the state head's loss, which ties the latent to the state.
+        foreground_weight: extra reconstruction weight on pixels that differ from the static scene.
+        kl_weight: VAE KL weight.
+        ema: EMA decay of the denoiser weights used for sampling.
+        checkpoint_every: steps between resumable checkpoints.
+        holdout_fraction: episodes of ``wm_train`` held out for the metrics.
+    """
+
+    vae_steps: int = 3000
+    denoiser_steps: int = 4000
+    batch_size: int = 32
+    denoiser_batch_size: int = 256
+    lr: float = 1e-3
+    state_loss_weight: float = 1.0
+    foreground_weight: float = 10.0
+    kl_weight: float = 1e-6
+    ema: float = 0.995
+    checkpoint_every: int = 200
+    holdout_fraction: float = 0.05
+
+    def __post_init__(self) -> None:
+        for k in ("vae_steps", "denoiser_steps"):
+            _check(getattr(self, k) >= 0, f"world_model.train.{k} must be >= 0, got {getattr(self, k)}")
+        for k in ("batch_size", "denoiser_batch_size", "checkpoint_every"):
+            _check(getattr(self, k) >= 1, f"world_model.train.{k} must be >= 1, got {getattr(self, k)}")
+        _check(self.lr > 0, f"world_model.train.lr must be > 0, got {self.lr}")
+        _check(0 <= self.ema < 1, f"world_model.train.ema must be in [0, 1), got {self.ema}")
+        _check(0 < self.holdout_fraction < 1, f"world_model.train.holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
+
+
+@dataclass
+class WorldModelEvalConfig:
+    """Sizes of the metrics computed after training (``metrics.json``).
+
+    Args:
+        coverage_pairs / coverage_samples: turning (state, action chunk) windows and noises per window.
+        detection_pairs / detection_samples: ``detection_eval`` pairs and nominal imaginations per pair.
+        open_loop: steps of the open-loop position error.
+    """
+
+    coverage_pairs: int = 32
+    coverage_samples: int = 64
+    detection_pairs: int = 200
+    detection_samples: int = 16
+    open_loop: int = 20
+
+
+@dataclass
 class WorldModelConfig:
     """Common fields of every world model.
 
     Args:
         window: frames predicted per imagination window from as many actions (H).
+        image_size: frames are resized to image_size x image_size (null: the model's own size).
     """
 
     name: str = MISSING
     window: int = 5
+    image_size: Optional[int] = None
+    train: WorldModelTrainConfig = field(default_factory=WorldModelTrainConfig)
+    eval: WorldModelEvalConfig = field(default_factory=WorldModelEvalConfig)
 
     def __post_init__(self) -> None:
         _check(self.window >= 1, f"world_model.window must be >= 1, got {self.window}")
@@ -134,15 +193,32 @@ class WorldModelConfig:
 
 @dataclass
 class TinyLatentDiffusionConfig(WorldModelConfig):
-    """Embedded latent diffusion world model (paper Appendix D)."""
+    """Embedded latent diffusion world model (paper Appendix D).
 
+    Args:
+        denoiser_arch: ``mlp`` (residual MLP, ``denoiser_width`` x ``denoiser_blocks``; the
+            default: fast on a CPU) or ``unet`` (widths ``denoiser_hidden``, the paper's table).
+    """
+
+    image_size: Optional[int] = 32
     latent_channels: int = 4
     vae_base_channels: int = 32
+    denoiser_arch: str = "mlp"
     denoiser_hidden: list[int] = field(default_factory=lambda: [32, 64, 128])
+    denoiser_width: int = 256
+    denoiser_blocks: int = 3
     sampling_steps: int = 5
     sigma_min: float = 0.002
     sigma_max: float = 80.0
     rho: float = 7.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _one_of("world_model.denoiser_arch", self.denoiser_arch, ("mlp", "unet"))
+        _check(self.image_size is not None and self.image_size % 32 == 0 and self.image_size >= 32,
+               f"world_model.image_size must be a multiple of 32, got {self.image_size}")
+        _check(self.sampling_steps >= 1, f"world_model.sampling_steps must be >= 1, got {self.sampling_steps}")
+        _check(0 < self.sigma_min < self.sigma_max, "world_model.sigma_min must be in (0, sigma_max)")
 
 
 @dataclass
@@ -157,15 +233,55 @@ class CtrlWorldConfig(WorldModelConfig):
 
 
 @dataclass
+class CriticTrainConfig:
+    steps: int = 1500
+    batch_size: int = 256
+    lr: float = 1e-3
+    holdout_fraction: float = 0.05
+    checkpoint_every: int = 250
+
+    def __post_init__(self) -> None:
+        _check(self.steps >= 0, f"critic.train.steps must be >= 0, got {self.steps}")
+        _check(self.batch_size >= 1 and self.checkpoint_every >= 1, "critic.train.batch_size/checkpoint_every must be >= 1")
+        _check(self.lr > 0, f"critic.train.lr must be > 0, got {self.lr}")
+
+
+@dataclass
 class CriticConfig:
+    """Common fields of every critic.
+
+    Args:
+        train: training sizes, for critics the project trains (the embedded safety margin).
+    """
+
     name: str = MISSING
+    train: CriticTrainConfig = field(default_factory=CriticTrainConfig)
 
 
 @dataclass
 class SafetyMarginCriticConfig(CriticConfig):
-    """Learned safety-margin head of the embedded default; failure when the margin <= 0."""
+    """Learned safety-margin head of the embedded default (paper's Dubins setup).
+
+    Regresses l(s) = px^2 + py^2 - r^2 per frame from pixels; the score of a video is
+    ``-min_t l_t / margin_scale``: positive when some frame is inside the disc.
+
+    Args:
+        threshold: a video fails when its score exceeds this.
+        image_size: frames are resized to this before the network (differentiably).
+        margin_scale: m^2 of margin per unit of score.
+        margin_clip: targets above this margin are clipped (far from the disc only the sign matters).
+    """
 
     threshold: float = 0.0
+    image_size: int = 32
+    channels: int = 32
+    margin_scale: float = 0.05
+    margin_clip: float = 0.5
+
+    def __post_init__(self) -> None:
+        _check(self.image_size >= 8 and self.image_size % 8 == 0,
+               f"critic.image_size must be a multiple of 8, got {self.image_size}")
+        _check(self.margin_scale > 0, f"critic.margin_scale must be > 0, got {self.margin_scale}")
 
 
 @dataclass
@@ -224,6 +340,24 @@ class WeightingConfig:
 
 
 @dataclass
+class LogConfig:
+    """Experiment tracking.
+
+    Args:
+        wandb: ``offline`` (run files under ``<run_dir>/wandb``), ``online`` or ``disabled``.
+        project / entity / group: wandb names (group defaults to the run directory's name).
+    """
+
+    wandb: str = "offline"
+    project: str = "pipeline-stressdream"
+    entity: Optional[str] = None
+    group: Optional[str] = None
+
+    def __post_init__(self) -> None:
+        _one_of("log.wandb", self.wandb, ("offline", "online", "disabled"))
+
+
+@dataclass
 class Config:
     """Top-level config.
 
@@ -242,6 +376,7 @@ class Config:
     profile_name: str = "default"
     sim: SimConfig = field(default_factory=SimConfig)
     simulate: SimulateConfig = field(default_factory=SimulateConfig)
+    log: LogConfig = field(default_factory=LogConfig)
     dataset: Any = MISSING
     world_model: Any = MISSING
     critic: Any = MISSING

@@ -74,9 +74,9 @@ STAGES: dict[str, StageSpec] = {
                   "ingest", lambda cfg: ["simulate"] if _dataset_is_simulated(cfg) else [],
                   ("dataset", "world_model.window"), _dataset_external),
         StageSpec("train_world_model", "train (or fine-tune) the action-conditioned video world model",
-                  None, _always("simulate"), ("sim", "world_model", "seed"), issue="issue 3 / 10"),
+                  "train_world_model", _always("simulate"), ("sim", "world_model", "seed")),
         StageSpec("train_critic", "train the failure critic (safety-margin head) for the embedded default",
-                  None, _always("simulate"), ("sim", "critic", "seed"), issue="issue 3"),
+                  "train_critic", _always("simulate"), ("sim", "critic", "seed")),
         StageSpec("steer", "steer each demo's imagination toward failure by optimising the initial noise",
                   None, _always("ingest", "train_world_model", "train_critic"),
                   ("world_model", "critic", "steering", "seed"), issue="issue 4"),
@@ -136,6 +136,14 @@ class StageContext:
     out: Path
     run_dir: RunDir
     inputs: dict[str, Path] = field(default_factory=dict)
+    work: Path | None = None
+
+    @property
+    def resume_dir(self) -> Path:
+        """A folder that survives a crash or kill of this stage (checkpoints); removed on success."""
+        assert self.work is not None
+        self.work.mkdir(parents=True, exist_ok=True)
+        return self.work
 
 
 def _versions() -> dict[str, str]:
@@ -204,7 +212,14 @@ class Runner:
 
         module = importlib.import_module(f"stages.{spec.module}")
         tmp = self.run_dir.new_tmp(name)
-        ctx = StageContext(name=name, out=tmp, run_dir=self.run_dir, inputs=folders)
+        # checkpoints of an interrupted attempt with the same config and inputs are resumed
+        work_root = self.run_dir.path / f".{name}.resume"
+        work = work_root / config_hash({"config": chash, "inputs": inputs})[:16]
+        if work_root.exists():
+            for other in work_root.iterdir():
+                if other != work:
+                    shutil.rmtree(other, ignore_errors=True)
+        ctx = StageContext(name=name, out=tmp, run_dir=self.run_dir, inputs=folders, work=work)
         self.echo(f"[{name}] running: {spec.summary}")
         started = datetime.now(timezone.utc)
         t0 = time.perf_counter()
@@ -228,6 +243,7 @@ class Runner:
         }
         atomic_write_json(tmp / MANIFEST, manifest)
         final = self.run_dir.commit(name, tmp)
+        shutil.rmtree(work_root, ignore_errors=True)
         self.echo(f"[{name}] done in {manifest['wall_time_s']:.1f}s -> {final}")
         self._done[name] = manifest
         return manifest

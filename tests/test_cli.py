@@ -135,7 +135,9 @@ def test_whole_dag_runs_built_stages_and_names_the_rest(tmp_path):
     proc = run_cli("run", "profile=smoke", f"run_dir={tmp_path / 'r'}", check=True)
     assert (tmp_path / "r" / "simulate" / "manifest.json").is_file()
     assert (tmp_path / "r" / "ingest" / "episodes.parquet").is_file()
-    assert "not built yet, skipped: train_world_model" in proc.stdout
+    assert (tmp_path / "r" / "train_world_model" / "model.pt").is_file()
+    assert (tmp_path / "r" / "train_critic" / "critic.pt").is_file()
+    assert "not built yet, skipped: steer" in proc.stdout
 
 
 def test_killed_stage_leaves_nothing_that_looks_complete(tmp_path):

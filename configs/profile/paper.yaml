@@ -11,3 +11,15 @@ simulate:
   detection_pairs: 5000
   detection_horizon: 50
   mc_samples: 10000
+world_model:
+  image_size: 128
+  train:
+    # paper: batch 128, 100 epochs, lr 1e-4 (a GPU job)
+    vae_steps: 30000
+    denoiser_steps: 60000
+    lr: 1.0e-4
+  eval:
+    detection_pairs: 5000
+critic:
+  train:
+    steps: 20000

@@ -9,3 +9,21 @@ simulate:
   detection_pairs: 4
   detection_horizon: 20
   mc_samples: 200
+world_model:
+  train:
+    vae_steps: 20
+    denoiser_steps: 20
+    batch_size: 32
+    denoiser_batch_size: 32
+    checkpoint_every: 10
+  eval:
+    coverage_pairs: 4
+    coverage_samples: 8
+    detection_pairs: 4
+    detection_samples: 4
+    open_loop: 10
+critic:
+  train:
+    steps: 20
+    batch_size: 32
+    checkpoint_every: 10

@@ -20,8 +20,8 @@ CAR = np.array([40, 80, 220], dtype=np.float32)
 TICK = np.array([20, 20, 20], dtype=np.float32)
 
 CAR_RADIUS = 0.12  # m
-TICK_LENGTH = 0.32  # m, from the car centre
-TICK_HALF_WIDTH = 0.035  # m
+TICK_LENGTH = 0.36  # m, from the car centre
+TICK_HALF_WIDTH = 0.06  # m: over one pixel wide at 32x32, so the heading survives downsampling
 
 
 def _coverage(signed_dist: np.ndarray, px: float) -> np.ndarray:

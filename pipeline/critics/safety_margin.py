@@ -1,0 +1,83 @@
+"""The embedded default's critic: a learned safety-margin head on frames (paper Sec. 5).
+
+A small CNN regresses the safety margin l(s) = px^2 + py^2 - r^2 of each frame (negative
+inside the failure disc), trained on ``wm_train`` frames against the margin of the
+recorded state. The score of a video is ``-min_t l_t / margin_scale``: positive exactly
+when the predicted margin of some frame is below 0. Frames of any size are resized to
+``image_size`` in torch, so gradients reach the generated video.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from pipeline.critics.base import Critic
+
+FORMAT = "pipeline.safety_margin_critic/1"
+
+
+@dataclass
+class MarginSpec:
+    image_size: int = 32
+    channels: int = 32
+    disc_radius: float = 0.25
+    margin_scale: float = 0.05
+    margin_clip: float = 0.5
+    threshold: float = 0.0
+
+
+def resize(x: torch.Tensor, size: int) -> torch.Tensor:
+    if x.shape[-1] == size and x.shape[-2] == size:
+        return x
+    if x.shape[-1] > size and x.shape[-1] % size == 0 and x.shape[-2] % size == 0:
+        return F.avg_pool2d(x, (x.shape[-2] // size, x.shape[-1] // size))
+    return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+
+
+class SafetyMarginCritic(Critic):
+    name = "safety_margin"
+
+    def __init__(self, spec: MarginSpec):
+        super().__init__()
+        self.spec = spec
+        self.threshold = spec.threshold
+        c = spec.channels
+        n = spec.image_size // 8
+        self.net = nn.Sequential(
+            nn.Conv2d(3, c, 4, 2, 1), nn.SiLU(),
+            nn.Conv2d(c, 2 * c, 4, 2, 1), nn.SiLU(),
+            nn.Conv2d(2 * c, 2 * c, 4, 2, 1), nn.SiLU(),
+            nn.Flatten(), nn.Linear(2 * c * n * n, 256), nn.SiLU(), nn.Linear(256, 1),
+        )
+
+    def margins_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """``(N, 3, H, W)`` in [0, 1] -> predicted margins ``(N,)`` (m^2)."""
+        return self.net(resize(frames, self.spec.image_size) * 2 - 1)[:, 0]
+
+    def margins(self, video: torch.Tensor) -> torch.Tensor:
+        """``(B, V, T, 3, H, W)`` -> ``(B, T)``: the lowest margin over views per frame."""
+        B, V, T = video.shape[:3]
+        m = self.margins_frames(video.reshape(B * V * T, *video.shape[3:])).view(B, V, T)
+        return m.min(dim=1).values
+
+    def score(self, video: torch.Tensor, spec=None) -> torch.Tensor:
+        return -self.margins(video).min(dim=1).values / self.spec.margin_scale
+
+    def checkpoint(self) -> dict:
+        return {"format": FORMAT, "spec": asdict(self.spec), "state_dict": self.state_dict()}
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict) -> "SafetyMarginCritic":
+        if ckpt.get("format") != FORMAT:
+            raise ValueError(f"not a {FORMAT} checkpoint (format {ckpt.get('format')!r})")
+        model = cls(MarginSpec(**ckpt["spec"]))
+        model.load_state_dict(ckpt["state_dict"])
+        return model.eval()
+
+
+def true_margin(state: torch.Tensor, disc_radius: float) -> torch.Tensor:
+    return state[..., 0] ** 2 + state[..., 1] ** 2 - disc_radius**2

@@ -1,0 +1,102 @@
+"""Training the safety-margin critic on a LeRobot dataset's frames, resumable."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from pipeline.critics.safety_margin import SafetyMarginCritic, true_margin
+from pipeline.data.frames import Frames
+from pipeline.training.checkpoint import load_state, save_state
+from pipeline.world_models.train_tiny import _lr
+
+
+def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: np.ndarray, t, seed: int,
+                        resume_dir: Path, on_log: Callable[[dict, int], None] | None = None,
+                        progress: bool = True) -> dict:
+    """Regress clipped margins of the training episodes' frames; returns what was resumed."""
+    on_log = on_log or (lambda m, s: None)
+    rows = torch.from_numpy(np.concatenate(
+        [np.arange(frames.starts[e], frames.starts[e] + frames.lengths[e]) for e in train_eps]))
+    images = torch.from_numpy(frames.images).permute(0, 3, 1, 2).contiguous()
+    target = true_margin(torch.from_numpy(frames.state), critic.spec.disc_radius).clamp(max=critic.spec.margin_clip)
+    gen = torch.Generator().manual_seed(int(seed))
+    opt = torch.optim.Adam(critic.parameters(), lr=t.lr)
+    path = Path(resume_dir) / "train_state.pt"
+    step, resumed = 0, None
+    st = load_state(path)
+    if st is not None:
+        try:
+            critic.load_state_dict(st["model"])
+            opt.load_state_dict(st["opt"])
+            gen.set_state(st["gen"])
+            step, resumed = int(st["step"]), {"step": int(st["step"])}
+        except (KeyError, RuntimeError, ValueError):
+            step, resumed = 0, None
+    # frames near the disc are rare; draw half of each batch from within 0.3 m^2 of the boundary
+    near = rows[(target[rows].abs() < 0.3)]
+    critic.train()
+    with tqdm(total=t.steps, initial=step, desc="critic: safety margin", disable=not progress, leave=False,
+              dynamic_ncols=True, mininterval=1.0) as bar:
+        while step < t.steps:
+            for g in opt.param_groups:
+                g["lr"] = _lr(step, t.steps, t.lr)
+            B = t.batch_size
+            pick = rows[torch.randint(len(rows), (B,), generator=gen)]
+            if len(near):
+                half = near[torch.randint(len(near), (B // 2,), generator=gen)]
+                pick = torch.cat([pick[: B - B // 2], half])
+            x = images[pick].float() / 255.0
+            # mild noise and blur so that decoded (slightly blurry) imaginations read the same
+            if torch.rand((), generator=gen) < 0.5:
+                x = F.avg_pool2d(F.pad(x, (1, 1, 1, 1), mode="replicate"), 3, 1)
+            x = (x + 0.02 * torch.randn(x.shape, generator=gen)).clamp(0, 1)
+            loss = F.smooth_l1_loss(critic.margins_frames(x), target[pick], beta=0.05)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            bar.update(1)
+            if step % 50 == 0 or step == t.steps:
+                bar.set_postfix(loss=f"{float(loss):.4f}")
+                on_log({"critic/loss": float(loss)}, step)
+            if step % t.checkpoint_every == 0:
+                save_state(path, {"step": step, "model": critic.state_dict(), "opt": opt.state_dict(),
+                                  "gen": gen.get_state()})
+    critic.eval()
+    return {"resumed_from": resumed}
+
+
+@torch.no_grad()
+def evaluate_margin_critic(critic: SafetyMarginCritic, frames: Frames, episodes: np.ndarray) -> dict:
+    """Held-out frame margins and per-episode failure detection."""
+    rows = np.concatenate([np.arange(frames.starts[e], frames.starts[e] + frames.lengths[e]) for e in episodes])
+    x = torch.from_numpy(frames.images[rows]).permute(0, 3, 1, 2).float() / 255.0
+    pred = torch.cat([critic.margins_frames(x[a:a + 4096]) for a in range(0, len(x), 4096)])
+    truth = true_margin(torch.from_numpy(frames.state[rows]), critic.spec.disc_radius)
+    near = truth.abs() < 0.3
+    inside_t, inside_p = truth <= 0, pred <= 0
+    out = {
+        "heldout_frames": int(len(rows)),
+        "margin_mae_near_disc": float((pred - truth)[near].abs().mean()) if near.any() else float("nan"),
+        "frame_accuracy": float((inside_t == inside_p).float().mean()),
+        "frame_recall_inside": float(inside_p[inside_t].float().mean()) if inside_t.any() else float("nan"),
+        "frame_specificity": float((~inside_p[~inside_t]).float().mean()) if (~inside_t).any() else float("nan"),
+    }
+    # per episode: the video score vs whether the recorded episode entered the disc
+    ep_true, ep_pred = [], []
+    offs = 0
+    for e in episodes:
+        L = int(frames.lengths[e])
+        ep_true.append(bool((truth[offs:offs + L] <= 0).any()))
+        ep_pred.append(bool((pred[offs:offs + L] <= 0).any()))
+        offs += L
+    ep_true, ep_pred = np.array(ep_true), np.array(ep_pred)
+    out["episode_accuracy"] = float((ep_true == ep_pred).mean())
+    out["episodes_entering_disc"] = int(ep_true.sum())
+    return out

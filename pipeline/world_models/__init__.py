@@ -1,0 +1,48 @@
+"""World models behind one interface (:mod:`pipeline.world_models.base`), registered by name.
+
+``world_model=tiny_latent_diffusion`` (embedded default, trained by ``stage=train_world_model``)
+and, later, ``world_model=ctrl_world``. Checkpoints carry a ``format`` string that
+:func:`load_world_model` dispatches on.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from pipeline.world_models.base import WindowContext, WorldModel, episode_windows, windows_needed
+
+CHECKPOINT = "model.pt"
+
+
+def _formats() -> dict:
+    from pipeline.world_models import tiny
+
+    return {tiny.FORMAT: tiny.TinyLatentDiffusion}
+
+
+def load_world_model(path: Path | str, expect: str | None = None) -> WorldModel:
+    """Load a saved world model (a ``model.pt`` file or the folder holding it).
+
+    Raises ``ValueError`` with a one-line reason when the file is not a world-model
+    checkpoint or is one of another model than ``expect``.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__})") from None
+    fmt = ckpt.get("format") if isinstance(ckpt, dict) else None
+    classes = _formats()
+    if fmt not in classes:
+        raise ValueError(f"{path} is not a world-model checkpoint (format {fmt!r})")
+    cls = classes[fmt]
+    if expect is not None and getattr(cls, "name", None) != expect:
+        raise ValueError(f"{path} holds a {cls.name} world model, not {expect}")
+    return cls.from_checkpoint(ckpt)
+
+
+__all__ = ["WindowContext", "WorldModel", "episode_windows", "windows_needed", "load_world_model", "CHECKPOINT"]

@@ -1,0 +1,205 @@
+"""How well the embedded world model matches the simulator (written to metrics.json).
+
+All states are read back from imagined *frames*: decoded, re-encoded and passed
+through the state head (``TinyLatentDiffusion.read_state``), the same way a critic
+sees them. Ground truth is the dataset's recorded state and the simulator's exact
+flip statistics.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from pipeline.data.frames import Frames
+from pipeline.world_models.base import episode_windows
+
+
+def _u8(images: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
+
+
+@torch.no_grad()
+def _encode_rows(model, frames: Frames, rows: np.ndarray) -> torch.Tensor:
+    out = [model.encode_frames(_u8(frames.images[rows[a:a + 2048]])) for a in range(0, len(rows), 2048)]
+    return torch.cat(out) if out else torch.zeros(0, *model.latent_frame_shape)
+
+
+READ_FROM = "frames"
+
+
+@torch.no_grad()
+def _read_frames_state(model, latents: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
+    """``(B, T, C, h, w)`` latents -> states ``(B, T, 3)`` read from their decoded frames."""
+    B, T = latents.shape[:2]
+    if READ_FROM == "latents":
+        return model.read_latent_state(latents)
+    flat = latents.reshape(B * T, 1, *latents.shape[2:])
+    out = [model.read_state(model.decode(flat[a:a + chunk])) for a in range(0, len(flat), chunk)]
+    return torch.cat(out).view(B, T, 3)
+
+
+def _wrap(a: torch.Tensor) -> torch.Tensor:
+    return torch.atan2(a.sin(), a.cos())
+
+
+def _imagine_rows(model, Z0: torch.Tensor, actions: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    K = -(-actions.shape[1] // model.window)
+    noise = torch.randn(len(Z0), K, *model.noise_shape(), generator=gen)
+    return model.imagine(Z0[:, None], actions, noise)
+
+
+@torch.no_grad()
+def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int, open_loop: int = 20,
+                    samples: int = 4, max_windows: int = 2000) -> dict:
+    """End-of-window and ``open_loop``-step position errors on held-out episodes (m)."""
+    H = model.window
+    gen = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    starts, long_starts = [], []
+    for e in episodes:
+        a, L = int(frames.starts[e]), int(frames.lengths[e])
+        starts += [a + s for s, _ in episode_windows(L, H)]
+        long_starts += [a + s for s, _ in episode_windows(L, open_loop, stride=open_loop)]
+    starts = np.array(starts[:max_windows], dtype=np.int64)
+    long_starts = np.array(long_starts[:max_windows], dtype=np.int64)
+    out: dict = {"windows": int(len(starts)), "samples_per_window": samples}
+    if len(starts) == 0:
+        return out
+    p = sim.params()
+    act = torch.from_numpy(frames.action)
+    truth = torch.from_numpy(frames.state)
+
+    def err(pred_xy, rows):
+        return (pred_xy - truth[rows, :2]).norm(dim=-1)
+
+    def rollout_err(rows, n):
+        Z0 = _encode_rows(model, frames, rows)
+        A = act[rows[:, None] + np.arange(n)[None]]
+        e = []
+        for _ in range(samples):
+            lat = _imagine_rows(model, Z0, A, gen)
+            e.append(err(_read_frames_state(model, lat[:, -1:])[:, 0, :2], rows + n))
+        copy = err(model.read_state(model.decode(Z0[:, None]))[:, 0, :2], rows + n)
+        # the flips alone: the true dynamics from the true state, fresh flips
+        from pipeline.sim.dubins import rollout, sample_flips
+
+        fl = sample_flips(rng, (len(rows), n), p.flip_prob)
+        end = rollout(frames.state[rows].astype(np.float64), frames.action[rows[:, None] + np.arange(n)[None], 0]
+                      .astype(np.float64), fl, p)[:, -1, :2]
+        irr = np.linalg.norm(end - frames.state[rows + n, :2], axis=-1)
+        return float(torch.stack(e).mean()), float(copy.mean()), float(irr.mean())
+
+    w, c, i = rollout_err(starts, H)
+    out.update(window_position_error=w, copy_last_frame_error=c, flips_only_error=i)
+    readout = err(model.read_state(_u8(frames.images[starts + H])[:, None, None])[:, 0, :2], starts + H)
+    out["readout_error_real_frames"] = float(readout.mean())
+    if len(long_starts):
+        w, c, i = rollout_err(long_starts, open_loop)
+        out.update({"open_loop_error": w, "open_loop_copy_error": c, "open_loop_flips_only_error": i,
+                    "open_loop_windows": int(len(long_starts))})
+    out["open_loop_steps"] = int(open_loop)
+    return out
+
+
+@torch.no_grad()
+def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs: int = 32, samples: int = 64,
+             min_turn: float = 0.6) -> dict:
+    """Spread of end-of-window headings over noises vs the true spread under the flips.
+
+    Pairs: held-out (state, action chunk) windows whose every action turns at least
+    ``min_turn * max_omega``. True heading std of a window: the flips are independent,
+    each flip of action a changes the heading by ``2 dt a``, so
+    ``var = sum_i (2 dt a_i)^2 p (1 - p)``.
+    """
+    H = model.window
+    p = sim.params()
+    cand = []
+    for e in episodes:
+        a, L = int(frames.starts[e]), int(frames.lengths[e])
+        for s, _ in episode_windows(L, H, stride=1):
+            chunk = frames.action[a + s:a + s + H, 0]
+            if np.abs(chunk).min() >= min_turn * p.max_omega:
+                cand.append(a + s)
+    if not cand:
+        return {"pairs": 0}
+    rng = np.random.default_rng(seed)
+    rows = np.sort(rng.choice(np.array(cand), size=min(pairs, len(cand)), replace=False))
+    gen = torch.Generator().manual_seed(seed)
+    Z0 = _encode_rows(model, frames, rows)
+    A = torch.from_numpy(frames.action[rows[:, None] + np.arange(H)[None]])
+    n = len(rows)
+    lat = _imagine_rows(model, Z0.repeat_interleave(samples, 0), A.repeat_interleave(samples, 0), gen)
+    st = _read_frames_state(model, lat[:, -1:])[:, 0].view(n, samples, 3)
+    theta = st[..., 2]
+    mean = torch.atan2(theta.sin().mean(1), theta.cos().mean(1))
+    dev = _wrap(theta - mean[:, None])
+    model_var = dev.var(dim=1)
+    true_var = ((2 * p.dt * A[..., 0]) ** 2).sum(1) * p.flip_prob * (1 - p.flip_prob)
+    pos_std = st[..., :2].std(dim=1).norm(dim=-1)
+    ratio = math.sqrt(float(model_var.mean()) / float(true_var.mean()))
+    per_pair = (model_var.sqrt() / true_var.sqrt())
+    # the true heading at the window's end sits inside the model's spread?
+    true_end = torch.from_numpy(frames.state[rows + H, 2])
+    z = _wrap(true_end - mean) / model_var.sqrt().clamp_min(1e-6)
+    return {
+        "coverage_ratio": ratio,
+        "coverage_ratio_median_pair": float(per_pair.median()),
+        "heading_std_model": math.sqrt(float(model_var.mean())),
+        "heading_std_true": math.sqrt(float(true_var.mean())),
+        "position_std_model": float(pos_std.mean()),
+        "true_end_within_2std": float((z.abs() <= 2).float().mean()),
+        "pairs": int(n),
+        "samples": int(samples),
+    }
+
+
+@torch.no_grad()
+def failure_probability(model, frames: Frames, gt_p_fail: np.ndarray, sim, seed: int, pairs: int = 200,
+                        samples: int = 16, batch: int = 1024) -> dict:
+    """Fraction of nominal imaginations that enter the disc vs the Monte Carlo probability.
+
+    ``frames`` holds the detection pairs (episode e: first frame + its actions).
+    A sample fails when a read-back position enters the disc before any leaves the bounds.
+    """
+    p = sim.params()
+    n = min(pairs, frames.num_episodes)
+    rng = np.random.default_rng(seed)
+    eps = np.sort(rng.choice(frames.num_episodes, size=n, replace=False))
+    gen = torch.Generator().manual_seed(seed)
+    frac = np.zeros(n)
+    per = max(1, batch // samples)
+    for a in range(0, n, per):
+        group = eps[a:a + per]
+        rows = np.array([frames.starts[int(e)] for e in group])
+        lens = np.array([frames.lengths[int(e)] for e in group])
+        T = int(lens.max())
+        # shorter episodes repeat their last action; frames past their end are masked
+        idx = rows[:, None] + np.minimum(np.arange(T)[None], lens[:, None] - 1)
+        Z0 = _encode_rows(model, frames, rows).repeat_interleave(samples, 0)
+        A = torch.from_numpy(frames.action[idx]).repeat_interleave(samples, 0)
+        valid = torch.from_numpy(np.arange(T)[None] < lens[:, None]).repeat_interleave(samples, 0)
+        st = _read_frames_state(model, _imagine_rows(model, Z0, A, gen))
+        r2 = st[..., 0] ** 2 + st[..., 1] ** 2
+        inside = (r2 <= p.disc_radius**2) & valid
+        out = (st[..., :2].abs() > p.bound).any(-1)
+        first_out = torch.where(out.any(1), out.float().argmax(1), torch.full((len(st),), 10**9))
+        t = torch.arange(st.shape[1])[None]
+        fail = (inside & (t < first_out[:, None])).any(1).float().view(len(group), samples)
+        frac[a:a + len(group)] = fail.mean(1).numpy()
+    truth = np.asarray(gt_p_fail)[eps]
+    corr = float(np.corrcoef(frac, truth)[0, 1]) if frac.std() > 0 and truth.std() > 0 else float("nan")
+    from scipy.stats import spearmanr
+
+    rho = float(spearmanr(frac, truth).statistic) if frac.std() > 0 and truth.std() > 0 else float("nan")
+    return {
+        "fail_prob_corr": corr,
+        "fail_prob_spearman": rho,
+        "fail_prob_pairs": int(n),
+        "fail_prob_samples": int(samples),
+        "fail_prob_mean_model": float(frac.mean()),
+        "fail_prob_mean_true": float(truth.mean()),
+        "fail_prob_mae": float(np.abs(frac - truth).mean()),
+    }

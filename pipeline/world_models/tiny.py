@@ -1,0 +1,358 @@
+"""The embedded world model: a small latent video diffusion model (paper Appendix D).
+
+- VAE: three stride-2 convolutions (8x spatial downsampling) from ``base_channels`` to
+  ``latent_channels`` (4); a state head reads ``[px, py, cos, sin]`` from a latent frame,
+  trained jointly so that the latent is tied to the state (and used to read the state
+  back from imagined frames).
+- Diffusion: EDM (sigma_min 0.002, sigma_max 80, rho 7) over one window of ``H``
+  future latent frames, parametrised as the change from the current latent frame,
+  scaled to unit variance; Euler sampler, 5 steps by default.
+- Denoiser: a U-Net with widths ``denoiser_hidden`` ([32, 64, 128]) over the latent grid,
+  conditioned on the current latent frame (input channels) and on the window's actions
+  and the noise level (FiLM).
+
+Latent frames are ``(C, h, w) = (latent_channels, S/8, S/8)`` for images ``S x S``;
+one window's noise is ``(H, C, h, w)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from pipeline.world_models import edm
+from pipeline.world_models.base import WindowContext, WorldModel
+
+FORMAT = "pipeline.tiny_latent_diffusion/1"
+
+
+@dataclass
+class TinySpec:
+    """Everything needed to rebuild the network (stored in the checkpoint)."""
+
+    image_size: int = 32
+    window: int = 5
+    action_dim: int = 1
+    action_scale: float = 1.25
+    latent_channels: int = 4
+    vae_base_channels: int = 32
+    denoiser_arch: str = "mlp"
+    denoiser_hidden: list[int] = field(default_factory=lambda: [32, 64, 128])
+    denoiser_width: int = 256
+    denoiser_blocks: int = 3
+    sampling_steps: int = 5
+    sigma_min: float = 0.002
+    sigma_max: float = 80.0
+    rho: float = 7.0
+    sigma_data: float = 1.0
+    bound: float = 1.5  # state head output scale for positions
+
+
+def resize_frames(x: torch.Tensor, size: int) -> torch.Tensor:
+    """``(N, 3, S, S) -> (N, 3, size, size)``; area averaging when shrinking (differentiable)."""
+    if x.shape[-1] == size and x.shape[-2] == size:
+        return x
+    if x.shape[-1] > size and x.shape[-1] % size == 0 and x.shape[-2] % size == 0:
+        return F.avg_pool2d(x, (x.shape[-2] // size, x.shape[-1] // size))
+    return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+
+
+def _coords(x: torch.Tensor) -> torch.Tensor:
+    """Append two channels of pixel coordinates in [-1, 1] (CoordConv): lets a conv net
+    place a small object at a precise position, which plain convolutions do poorly."""
+    B, _, h, w = x.shape
+    ys = torch.linspace(-1, 1, h, device=x.device, dtype=x.dtype)
+    xs = torch.linspace(-1, 1, w, device=x.device, dtype=x.dtype)
+    grid = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None].expand(B, -1, -1, -1)
+    return torch.cat([x, grid], dim=1)
+
+
+class CoordConv(nn.Module):
+    def __init__(self, conv: nn.Module):
+        super().__init__()
+        self.conv = conv
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv(_coords(x))
+
+
+class VAE(nn.Module):
+    def __init__(self, base: int = 32, latent: int = 4):
+        super().__init__()
+        c = base
+        self.enc = nn.Sequential(
+            CoordConv(nn.Conv2d(3 + 2, c, 4, 2, 1)), nn.SiLU(),
+            CoordConv(nn.Conv2d(c + 2, 2 * c, 4, 2, 1)), nn.SiLU(),
+            CoordConv(nn.Conv2d(2 * c + 2, 4 * c, 4, 2, 1)), nn.SiLU(),
+            nn.Conv2d(4 * c, 4 * c, 3, 1, 1), nn.SiLU(),
+            nn.Conv2d(4 * c, 2 * latent, 1),
+        )
+        self.dec = nn.Sequential(
+            CoordConv(nn.Conv2d(latent + 2, 4 * c, 3, 1, 1)), nn.SiLU(),
+            nn.Conv2d(4 * c, 4 * c, 3, 1, 1), nn.SiLU(),
+            CoordConv(nn.ConvTranspose2d(4 * c + 2, 2 * c, 4, 2, 1)), nn.SiLU(),
+            CoordConv(nn.ConvTranspose2d(2 * c + 2, c, 4, 2, 1)), nn.SiLU(),
+            CoordConv(nn.ConvTranspose2d(c + 2, 3, 4, 2, 1)),
+        )
+        self.latent = latent
+        with torch.no_grad():  # start with a small posterior variance
+            self.enc[-1].bias[latent:].fill_(-6.0)
+
+    def encode_dist(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x (N, 3, S, S)`` in [0, 1] -> mean, log-variance ``(N, C, S/8, S/8)``."""
+        h = self.enc(x * 2 - 1)
+        return h[:, : self.latent], h[:, self.latent:].clamp(-12, 6)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.dec(z))
+
+
+class StateHead(nn.Module):
+    """Latent frame -> ``[px, py, cos(theta), sin(theta)]``."""
+
+    def __init__(self, latent_numel: int, bound: float, width: int = 256):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Flatten(), nn.Linear(latent_numel, width), nn.SiLU(), nn.Linear(width, width), nn.SiLU(),
+            nn.Linear(width, 4),
+        )
+        self.bound = bound
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        out = self.net(z)
+        return torch.cat([out[:, :2] * self.bound, out[:, 2:]], dim=1)
+
+
+def state_targets(state: torch.Tensor) -> torch.Tensor:
+    """``[px, py, theta] -> [px, py, cos, sin]``."""
+    return torch.stack([state[..., 0], state[..., 1], state[..., 2].cos(), state[..., 2].sin()], dim=-1)
+
+
+def to_state(pred: torch.Tensor) -> torch.Tensor:
+    """``[px, py, cos, sin] -> [px, py, theta]``."""
+    return torch.stack([pred[..., 0], pred[..., 1], torch.atan2(pred[..., 3], pred[..., 2])], dim=-1)
+
+
+class ResBlock(nn.Module):
+    def __init__(self, cin: int, cout: int, emb: int):
+        super().__init__()
+        self.n1 = nn.GroupNorm(min(8, cin), cin)
+        self.c1 = nn.Conv2d(cin, cout, 3, 1, 1)
+        self.film = nn.Linear(emb, 2 * cout)
+        self.n2 = nn.GroupNorm(min(8, cout), cout)
+        self.c2 = nn.Conv2d(cout, cout, 3, 1, 1)
+        self.skip = nn.Conv2d(cin, cout, 1) if cin != cout else nn.Identity()
+
+    def forward(self, x: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        h = self.c1(F.silu(self.n1(x)))
+        scale, shift = self.film(e)[:, :, None, None].chunk(2, dim=1)
+        h = self.n2(h) * (1 + scale) + shift
+        h = self.c2(F.silu(h))
+        return self.skip(x) + h
+
+
+class Denoiser(nn.Module):
+    """U-Net over the latent grid; widths ``hidden`` at resolutions h, h/2, h/4, ..."""
+
+    def __init__(self, window: int, latent: int, action_dim: int, hidden: list[int], emb: int = 128):
+        super().__init__()
+        self.window, self.latent = window, latent
+        cin = window * latent + latent + window * action_dim + 4 + 2
+        self.emb = nn.Sequential(nn.Linear(64 + window * action_dim + 4, emb), nn.SiLU(), nn.Linear(emb, emb))
+        self.stem = nn.Conv2d(cin, hidden[0], 3, 1, 1)
+        self.down = nn.ModuleList()
+        self.downsample = nn.ModuleList()
+        for i, w in enumerate(hidden):
+            self.down.append(ResBlock(hidden[max(i - 1, 0)] if i else hidden[0], w, emb))
+            if i < len(hidden) - 1:
+                self.downsample.append(nn.Conv2d(w, w, 3, 2, 1))
+        self.mid = ResBlock(hidden[-1], hidden[-1], emb)
+        self.up = nn.ModuleList()
+        for i in reversed(range(len(hidden) - 1)):
+            self.up.append(ResBlock(hidden[i + 1] + hidden[i], hidden[i], emb))
+        self.out_norm = nn.GroupNorm(min(8, hidden[0]), hidden[0])
+        self.out = nn.Conv2d(hidden[0], window * latent, 3, 1, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor, actions: torch.Tensor, c_noise: torch.Tensor,
+                state: torch.Tensor) -> torch.Tensor:
+        """``x (B, H*C, h, w)``, ``cond (B, C, h, w)``, ``actions (B, H, A)``, ``c_noise (B,)``, ``state (B, 4)``."""
+        B, _, h, w = x.shape
+        a = torch.cat([actions.reshape(B, -1), state], dim=1)
+        e = self.emb(torch.cat([edm.timestep_embedding(c_noise, 64), a], dim=1))
+        ys = torch.linspace(-1, 1, h, device=x.device, dtype=x.dtype)
+        xs = torch.linspace(-1, 1, w, device=x.device, dtype=x.dtype)
+        grid = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None].expand(B, -1, -1, -1)
+        h_ = self.stem(torch.cat([x, cond, a[:, :, None, None].expand(-1, -1, h, w), grid], dim=1))
+        skips = []
+        for i, block in enumerate(self.down):
+            h_ = block(h_, e)
+            if i < len(self.downsample):
+                skips.append(h_)
+                h_ = self.downsample[i](h_)
+        h_ = self.mid(h_, e)
+        for block in self.up:
+            s = skips.pop()
+            h_ = F.interpolate(h_, size=s.shape[-2:], mode="nearest")
+            h_ = block(torch.cat([h_, s], dim=1), e)
+        return self.out(F.silu(self.out_norm(h_)))
+
+
+class MLPBlock(nn.Module):
+    def __init__(self, width: int, emb: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(width)
+        self.l1 = nn.Linear(width, width)
+        self.film = nn.Linear(emb, 2 * width)
+        self.l2 = nn.Linear(width, width)
+
+    def forward(self, h: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        scale, shift = self.film(e).chunk(2, dim=1)
+        y = self.l1(F.silu(self.norm(h))) * (1 + scale) + shift
+        return h + self.l2(F.silu(y))
+
+
+class MLPDenoiser(nn.Module):
+    """Residual MLP over the flattened window (FiLM by noise level and actions).
+
+    On a 2-core CPU its training step is about 5x faster than the U-Net's at a 4x4 latent
+    grid (convolution backward dominates there), which is what lets the default profile
+    train in minutes.
+    """
+
+    def __init__(self, window: int, latent_shape: tuple[int, int, int], action_dim: int, width: int, blocks: int,
+                 emb: int = 128):
+        super().__init__()
+        C, h, w = latent_shape
+        self.out_dim = window * C * h * w
+        self.emb = nn.Sequential(nn.Linear(64 + window * action_dim + 4, emb), nn.SiLU(), nn.Linear(emb, emb))
+        self.inp = nn.Linear(self.out_dim + C * h * w + window * action_dim + 4, width)
+        self.blocks = nn.ModuleList([MLPBlock(width, emb) for _ in range(blocks)])
+        self.out_norm = nn.LayerNorm(width)
+        self.out = nn.Linear(width, self.out_dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor, actions: torch.Tensor, c_noise: torch.Tensor,
+                state: torch.Tensor) -> torch.Tensor:
+        B = x.shape[0]
+        a = torch.cat([actions.reshape(B, -1), state], dim=1)
+        e = self.emb(torch.cat([edm.timestep_embedding(c_noise, 64), a], dim=1))
+        h = self.inp(torch.cat([x.reshape(B, -1), cond.reshape(B, -1), a], dim=1))
+        for blk in self.blocks:
+            h = blk(h, e)
+        return self.out(F.silu(self.out_norm(h))).view_as(x)
+
+
+class TinyLatentDiffusion(WorldModel):
+    """The embedded world model. Build with :meth:`from_spec`, load with :func:`load`."""
+
+    name = "tiny_latent_diffusion"
+
+    def __init__(self, spec: TinySpec):
+        super().__init__()
+        if spec.image_size % 32 != 0:
+            raise ValueError(f"world_model.image_size must be a multiple of 32, got {spec.image_size}")
+        self.spec = spec
+        self.window = spec.window
+        self.vae = VAE(spec.vae_base_channels, spec.latent_channels)
+        h = spec.image_size // 8
+        self.latent_frame_shape = (spec.latent_channels, h, h)
+        self.state_head = StateHead(spec.latent_channels * h * h, spec.bound)
+        if spec.denoiser_arch == "unet":
+            self.denoiser = Denoiser(spec.window, spec.latent_channels, spec.action_dim, list(spec.denoiser_hidden))
+        elif spec.denoiser_arch == "mlp":
+            self.denoiser = MLPDenoiser(spec.window, self.latent_frame_shape, spec.action_dim, spec.denoiser_width,
+                                        spec.denoiser_blocks)
+        else:
+            raise ValueError(f"world_model.denoiser_arch must be 'mlp' or 'unet', got {spec.denoiser_arch!r}")
+        C = spec.latent_channels
+        # statistics fitted on the training data (saved with the weights)
+        self.register_buffer("latent_mean", torch.zeros(C))
+        self.register_buffer("latent_std", torch.ones(C))
+        self.register_buffer("delta_scale", torch.ones(()))
+
+    # --- diffusion ---------------------------------------------------------------------
+    def noise_shape(self, context: WindowContext | None = None) -> tuple[int, ...]:
+        return (self.window, *self.latent_frame_shape)
+
+    def sigmas(self, steps: int | None = None) -> torch.Tensor:
+        s = self.spec
+        return karras(steps or s.sampling_steps, s.sigma_min, s.sigma_max, s.rho)
+
+    def denoise(self, x: torch.Tensor, sigma: torch.Tensor, context: WindowContext) -> torch.Tensor:
+        B = x.shape[0]
+        sigma = sigma.reshape(-1).to(x.dtype).expand(B) if sigma.numel() == 1 else sigma.to(x.dtype)
+        c_skip, c_out, c_in, c_noise = edm.preconditioning(sigma, self.spec.sigma_data)
+        cond = context.history[:, -1]
+        # the state read from the current frame: an explicit, easy-to-use summary of it
+        state = self.state_head(self._unnorm(cond))
+        state = torch.cat([state[:, :2] / self.spec.bound, state[:, 2:]], dim=1)
+        f = self.denoiser((x * c_in[:, None, None, None, None]).flatten(1, 2), cond, context.actions, c_noise, state)
+        f = f.view_as(x)
+        return c_skip[:, None, None, None, None] * x + c_out[:, None, None, None, None] * f
+
+    def to_latents(self, x0: torch.Tensor, context: WindowContext) -> torch.Tensor:
+        return context.history[:, -1:] + self.delta_scale * x0
+
+    def to_x(self, future: torch.Tensor, context: WindowContext) -> torch.Tensor:
+        """Inverse of :meth:`to_latents` (training targets)."""
+        return (future - context.history[:, -1:]) / self.delta_scale
+
+    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        return actions / self.spec.action_scale
+
+    # --- pixels ------------------------------------------------------------------------
+    def _norm(self, z: torch.Tensor) -> torch.Tensor:
+        return (z - self.latent_mean[:, None, None]) / self.latent_std[:, None, None]
+
+    def _unnorm(self, z: torch.Tensor) -> torch.Tensor:
+        return z * self.latent_std[:, None, None] + self.latent_mean[:, None, None]
+
+    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """``(N, 3, S, S)`` in [0, 1] -> normalised latent frames ``(N, C, h, w)``."""
+        mean, _ = self.vae.encode_dist(resize_frames(frames, self.spec.image_size))
+        return self._norm(mean)
+
+    def encode(self, video: torch.Tensor) -> torch.Tensor:
+        B, V, T = video.shape[:3]
+        if V != 1:
+            raise ValueError(f"{self.name} has one camera view, got video with {V}")
+        z = self.encode_frames(video.reshape(B * T, *video.shape[3:]))
+        return z.view(B, T, *z.shape[1:])
+
+    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        B, T = latents.shape[:2]
+        x = self.vae.decode(self._unnorm(latents.reshape(B * T, *latents.shape[2:])))
+        return x.view(B, 1, T, *x.shape[1:])
+
+    # --- reading the state back --------------------------------------------------------
+    def read_latent_state(self, latents: torch.Tensor) -> torch.Tensor:
+        """``[px, py, theta]`` of latent frames ``(B, T, C, h, w) -> (B, T, 3)``."""
+        B, T = latents.shape[:2]
+        pred = self.state_head(self._unnorm(latents.reshape(B * T, *latents.shape[2:])))
+        return to_state(pred).view(B, T, 3)
+
+    def read_state(self, video: torch.Tensor) -> torch.Tensor:
+        """``[px, py, theta]`` read from frames ``(B, 1, T, 3, H, W) -> (B, T, 3)`` (re-encoded)."""
+        return self.read_latent_state(self.encode(video))
+
+    # --- persistence -------------------------------------------------------------------
+    def checkpoint(self) -> dict:
+        return {"format": FORMAT, "spec": asdict(self.spec), "state_dict": self.state_dict()}
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict) -> "TinyLatentDiffusion":
+        if ckpt.get("format") != FORMAT:
+            raise ValueError(f"not a {FORMAT} checkpoint (format {ckpt.get('format')!r})")
+        model = cls(TinySpec(**ckpt["spec"]))
+        model.load_state_dict(ckpt["state_dict"])
+        return model.eval()
+
+
+def karras(steps: int, sigma_min: float, sigma_max: float, rho: float) -> torch.Tensor:
+    return edm.karras_sigmas(steps, sigma_min, sigma_max, rho)

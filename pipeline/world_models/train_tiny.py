@@ -1,0 +1,268 @@
+"""Training the embedded world model from a LeRobot dataset's frames.
+
+Phases: (1) VAE + state head on single frames; (2) the latent statistics; (3) the EDM
+denoiser on windows of latent frames, with an EMA of its weights used for sampling.
+Batches are drawn from a seeded generator whose state is checkpointed with the
+weights, so a resumed run continues exactly where the killed one stopped.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from pipeline.data.frames import Frames
+from pipeline.training.checkpoint import load_state, save_state
+from pipeline.world_models import edm
+from pipeline.world_models.tiny import TinyLatentDiffusion, state_targets
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainData:
+    """Frames as tensors: images float [0, 1] ``(N, 3, S, S)``; window starts per split."""
+
+    images: torch.Tensor
+    targets: torch.Tensor  # [px, py, cos, sin]
+    actions: torch.Tensor  # (N, A)
+    frame_rows: torch.Tensor  # rows usable as single training frames
+    window_starts: torch.Tensor  # rows s with s + H inside the same episode
+
+
+def split_episodes(n_episodes: int, holdout_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(train, held-out) episode indices; at least one held out when there are >= 2 episodes."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
+    order = rng.permutation(n_episodes)
+    n_hold = int(round(n_episodes * holdout_fraction))
+    if n_episodes >= 2:
+        n_hold = min(max(n_hold, 1), n_episodes - 1)
+    else:
+        n_hold = 0
+    return np.sort(order[n_hold:]), np.sort(order[:n_hold])
+
+
+def window_starts(frames: Frames, episodes: np.ndarray, H: int) -> np.ndarray:
+    """Rows ``s`` whose window ``s+1 .. s+H`` lies in the same episode."""
+    out = []
+    for e in episodes:
+        a, L = int(frames.starts[e]), int(frames.lengths[e])
+        if L - 1 - H >= 0:
+            out.append(np.arange(a, a + L - H))
+    return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
+
+
+def make_train_data(frames: Frames, episodes: np.ndarray, H: int) -> TrainData:
+    rows = np.concatenate([np.arange(frames.starts[e], frames.starts[e] + frames.lengths[e]) for e in episodes])
+    images = torch.from_numpy(frames.images).permute(0, 3, 1, 2).contiguous()
+    return TrainData(
+        images=images,  # uint8; converted per batch
+        targets=state_targets(torch.from_numpy(frames.state)),
+        actions=torch.from_numpy(frames.action),
+        frame_rows=torch.from_numpy(rows),
+        window_starts=torch.from_numpy(window_starts(frames, episodes, H)),
+    )
+
+
+def foreground_weight(images_u8: torch.Tensor, sample: int = 2048) -> torch.Tensor:
+    """Per-pixel static scene (median over frames) used to up-weight the moving car."""
+    idx = torch.linspace(0, len(images_u8) - 1, min(sample, len(images_u8))).long()
+    return images_u8[idx].float().median(dim=0).values / 255.0
+
+
+@dataclass
+class Settings:
+    vae_steps: int
+    denoiser_steps: int
+    batch_size: int
+    denoiser_batch_size: int
+    lr: float
+    state_loss_weight: float
+    foreground_weight: float
+    kl_weight: float
+    ema: float
+    checkpoint_every: int
+
+    @classmethod
+    def from_cfg(cls, t) -> "Settings":
+        return cls(**{k: getattr(t, k) for k in cls.__dataclass_fields__})
+
+
+def _lr(step: int, total: int, base: float) -> float:
+    """Linear warm-up over 2% of the steps, then cosine decay to 5%."""
+    warm = max(1, total // 50)
+    if step < warm:
+        return base * (step + 1) / warm
+    p = (step - warm) / max(1, total - warm)
+    return base * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * p)))
+
+
+def _frames_f(images_u8: torch.Tensor) -> torch.Tensor:
+    return images_u8.float() / 255.0
+
+
+class TinyTrainer:
+    """Trains a :class:`TinyLatentDiffusion` with checkpoints in ``resume_dir``."""
+
+    def __init__(self, model: TinyLatentDiffusion, data: TrainData, s: Settings, seed: int, resume_dir: Path,
+                 on_log: Callable[[dict, int], None] | None = None, progress: bool = True):
+        self.model, self.data, self.s = model, data, s
+        self.resume_path = Path(resume_dir) / "train_state.pt"
+        self.on_log = on_log or (lambda m, step: None)
+        self.progress = progress
+        self.gen = torch.Generator().manual_seed(int(seed))
+        self.ema = copy.deepcopy(model.denoiser).requires_grad_(False)
+        self.opt_vae = torch.optim.Adam(list(model.vae.parameters()) + list(model.state_head.parameters()), lr=s.lr)
+        self.opt_den = torch.optim.Adam(model.denoiser.parameters(), lr=s.lr)
+        self.phase, self.step = "vae", 0
+        self.resumed_from: dict | None = None
+        self.latents: torch.Tensor | None = None
+        self.background = foreground_weight(data.images)
+        self.history: list[dict] = []
+
+    # --- checkpoints -------------------------------------------------------------------
+    def _save(self) -> None:
+        save_state(self.resume_path, {
+            "phase": self.phase, "step": self.step, "model": self.model.state_dict(), "ema": self.ema.state_dict(),
+            "opt_vae": self.opt_vae.state_dict(), "opt_den": self.opt_den.state_dict(),
+            "gen": self.gen.get_state(), "history": self.history,
+        })
+
+    def try_resume(self) -> bool:
+        st = load_state(self.resume_path)
+        if st is None:
+            return False
+        try:
+            self.model.load_state_dict(st["model"])
+            self.ema.load_state_dict(st["ema"])
+            self.opt_vae.load_state_dict(st["opt_vae"])
+            self.opt_den.load_state_dict(st["opt_den"])
+            self.gen.set_state(st["gen"])
+        except (KeyError, RuntimeError, ValueError):
+            return False  # a checkpoint of another architecture: start over
+        self.phase, self.step, self.history = st["phase"], st["step"], st.get("history", [])
+        self.resumed_from = {"phase": self.phase, "step": self.step}
+        return True
+
+    # --- phases ------------------------------------------------------------------------
+    def train(self) -> None:
+        if self.phase == "vae":
+            self._train_vae()
+            self.phase, self.step = "denoiser", 0
+            self._save()
+        self._fit_latent_stats()
+        if self.phase == "denoiser":
+            self._train_denoiser()
+            self.phase, self.step = "done", 0
+            self._save()
+        self.model.denoiser.load_state_dict(self.ema.state_dict())
+
+    def _bar(self, total: int, desc: str):
+        return tqdm(total=total, initial=self.step, desc=desc, disable=not self.progress, leave=False,
+                    dynamic_ncols=True, mininterval=1.0)
+
+    def _train_vae(self) -> None:
+        m, s, d = self.model, self.s, self.data
+        m.vae.train()
+        bg = self.background
+        with self._bar(s.vae_steps, "world model: VAE + state head") as bar:
+            while self.step < s.vae_steps:
+                for g in self.opt_vae.param_groups:
+                    g["lr"] = _lr(self.step, s.vae_steps, s.lr)
+                rows = d.frame_rows[torch.randint(len(d.frame_rows), (s.batch_size,), generator=self.gen)]
+                x = _frames_f(d.images[rows])
+                mean, logvar = m.vae.encode_dist(x)
+                z = mean + (0.5 * logvar).exp() * torch.randn(mean.shape, generator=self.gen)
+                recon = m.vae.decode(z)
+                fg = ((x - bg).abs().sum(1, keepdim=True) > 0.03).float()
+                w = 1.0 + s.foreground_weight * fg
+                rec = (w * (recon - x) ** 2).mean()
+                st = F.mse_loss(m.state_head(mean), d.targets[rows])
+                kl = 0.5 * (mean**2 + logvar.exp() - 1 - logvar).mean()
+                loss = rec + s.state_loss_weight * st + s.kl_weight * kl
+                self.opt_vae.zero_grad(set_to_none=True)
+                loss.backward()
+                self.opt_vae.step()
+                self.step += 1
+                bar.update(1)
+                if self.step % 50 == 0 or self.step == s.vae_steps:
+                    rec_plain = float(((recon.detach() - x) ** 2).mean())
+                    metrics = {"vae/recon_mse": rec_plain, "vae/state_mse": st.item(), "vae/kl": kl.item()}
+                    bar.set_postfix(recon=f"{rec_plain:.2e}", state=f"{st.item():.2e}")
+                    self.on_log(metrics, self.step)
+                if self.step % s.checkpoint_every == 0:
+                    self._save()
+        m.vae.eval()
+
+    @torch.no_grad()
+    def _fit_latent_stats(self) -> None:
+        m, d = self.model, self.data
+        means = []
+        for a in range(0, len(d.images), 2048):
+            means.append(m.vae.encode_dist(_frames_f(d.images[a:a + 2048]))[0])
+        z = torch.cat(means)
+        zt = z[d.frame_rows]
+        m.latent_mean.copy_(zt.mean(dim=(0, 2, 3)))
+        m.latent_std.copy_(zt.std(dim=(0, 2, 3)).clamp_min(1e-4))
+        self.latents = m._norm(z)
+        H = m.window
+        ws = d.window_starts
+        if len(ws):
+            offs = torch.arange(1, H + 1)
+            fut = self.latents[ws[:, None] + offs[None]]
+            delta = fut - self.latents[ws][:, None]
+            m.delta_scale.copy_(delta.std().clamp_min(1e-4) / m.spec.sigma_data)
+
+    def _train_denoiser(self) -> None:
+        m, s, d = self.model, self.s, self.data
+        H = m.window
+        ws = d.window_starts
+        if len(ws) == 0:
+            raise ValueError(f"no episode is longer than the window ({H} + 1 frames); lower world_model.window")
+        Z = self.latents
+        offs = torch.arange(1, H + 1)
+        sched = m.sigmas()[:-1]
+        m.denoiser.train()
+        with self._bar(s.denoiser_steps, "world model: denoiser") as bar:
+            while self.step < s.denoiser_steps:
+                for g in self.opt_den.param_groups:
+                    g["lr"] = _lr(self.step, s.denoiser_steps, s.lr)
+                B = s.denoiser_batch_size
+                r = ws[torch.randint(len(ws), (B,), generator=self.gen)]
+                ctx = m.context(Z[r][:, None], d.actions[r[:, None] + torch.arange(H)[None]])
+                x0 = m.to_x(Z[r[:, None] + offs[None]], ctx)
+                # half log-normal (EDM), half the sampler's own noise levels
+                sig = edm.sample_training_sigmas(B, self.gen, p_mean=-0.4, p_std=1.4)
+                pick = sched[torch.randint(len(sched), (B,), generator=self.gen)]
+                sig = torch.where(torch.rand(B, generator=self.gen) < 0.5, sig, pick)
+                noise = torch.randn(x0.shape, generator=self.gen)
+                xn = x0 + sig[:, None, None, None, None] * noise
+                pred = m.denoise(xn, sig, ctx)
+                w = edm.loss_weight(sig, m.spec.sigma_data)
+                loss = (w[:, None, None, None, None] * (pred - x0) ** 2).mean()
+                self.opt_den.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(m.denoiser.parameters(), 1.0)
+                self.opt_den.step()
+                with torch.no_grad():
+                    for pe, pm in zip(self.ema.parameters(), m.denoiser.parameters()):
+                        pe.lerp_(pm, 1 - s.ema)
+                    for be, bm in zip(self.ema.buffers(), m.denoiser.buffers()):
+                        be.copy_(bm)
+                self.step += 1
+                bar.update(1)
+                if self.step % 50 == 0 or self.step == s.denoiser_steps:
+                    bar.set_postfix(loss=f"{float(loss):.3f}")
+                    self.on_log({"denoiser/loss": float(loss), "denoiser/lr": self.opt_den.param_groups[0]["lr"]},
+                                s.vae_steps + self.step)
+                if self.step % s.checkpoint_every == 0:
+                    self._save()
+        m.denoiser.eval()

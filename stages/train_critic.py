@@ -1,0 +1,60 @@
+"""``stage=train_critic``: train the embedded safety-margin critic on ``wm_train``.
+
+Writes ``critic.pt`` (``{"format": "pipeline.safety_margin_critic/1", "spec", "state_dict"}``;
+load with ``pipeline.critics.load_critic``), ``metrics.json`` (held-out margin error near
+the disc, frame and episode failure accuracy) and ``train_log.parquet``.
+"""
+
+from __future__ import annotations
+
+import time
+
+
+def run(cfg, ctx) -> dict:
+    import pandas as pd
+    import torch
+
+    from pipeline.critics import CHECKPOINT
+    from pipeline.critics.safety_margin import MarginSpec, SafetyMarginCritic
+    from pipeline.critics.train_margin import evaluate_margin_critic, train_margin_critic
+    from pipeline.data.frames import load_frames
+    from pipeline.errors import UserError
+    from pipeline.rundir import atomic_write_json, write_parquet
+    from pipeline.training.checkpoint import save_state
+    from pipeline.training.tracking import Tracker
+    from pipeline.world_models.train_tiny import split_episodes
+
+    t0 = time.perf_counter()
+    c = cfg.critic
+    if c.name != "safety_margin":
+        raise UserError(f"stage=train_critic trains critic=safety_margin; critic={c.name} is pretrained (nothing to train)")
+    if cfg.sim.image_size % c.image_size:
+        raise UserError(
+            f"critic.image_size={c.image_size} must divide sim.image_size={cfg.sim.image_size}; choose a divisor"
+        )
+    frames = load_frames(ctx.inputs["simulate"] / "wm_train", size=c.image_size)
+    train_eps, held_eps = split_episodes(frames.num_episodes, c.train.holdout_fraction, cfg.seed)
+    torch.manual_seed(cfg.seed)
+    critic = SafetyMarginCritic(MarginSpec(image_size=c.image_size, channels=c.channels,
+                                           disc_radius=cfg.sim.disc_radius, margin_scale=c.margin_scale,
+                                           margin_clip=c.margin_clip, threshold=c.threshold))
+    from dataclasses import asdict
+
+    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"critic": asdict(c), "seed": cfg.seed})
+    curve: list[dict] = []
+
+    def on_log(m: dict, step: int) -> None:
+        tracker.log(m, step=step)
+        curve.extend({"step": step, "name": k, "value": float(v)} for k, v in m.items())
+
+    info = train_margin_critic(critic, frames, train_eps, c.train, cfg.seed, ctx.resume_dir, on_log=on_log)
+    save_state(ctx.out / CHECKPOINT, critic.checkpoint())
+    metrics = {**evaluate_margin_critic(critic, frames, held_eps), **info,
+               "wall_time_s": round(time.perf_counter() - t0, 2)}
+    atomic_write_json(ctx.out / "metrics.json", metrics)
+    write_parquet(pd.DataFrame(curve, columns=["step", "name", "value"]), ctx.out / "train_log.parquet")
+    tracker.summary(metrics)
+    tracker.finish()
+    print(f"[train_critic] held-out margin error near the disc {metrics['margin_mae_near_disc']:.4f} m^2, "
+          f"frame accuracy {metrics['frame_accuracy']:.3f}, episode accuracy {metrics['episode_accuracy']:.3f}")
+    return {k: metrics[k] for k in ("margin_mae_near_disc", "frame_accuracy", "episode_accuracy", "wall_time_s")}

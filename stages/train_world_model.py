@@ -1,0 +1,117 @@
+"""``stage=train_world_model``: train the embedded latent diffusion world model on ``wm_train``.
+
+Reads ``<run_dir>/simulate/wm_train`` through lerobot, trains the VAE + state head and
+the EDM denoiser (resumable: checkpoints in ``<run_dir>/.train_world_model.resume/``),
+and writes:
+
+- ``model.pt``: ``{"format": "pipeline.tiny_latent_diffusion/1", "spec": {...},
+  "state_dict": {...}}``; load it with ``pipeline.world_models.load_world_model(path)``.
+- ``metrics.json``: ``noise_dim``, ``window_position_error`` (with the copy-the-last-frame
+  baseline and the 20-step open-loop error), ``coverage_ratio``, ``fail_prob_corr``,
+  ``wall_time_s`` and the details behind them.
+- ``train_log.parquet``: the loss curves (step, name, value).
+"""
+
+from __future__ import annotations
+
+import time
+
+
+def run(cfg, ctx) -> dict:
+    import numpy as np
+    import pandas as pd
+    import torch
+
+    from pipeline.data.frames import load_frames
+    from pipeline.errors import UserError
+    from pipeline.rundir import atomic_write_json, write_parquet
+    from pipeline.training.tracking import Tracker
+    from pipeline.world_models import CHECKPOINT
+    from pipeline.world_models import metrics as M
+    from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
+    from pipeline.world_models.train_tiny import Settings, TinyTrainer, make_train_data, split_episodes
+    from pipeline.training.checkpoint import save_state
+
+    t0 = time.perf_counter()
+    wm = cfg.world_model
+    if wm.name != "tiny_latent_diffusion":
+        raise UserError(
+            f"stage=train_world_model trains world_model=tiny_latent_diffusion; fine-tuning {wm.name} "
+            "is not built yet (issue 10): pass its checkpoint to steer instead"
+        )
+    if cfg.sim.image_size % wm.image_size:
+        raise UserError(
+            f"world_model.image_size={wm.image_size} must divide sim.image_size={cfg.sim.image_size}; "
+            "choose a divisor (e.g. world_model.image_size=32)"
+        )
+    sim_dir = ctx.inputs["simulate"]
+    frames = load_frames(sim_dir / "wm_train", size=wm.image_size)
+    train_eps, held_eps = split_episodes(frames.num_episodes, wm.train.holdout_fraction, cfg.seed)
+    data = make_train_data(frames, train_eps, wm.window)
+    if len(data.window_starts) == 0:
+        raise UserError(
+            f"no wm_train episode is longer than world_model.window={wm.window} frames; lower the window "
+            "or raise simulate.wm_train_horizon"
+        )
+    spec = TinySpec(
+        image_size=wm.image_size, window=wm.window, action_dim=int(frames.action.shape[1]),
+        action_scale=cfg.sim.max_omega, latent_channels=wm.latent_channels, vae_base_channels=wm.vae_base_channels,
+        denoiser_arch=wm.denoiser_arch, denoiser_hidden=list(wm.denoiser_hidden), denoiser_width=wm.denoiser_width,
+        denoiser_blocks=wm.denoiser_blocks, sampling_steps=wm.sampling_steps, sigma_min=wm.sigma_min,
+        sigma_max=wm.sigma_max, rho=wm.rho, bound=cfg.sim.bound,
+    )
+    torch.manual_seed(cfg.seed)
+    model = TinyLatentDiffusion(spec)
+    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"world_model": _plain(wm), "seed": cfg.seed})
+    curve: list[dict] = []
+
+    def on_log(metrics: dict, step: int) -> None:
+        tracker.log(metrics, step=step)
+        curve.extend({"step": step, "name": k, "value": float(v)} for k, v in metrics.items())
+
+    trainer = TinyTrainer(model, data, Settings.from_cfg(wm.train), cfg.seed, ctx.resume_dir, on_log=on_log)
+    if trainer.try_resume():
+        print(f"[train_world_model] resuming from {trainer.resumed_from['phase']} step {trainer.resumed_from['step']}")
+        curve.extend(trainer.history)
+    trainer.history = curve
+    trainer.train()
+    model.eval()
+    save_state(ctx.out / CHECKPOINT, model.checkpoint())
+    train_time = time.perf_counter() - t0
+
+    ev = wm.eval
+    metrics: dict = {"noise_dim": model.noise_dim(None), "window": wm.window, "image_size": wm.image_size,
+                     "latent_frame_shape": list(model.latent_frame_shape), "train_episodes": int(len(train_eps)),
+                     "heldout_episodes": int(len(held_eps)), "resumed_from": trainer.resumed_from}
+    metrics.update(M.position_errors(model, frames, held_eps, cfg.sim, cfg.seed, open_loop=ev.open_loop))
+    metrics.update(M.coverage(model, frames, held_eps, cfg.sim, cfg.seed, pairs=ev.coverage_pairs,
+                              samples=ev.coverage_samples))
+    det = load_frames(sim_dir / "detection_eval", size=wm.image_size)
+    gt = pd.read_parquet(sim_dir / "ground_truth" / "detection.parquet").sort_values("episode_index")
+    metrics.update(M.failure_probability(model, det, gt["p_fail"].to_numpy(), cfg.sim, cfg.seed,
+                                         pairs=ev.detection_pairs, samples=ev.detection_samples))
+    metrics["train_time_s"] = round(train_time, 2)
+    metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
+    metrics = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in metrics.items()}
+    atomic_write_json(ctx.out / "metrics.json", metrics)
+    write_parquet(pd.DataFrame(curve, columns=["step", "name", "value"]), ctx.out / "train_log.parquet")
+    tracker.summary(metrics)
+    tracker.finish()
+    print(
+        f"[train_world_model] noise_dim {metrics['noise_dim']}, window position error "
+        f"{_f(metrics.get('window_position_error'))} m (copy-last-frame {_f(metrics.get('copy_last_frame_error'))} m), "
+        f"coverage ratio {_f(metrics.get('coverage_ratio'))}, fail-prob corr {_f(metrics.get('fail_prob_corr'))}"
+    )
+    keys = ("noise_dim", "window_position_error", "copy_last_frame_error", "coverage_ratio", "fail_prob_corr",
+            "wall_time_s")
+    return {k: metrics.get(k) for k in keys}
+
+
+def _f(v) -> str:
+    return "n/a" if v is None else f"{v:.3f}"
+
+
+def _plain(obj):
+    from dataclasses import asdict, is_dataclass
+
+    return asdict(obj) if is_dataclass(obj) else obj

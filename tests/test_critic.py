@@ -1,0 +1,59 @@
+"""The critic interface and the embedded safety-margin critic (unit level)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from pipeline.critics import load_critic
+from pipeline.critics.safety_margin import MarginSpec, SafetyMarginCritic, true_margin
+
+
+def _critic() -> SafetyMarginCritic:
+    torch.manual_seed(0)
+    return SafetyMarginCritic(MarginSpec(image_size=32, channels=8, margin_scale=0.05)).eval()
+
+
+def test_score_is_minus_the_lowest_frame_margin_and_differentiable():
+    c = _critic()
+    video = torch.rand(3, 1, 4, 3, 32, 32, requires_grad=True)
+    s = c.score(video)
+    assert s.shape == (3,)
+    margins = c.margins(video)
+    assert margins.shape == (3, 4)
+    assert torch.allclose(s, -margins.min(dim=1).values / 0.05)
+    assert torch.equal(c.fails(video), s > c.threshold)
+    s.sum().backward()
+    assert video.grad is not None and video.grad.abs().sum() > 0
+
+
+def test_frames_of_other_sizes_are_resized_differentiably():
+    c = _critic()
+    big = torch.rand(2, 1, 2, 3, 64, 64, requires_grad=True)
+    small = torch.nn.functional.avg_pool2d(big.detach().reshape(4, 3, 64, 64), 2).reshape(2, 1, 2, 3, 32, 32)
+    assert torch.allclose(c.score(big), c.score(small), atol=1e-5)
+    c.score(big).sum().backward()
+    assert big.grad.abs().sum() > 0
+
+
+def test_views_take_the_lowest_margin():
+    c = _critic()
+    v = torch.rand(2, 3, 2, 3, 32, 32)
+    per_view = torch.stack([c.margins(v[:, i:i + 1]) for i in range(3)], 1)
+    assert torch.allclose(c.margins(v), per_view.min(1).values)
+
+
+def test_true_margin_is_the_papers_safety_margin():
+    s = torch.tensor([[0.0, 0.0, 0.0], [0.25, 0.0, 1.0], [1.0, 1.0, 0.0]])
+    assert torch.allclose(true_margin(s, 0.25), torch.tensor([-0.0625, 0.0, 2.0 - 0.0625]))
+
+
+def test_checkpoint_roundtrip_and_refusal(tmp_path):
+    c = _critic()
+    torch.save(c.checkpoint(), tmp_path / "critic.pt")
+    d = load_critic(tmp_path)
+    v = torch.rand(2, 1, 3, 3, 32, 32)
+    assert torch.equal(d.score(v), c.score(v))
+    torch.save({"format": "x"}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="not a critic checkpoint"):
+        load_critic(tmp_path / "bad.pt")

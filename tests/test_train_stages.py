@@ -1,0 +1,129 @@
+"""``stage=train_world_model`` and ``stage=train_critic`` through the real CLI (smoke sizes)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from conftest import PIPELINE, run_cli
+from pipeline.critics import load_critic
+from pipeline.rundir import RunDir
+from pipeline.world_models import load_world_model
+
+# longer than the smoke profile so that a kill lands between checkpoints
+RESUMABLE = ["world_model.train.vae_steps=60", "world_model.train.denoiser_steps=60",
+             "world_model.train.checkpoint_every=5", "log.wandb=disabled"]
+
+
+@pytest.fixture(scope="module")
+def trained(smoke_run, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("trained") / "run"
+    shutil.copytree(smoke_run, run_dir)
+    wm = run_cli("run", "stage=train_world_model", "profile=smoke", f"run_dir={run_dir}", check=True)
+    cr = run_cli("run", "stage=train_critic", "profile=smoke", f"run_dir={run_dir}", check=True)
+    return run_dir, wm, cr
+
+
+def test_world_model_stage_writes_model_metrics_and_logs(trained):
+    run_dir, proc, _ = trained
+    out = run_dir / "train_world_model"
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["noise_dim"] == 5 * 4 * 4 * 4  # H x C x (32/8)^2
+    for key in ("window_position_error", "copy_last_frame_error", "open_loop_error", "flips_only_error",
+                "coverage_ratio", "heading_std_true", "fail_prob_corr", "fail_prob_pairs", "wall_time_s"):
+        assert key in m, key
+    assert m["wall_time_s"] < 60, "profile=smoke must train in under a minute"
+    assert m["window_position_error"] > 0 and m["heading_std_true"] > 0
+    assert "noise_dim 320" in proc.stdout
+    log = pd.read_parquet(out / "train_log.parquet")
+    assert {"vae/recon_mse", "denoiser/loss"} <= set(log["name"])
+    # wandb offline run files under the run directory
+    assert list((run_dir / "wandb").glob("offline-run-*/run-*.wandb"))
+    # the checkpoint loads and imagines
+    wm = load_world_model(out)
+    first = torch.zeros(2, 1, *wm.latent_frame_shape)
+    noise = torch.randn(2, 2, *wm.noise_shape())
+    lat = wm.imagine(first, torch.zeros(2, 7, 1), noise)
+    assert lat.shape == (2, 7, *wm.latent_frame_shape)
+    assert not (run_dir / ".train_world_model.resume").exists(), "checkpoints are removed once the stage completes"
+
+
+def test_critic_stage_writes_critic_and_metrics(trained):
+    run_dir, _, proc = trained
+    out = run_dir / "train_critic"
+    m = json.loads((out / "metrics.json").read_text())
+    for key in ("margin_mae_near_disc", "frame_accuracy", "episode_accuracy", "wall_time_s"):
+        assert key in m
+    critic = load_critic(out)
+    video = torch.rand(2, 1, 3, 3, 64, 64, requires_grad=True)
+    s = critic.score(video)
+    assert s.shape == (2,)
+    s.sum().backward()
+    assert video.grad.abs().sum() > 0
+    assert "[train_critic] held-out margin error" in proc.stdout
+
+
+def test_trained_stages_are_reused(trained):
+    run_dir, _, _ = trained
+    proc = run_cli("run", "stage=train_critic", "profile=smoke", f"run_dir={run_dir}", check=True)
+    assert "[train_critic] reused" in proc.stdout
+
+
+def test_same_seed_same_model_and_a_killed_run_resumes_to_it(smoke_run, tmp_path):
+    """SIGKILL mid-training, rerun: it resumes from the checkpoint and ends with the same weights
+    (and so the same generations) as an uninterrupted run with the same seed."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(smoke_run, a)
+    shutil.copytree(smoke_run, b)
+    run_cli("run", "stage=train_world_model", "profile=smoke", f"run_dir={a}", *RESUMABLE, check=True)
+
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    proc = subprocess.Popen([*PIPELINE, "run", "stage=train_world_model", "profile=smoke", f"run_dir={b}", *RESUMABLE],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    deadline = time.time() + 120
+    state = None
+    while time.time() < deadline and proc.poll() is None:
+        found = list(b.glob(".train_world_model.resume/*/train_state.pt"))
+        if found:
+            st = torch.load(found[0], weights_only=False)
+            if st["phase"] == "denoiser" and st["step"] >= 5:
+                state = st
+                break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert state is not None, "no denoiser checkpoint appeared before the run ended"
+    assert RunDir(b).manifest("train_world_model") is None
+
+    rerun = run_cli("run", "stage=train_world_model", "profile=smoke", f"run_dir={b}", *RESUMABLE, check=True)
+    assert "resuming from denoiser step" in rerun.stdout
+    resumed = json.loads((b / "train_world_model" / "metrics.json").read_text())["resumed_from"]
+    assert resumed["phase"] == "denoiser" and resumed["step"] >= 5
+    sa = torch.load(a / "train_world_model" / "model.pt", weights_only=False)["state_dict"]
+    sb = torch.load(b / "train_world_model" / "model.pt", weights_only=False)["state_dict"]
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+    ma = json.loads((a / "train_world_model" / "metrics.json").read_text())
+    mb = json.loads((b / "train_world_model" / "metrics.json").read_text())
+    assert ma["window_position_error"] == mb["window_position_error"]
+    assert ma["coverage_ratio"] == mb["coverage_ratio"]
+
+
+def test_train_world_model_refuses_ctrl_world_and_bad_sizes(smoke_run, tmp_path):
+    run_dir = tmp_path / "r"
+    shutil.copytree(smoke_run, run_dir)
+    proc = run_cli("run", "stage=train_world_model", "profile=smoke", "world_model=ctrl_world", f"run_dir={run_dir}")
+    assert proc.returncode == 2 and "issue 10" in proc.stderr and "Traceback" not in proc.stderr
+    proc = run_cli("run", "stage=train_world_model", "profile=smoke", "world_model.image_size=48", f"run_dir={run_dir}")
+    assert proc.returncode == 2 and "multiple of 32" in proc.stderr
+    assert RunDir(run_dir).manifest("train_world_model") is None

@@ -1,0 +1,168 @@
+"""The world-model interface and the embedded latent diffusion model (unit level)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.world_models import WindowContext, episode_windows, load_world_model, windows_needed
+from pipeline.world_models.edm import karras_sigmas
+from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
+
+
+def _model(arch: str = "mlp", seed: int = 0, size: int = 32, window: int = 3) -> TinyLatentDiffusion:
+    torch.manual_seed(seed)
+    m = TinyLatentDiffusion(TinySpec(image_size=size, window=window, denoiser_arch=arch, denoiser_width=64,
+                                     denoiser_blocks=2, denoiser_hidden=[8, 16, 32], vae_base_channels=8))
+    # the output layer starts at zero (a trained model's does not): make the denoiser non-trivial
+    torch.nn.init.normal_(m.denoiser.out.weight, std=0.2)
+    m.delta_scale.fill_(0.5)
+    return m.eval()
+
+
+def _ctx(m: TinyLatentDiffusion, B: int = 2, seed: int = 1) -> WindowContext:
+    g = torch.Generator().manual_seed(seed)
+    hist = torch.randn(B, 1, *m.latent_frame_shape, generator=g)
+    return m.context(hist, torch.rand(B, m.window, 1, generator=g) * 2.5 - 1.25)
+
+
+def test_karras_sigmas_follow_the_paper_schedule():
+    s = karras_sigmas(5, 0.002, 80.0, 7.0)
+    assert s.shape == (6,)
+    assert s[0].item() == pytest.approx(80.0) and s[4].item() == pytest.approx(0.002, rel=1e-4) and s[5] == 0
+    assert bool((s[:-1] > s[1:]).all())
+
+
+@pytest.mark.parametrize("arch", ["mlp", "unet"])
+def test_noise_shape_and_dim(arch):
+    m = _model(arch, size=64, window=5)
+    assert m.noise_shape(_ctx(m)) == (5, 4, 8, 8)
+    assert m.noise_dim(_ctx(m)) == 5 * 4 * 8 * 8
+
+
+@pytest.mark.parametrize("arch", ["mlp", "unet"])
+def test_sample_is_a_deterministic_function_of_the_noise(arch):
+    m = _model(arch)
+    ctx = _ctx(m)
+    g = torch.Generator().manual_seed(3)
+    noise = torch.randn(2, *m.noise_shape(ctx), generator=g).requires_grad_(True)
+    a, b = m.sample(noise, ctx), m.sample(noise.detach().clone(), ctx)
+    assert torch.equal(a, b)
+    assert not a.requires_grad  # no graph kept
+    other = m.sample(torch.randn(2, *m.noise_shape(ctx), generator=g), ctx)
+    assert (other - a).abs().max() > 1e-3
+    assert a.shape == (2, m.window, *m.latent_frame_shape)
+
+
+def test_sampler_is_the_composition_of_its_euler_steps():
+    m = _model()
+    ctx = _ctx(m)
+    noise = torch.randn(2, *m.noise_shape(ctx), generator=torch.Generator().manual_seed(4))
+    sig = m.sigmas(7).tolist()
+    x = noise * sig[0]
+    with torch.no_grad():
+        for s, s_next in zip(sig[:-1], sig[1:]):
+            x = m.euler_step(x, s, s_next, ctx)
+    assert torch.allclose(m.to_latents(x, ctx), m.sample(noise, ctx, steps=7), atol=1e-6)
+    # the number of steps matters
+    assert (m.sample(noise, ctx, steps=2) - m.sample(noise, ctx, steps=7)).abs().max() > 1e-4
+
+
+def test_exact_gradient_through_the_sampler_matches_finite_differences():
+    m = _model().double()
+    ctx = _ctx(m, B=1)
+    ctx = WindowContext(ctx.history.double(), ctx.actions.double())
+    g = torch.Generator().manual_seed(5)
+    noise = torch.randn(1, *m.noise_shape(ctx), generator=g, dtype=torch.float64).requires_grad_(True)
+    w = torch.randn(1, *m.noise_shape(ctx), generator=g, dtype=torch.float64)
+
+    def f(n):
+        return (m.to_latents(m.sample_x0(n, ctx, steps=3), ctx) * w).sum()
+
+    f(noise).backward()
+    v = torch.randn(noise.shape, generator=g, dtype=torch.float64)
+    eps = 1e-5
+    with torch.no_grad():
+        fd = (f(noise + eps * v) - f(noise - eps * v)) / (2 * eps)
+    assert float((noise.grad * v).sum()) == pytest.approx(float(fd), rel=1e-4)
+
+
+def test_decode_is_differentiable_and_in_unit_range():
+    m = _model()
+    lat = torch.randn(2, 4, *m.latent_frame_shape, requires_grad=True)
+    video = m.decode(lat)
+    assert video.shape == (2, 1, 4, 3, 32, 32)
+    assert float(video.min()) >= 0.0 and float(video.max()) <= 1.0
+    video.mean().backward()
+    assert lat.grad is not None and lat.grad.abs().sum() > 0
+    # encode takes the same layout back, at any multiple of the model's image size
+    assert m.encode(torch.rand(2, 1, 3, 3, 64, 64)).shape == (2, 3, *m.latent_frame_shape)
+
+
+def test_episode_windows_and_autoregressive_imagination():
+    assert episode_windows(12, 5) == [(0, 5), (5, 10)]
+    assert episode_windows(6, 5) == [(0, 5)]
+    assert episode_windows(5, 5) == []
+    assert episode_windows(8, 3, stride=1)[-1] == (4, 7)
+    assert windows_needed(12, 5) == 3 and windows_needed(10, 5) == 2
+    m = _model(window=3)
+    B, T = 2, 7
+    g = torch.Generator().manual_seed(6)
+    first = torch.randn(B, 1, *m.latent_frame_shape, generator=g)
+    actions = torch.rand(B, T, 1, generator=g)
+    noise = torch.randn(B, 3, *m.noise_shape(), generator=g)
+    lat = m.imagine(first, actions, noise)
+    assert lat.shape == (B, T, *m.latent_frame_shape)
+    # window 2 continues from the last frame that window 1 generated
+    w1 = m.sample(noise[:, 0], m.context(first, actions[:, :3]))
+    w2 = m.sample(noise[:, 1], m.context(w1[:, -1:], actions[:, 3:6]))
+    assert torch.allclose(lat[:, :3], w1) and torch.allclose(lat[:, 3:6], w2)
+    # the last, partial window repeats the last action and drops the extra frames
+    padded = torch.cat([actions[:, 6:7]] * 3, dim=1)
+    w3 = m.sample(noise[:, 2], m.context(w2[:, -1:], padded))
+    assert torch.allclose(lat[:, 6:], w3[:, :1])
+    with pytest.raises(ValueError, match="windows"):
+        m.imagine(first, actions, noise[:, :2])
+    # with grad=True the same imagination keeps a graph back to the noise
+    n = noise.clone().requires_grad_(True)
+    lat_g = m.imagine(first, actions, n, grad=True)
+    assert torch.allclose(lat_g, lat, atol=1e-6)
+    lat_g.sum().backward()
+    assert n.grad.abs().sum() > 0
+
+
+def test_checkpoint_reloads_in_a_fresh_process_with_the_same_outputs(tmp_path):
+    m = _model("unet")
+    path = tmp_path / "model.pt"
+    torch.save(m.checkpoint(), path)
+    ctx = _ctx(m)
+    noise = torch.randn(2, *m.noise_shape(ctx), generator=torch.Generator().manual_seed(7))
+    torch.save({"hist": ctx.history, "act": ctx.actions, "noise": noise}, tmp_path / "inputs.pt")
+    want = m.decode(m.sample(noise, ctx))
+    code = (
+        "import sys, torch\n"
+        "from pipeline.world_models import load_world_model, WindowContext\n"
+        f"m = load_world_model({str(tmp_path)!r})\n"
+        f"d = torch.load({str(tmp_path / 'inputs.pt')!r})\n"
+        "out = m.decode(m.sample(d['noise'], WindowContext(d['hist'], d['act'])))\n"
+        f"torch.save(out, {str(tmp_path / 'out.pt')!r})\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    got = torch.load(tmp_path / "out.pt")
+    assert torch.allclose(got, want, atol=1e-6)
+
+
+def test_load_world_model_refuses_other_files(tmp_path):
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        load_world_model(tmp_path / "junk.pt")
+    torch.save({"format": "something/else"}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a world-model checkpoint"):
+        load_world_model(tmp_path / "other.pt")
+    torch.save(_model().checkpoint(), tmp_path / "m.pt")
+    with pytest.raises(ValueError, match="not ctrl_world"):
+        load_world_model(tmp_path / "m.pt", expect="ctrl_world")

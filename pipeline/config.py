@@ -123,6 +123,7 @@ class WorldModelTrainConfig:
 
     Args:
         vae_steps: autoencoder + state-head steps (batch ``batch_size``).
+        reader_steps: steps of the state reader that reads states back from frames (batch 2 x ``batch_size``).
         denoiser_steps: diffusion denoiser steps (batch ``denoiser_batch_size``).
         lr: peak Adam learning rate (warm-up, cosine decay).
         state_loss_weight: weight of the state head's loss, which ties the latent to the state.
@@ -133,8 +134,9 @@ class WorldModelTrainConfig:
         holdout_fraction: episodes of ``wm_train`` held out for the metrics.
     """
 
-    vae_steps: int = 3000
-    denoiser_steps: int = 4000
+    vae_steps: int = 2000
+    reader_steps: int = 900
+    denoiser_steps: int = 3000
     batch_size: int = 32
     denoiser_batch_size: int = 256
     lr: float = 1e-3
@@ -146,7 +148,7 @@ class WorldModelTrainConfig:
     holdout_fraction: float = 0.05
 
     def __post_init__(self) -> None:
-        for k in ("vae_steps", "denoiser_steps"):
+        for k in ("vae_steps", "reader_steps", "denoiser_steps"):
             _check(getattr(self, k) >= 0, f"world_model.train.{k} must be >= 0, got {getattr(self, k)}")
         for k in ("batch_size", "denoiser_batch_size", "checkpoint_every"):
             _check(getattr(self, k) >= 1, f"world_model.train.{k} must be >= 1, got {getattr(self, k)}")

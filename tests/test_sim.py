@@ -120,11 +120,18 @@ def test_render_shows_car_disc_and_heading(size):
     assert imgs.shape == (2, size, size, 3) and imgs.dtype == np.uint8
     c = size // 2
     assert imgs[0, c, c, 0] > 150 and imgs[0, c, c, 1] < 100  # red disc at the centre
-    assert not np.array_equal(imgs[0], imgs[1])  # the heading tick is visible
+    assert not np.array_equal(imgs[0], imgs[1])  # the heading is visible
     blue = imgs[0, ..., 2].astype(int) > imgs[0, ..., 0].astype(int) + 60
     ys, xs = np.nonzero(blue)
     # car at (-1, 1): upper-left quadrant
     assert xs.mean() < c and ys.mean() < c
+    # the yellow nose sits ahead of the blue body: to the right at heading 0, to the left at pi
+    for img, sign in ((imgs[0], 1), (imgs[1], -1)):
+        rgb = img.astype(int)
+        yellow = (rgb[..., 0] > 180) & (rgb[..., 1] > 140) & (rgb[..., 2] < 120)
+        body = rgb[..., 2] > rgb[..., 0] + 60
+        assert yellow.any()
+        assert sign * (np.nonzero(yellow)[1].mean() - np.nonzero(body)[1].mean()) > 0
 
 
 def test_gym_goal_env_episode():

@@ -45,7 +45,7 @@ def test_world_model_stage_writes_model_metrics_and_logs(trained):
     assert m["window_position_error"] > 0 and m["heading_std_true"] > 0
     assert "noise_dim 320" in proc.stdout
     log = pd.read_parquet(out / "train_log.parquet")
-    assert {"vae/recon_mse", "denoiser/loss"} <= set(log["name"])
+    assert {"vae/recon_mse", "reader/mse", "denoiser/loss"} <= set(log["name"])
     # wandb offline run files under the run directory
     assert list((run_dir / "wandb").glob("offline-run-*/run-*.wandb"))
     # the checkpoint loads and imagines

@@ -12,6 +12,7 @@ simulate:
 world_model:
   train:
     vae_steps: 20
+    reader_steps: 20
     denoiser_steps: 20
     batch_size: 32
     denoiser_batch_size: 32

@@ -1,10 +1,11 @@
 """Vectorised RGB rendering of the naughty Dubins car scene.
 
 The arena ``[-bound, bound]^2`` fills the image, y pointing up. The failure disc is red,
-the goal region (goal-reaching variant) pale green, the car a blue dot with a thick dark
-heading tick. Edges are anti-aliased by coverage so that sub-pixel positions remain
-visible to a learned encoder; a thick, long heading tick keeps the heading readable at
-small sizes (../shared/DESIGN.md: it cut the heading readout error by a third).
+the goal region (goal-reaching variant) pale green, the car a blue disc with a yellow
+nose disc ahead of it that shows the heading. Edges are anti-aliased by coverage so that
+sub-pixel positions remain visible to a learned encoder. The heading is a colour offset
+rather than a thin tick because blurry reconstructions and 32x32 downsampling keep the
+centroid of each colour but wipe out thin lines.
 """
 
 from __future__ import annotations
@@ -17,11 +18,11 @@ BACKGROUND = np.array([235, 235, 235], dtype=np.float32)
 DISC = np.array([210, 45, 45], dtype=np.float32)
 GOAL = np.array([170, 225, 170], dtype=np.float32)
 CAR = np.array([40, 80, 220], dtype=np.float32)
-TICK = np.array([20, 20, 20], dtype=np.float32)
+NOSE = np.array([250, 190, 20], dtype=np.float32)
 
 CAR_RADIUS = 0.12  # m
-TICK_LENGTH = 0.36  # m, from the car centre
-TICK_HALF_WIDTH = 0.06  # m: over one pixel wide at 32x32, so the heading survives downsampling
+NOSE_OFFSET = 0.15  # m, ahead of the car centre along the heading
+NOSE_RADIUS = 0.08  # m
 
 
 def _coverage(signed_dist: np.ndarray, px: float) -> np.ndarray:
@@ -51,11 +52,9 @@ def render(states: np.ndarray, p: DubinsParams, size: int = 64, goal: bool = Tru
     dx, dy = X - cx, Y - cy
     car = _coverage(np.sqrt(dx**2 + dy**2) - CAR_RADIUS, px)[..., None]
     out = out * (1 - car) + CAR * car
-    along = dx * c + dy * s  # coordinate along the heading
-    across = -dx * s + dy * c
-    # signed distance to the segment [0, TICK_LENGTH] x [-w, w] (a thick capsule)
-    t = np.clip(along, 0.0, TICK_LENGTH)
-    dist = np.sqrt((along - t) ** 2 + across**2) - TICK_HALF_WIDTH
-    tick = _coverage(dist, px)[..., None]
-    out = out * (1 - tick) + TICK * tick
+    # the heading: a yellow nose disc ahead of the centre. A colour offset survives blur and
+    # downsampling (a blurred image keeps each colour's centroid), where a thin line does not
+    nx, ny = cx + NOSE_OFFSET * c, cy + NOSE_OFFSET * s
+    nose = _coverage(np.sqrt((X - nx) ** 2 + (Y - ny) ** 2) - NOSE_RADIUS, px)[..., None]
+    out = out * (1 - nose) + NOSE * nose
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)

@@ -1,8 +1,7 @@
 """How well the embedded world model matches the simulator (written to metrics.json).
 
-All states are read back from imagined *frames*: decoded, re-encoded and passed
-through the state head (``TinyLatentDiffusion.read_state``), the same way a critic
-sees them. Ground truth is the dataset's recorded state and the simulator's exact
+All states are read back from imagined *frames*: decoded and passed through the
+state reader (``TinyLatentDiffusion.read_state``), the same pixels a critic sees. Ground truth is the dataset's recorded state and the simulator's exact
 flip statistics.
 """
 
@@ -27,15 +26,10 @@ def _encode_rows(model, frames: Frames, rows: np.ndarray) -> torch.Tensor:
     return torch.cat(out) if out else torch.zeros(0, *model.latent_frame_shape)
 
 
-READ_FROM = "frames"
-
-
 @torch.no_grad()
 def _read_frames_state(model, latents: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
     """``(B, T, C, h, w)`` latents -> states ``(B, T, 3)`` read from their decoded frames."""
     B, T = latents.shape[:2]
-    if READ_FROM == "latents":
-        return model.read_latent_state(latents)
     flat = latents.reshape(B * T, 1, *latents.shape[2:])
     out = [model.read_state(model.decode(flat[a:a + chunk])) for a in range(0, len(flat), chunk)]
     return torch.cat(out).view(B, T, 3)

@@ -126,6 +126,31 @@ class StateHead(nn.Module):
         return torch.cat([out[:, :2] * self.bound, out[:, 2:]], dim=1)
 
 
+class StateReader(nn.Module):
+    """Frames -> ``[px, py, cos, sin]``: reads the state back from (imagined) pixels.
+
+    Trained on real frames and on the VAE's reconstructions, so that it reads decoded
+    imaginations as well as recorded frames. Only the metrics use it; steering uses the critic.
+    """
+
+    def __init__(self, image_size: int, bound: float, c: int = 32):
+        super().__init__()
+        n = image_size // 8
+        self.net = nn.Sequential(
+            CoordConv(nn.Conv2d(3 + 2, c, 3, 1, 1)), nn.GroupNorm(8, c), nn.SiLU(),
+            nn.Conv2d(c, c, 4, 2, 1), nn.GroupNorm(8, c), nn.SiLU(),
+            CoordConv(nn.Conv2d(c + 2, 2 * c, 4, 2, 1)), nn.GroupNorm(8, 2 * c), nn.SiLU(),
+            nn.Conv2d(2 * c, 2 * c, 4, 2, 1), nn.SiLU(),
+            nn.Flatten(), nn.Linear(2 * c * n * n, 256), nn.SiLU(), nn.Linear(256, 4),
+        )
+        self.image_size = image_size
+        self.bound = bound
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        out = self.net(resize_frames(frames, self.image_size) * 2 - 1)
+        return torch.cat([out[:, :2] * self.bound, out[:, 2:]], dim=1)
+
+
 def state_targets(state: torch.Tensor) -> torch.Tensor:
     """``[px, py, theta] -> [px, py, cos, sin]``."""
     return torch.stack([state[..., 0], state[..., 1], state[..., 2].cos(), state[..., 2].sin()], dim=-1)
@@ -263,6 +288,7 @@ class TinyLatentDiffusion(WorldModel):
         h = spec.image_size // 8
         self.latent_frame_shape = (spec.latent_channels, h, h)
         self.state_head = StateHead(spec.latent_channels * h * h, spec.bound)
+        self.reader = StateReader(spec.image_size, spec.bound)
         if spec.denoiser_arch == "unet":
             self.denoiser = Denoiser(spec.window, spec.latent_channels, spec.action_dim, list(spec.denoiser_hidden))
         elif spec.denoiser_arch == "mlp":
@@ -338,8 +364,10 @@ class TinyLatentDiffusion(WorldModel):
         return to_state(pred).view(B, T, 3)
 
     def read_state(self, video: torch.Tensor) -> torch.Tensor:
-        """``[px, py, theta]`` read from frames ``(B, 1, T, 3, H, W) -> (B, T, 3)`` (re-encoded)."""
-        return self.read_latent_state(self.encode(video))
+        """``[px, py, theta]`` read from frames ``(B, 1, T, 3, H, W) -> (B, T, 3)`` by the state reader."""
+        B, V, T = video.shape[:3]
+        pred = self.reader(video.reshape(B * V * T, *video.shape[3:]))
+        return to_state(pred).view(B, V, T, 3)[:, 0]
 
     # --- persistence -------------------------------------------------------------------
     def checkpoint(self) -> dict:

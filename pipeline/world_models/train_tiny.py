@@ -26,6 +26,8 @@ from pipeline.world_models.tiny import TinyLatentDiffusion, state_targets
 
 log = logging.getLogger(__name__)
 
+HEADING_WEIGHT = torch.tensor([1.0, 1.0, 4.0, 4.0])
+
 
 @dataclass
 class TrainData:
@@ -81,6 +83,7 @@ def foreground_weight(images_u8: torch.Tensor, sample: int = 2048) -> torch.Tens
 @dataclass
 class Settings:
     vae_steps: int
+    reader_steps: int
     denoiser_steps: int
     batch_size: int
     denoiser_batch_size: int
@@ -122,6 +125,7 @@ class TinyTrainer:
         self.ema = copy.deepcopy(model.denoiser).requires_grad_(False)
         self.opt_vae = torch.optim.Adam(list(model.vae.parameters()) + list(model.state_head.parameters()), lr=s.lr)
         self.opt_den = torch.optim.Adam(model.denoiser.parameters(), lr=s.lr)
+        self.opt_read = torch.optim.Adam(model.reader.parameters(), lr=s.lr)
         self.phase, self.step = "vae", 0
         self.resumed_from: dict | None = None
         self.latents: torch.Tensor | None = None
@@ -133,6 +137,7 @@ class TinyTrainer:
         save_state(self.resume_path, {
             "phase": self.phase, "step": self.step, "model": self.model.state_dict(), "ema": self.ema.state_dict(),
             "opt_vae": self.opt_vae.state_dict(), "opt_den": self.opt_den.state_dict(),
+            "opt_read": self.opt_read.state_dict(),
             "gen": self.gen.get_state(), "history": self.history,
         })
 
@@ -145,6 +150,7 @@ class TinyTrainer:
             self.ema.load_state_dict(st["ema"])
             self.opt_vae.load_state_dict(st["opt_vae"])
             self.opt_den.load_state_dict(st["opt_den"])
+            self.opt_read.load_state_dict(st["opt_read"])
             self.gen.set_state(st["gen"])
         except (KeyError, RuntimeError, ValueError):
             return False  # a checkpoint of another architecture: start over
@@ -156,9 +162,13 @@ class TinyTrainer:
     def train(self) -> None:
         if self.phase == "vae":
             self._train_vae()
-            self.phase, self.step = "denoiser", 0
+            self.phase, self.step = "reader", 0
             self._save()
         self._fit_latent_stats()
+        if self.phase == "reader":
+            self._train_reader()
+            self.phase, self.step = "denoiser", 0
+            self._save()
         if self.phase == "denoiser":
             self._train_denoiser()
             self.phase, self.step = "done", 0
@@ -209,6 +219,9 @@ class TinyTrainer:
         for a in range(0, len(d.images), 2048):
             means.append(m.vae.encode_dist(_frames_f(d.images[a:a + 2048]))[0])
         z = torch.cat(means)
+        # reconstructions (uint8) for the state reader
+        self.reconstructions = torch.cat([
+            (m.vae.decode(z[a:a + 2048]) * 255).round().to(torch.uint8) for a in range(0, len(z), 2048)])
         zt = z[d.frame_rows]
         m.latent_mean.copy_(zt.mean(dim=(0, 2, 3)))
         m.latent_std.copy_(zt.std(dim=(0, 2, 3)).clamp_min(1e-4))
@@ -220,6 +233,32 @@ class TinyTrainer:
             fut = self.latents[ws[:, None] + offs[None]]
             delta = fut - self.latents[ws][:, None]
             m.delta_scale.copy_(delta.std().clamp_min(1e-4) / m.spec.sigma_data)
+
+    def _train_reader(self) -> None:
+        """The state reader on real frames and (half of each batch) the VAE's reconstructions."""
+        m, s, d = self.model, self.s, self.data
+        recon = self.reconstructions
+        m.reader.train()
+        with self._bar(s.reader_steps, "world model: state reader") as bar:
+            while self.step < s.reader_steps:
+                for g in self.opt_read.param_groups:
+                    g["lr"] = _lr(self.step, s.reader_steps, s.lr)
+                B = s.batch_size * 2
+                rows = d.frame_rows[torch.randint(len(d.frame_rows), (B,), generator=self.gen)]
+                x = torch.cat([_frames_f(d.images[rows[: B // 2]]), _frames_f(recon[rows[B // 2:]])])
+                # the heading (cos, sin) is the hard part at 32x32: weight it 4x
+                loss = ((m.reader(x) - d.targets[rows]) ** 2 * HEADING_WEIGHT).mean()
+                self.opt_read.zero_grad(set_to_none=True)
+                loss.backward()
+                self.opt_read.step()
+                self.step += 1
+                bar.update(1)
+                if self.step % 50 == 0 or self.step == s.reader_steps:
+                    bar.set_postfix(loss=f"{loss.item():.2e}")
+                    self.on_log({"reader/mse": loss.item()}, s.vae_steps + self.step)
+                if self.step % s.checkpoint_every == 0:
+                    self._save()
+        m.reader.eval()
 
     def _train_denoiser(self) -> None:
         m, s, d = self.model, self.s, self.data
@@ -262,7 +301,7 @@ class TinyTrainer:
                 if self.step % 50 == 0 or self.step == s.denoiser_steps:
                     bar.set_postfix(loss=f"{float(loss):.3f}")
                     self.on_log({"denoiser/loss": float(loss), "denoiser/lr": self.opt_den.param_groups[0]["lr"]},
-                                s.vae_steps + self.step)
+                                s.vae_steps + s.reader_steps + self.step)
                 if self.step % s.checkpoint_every == 0:
                     self._save()
         m.denoiser.eval()

@@ -134,14 +134,14 @@ class WorldModelTrainConfig:
         holdout_fraction: episodes of ``wm_train`` held out for the metrics.
     """
 
-    vae_steps: int = 2000
+    vae_steps: int = 3000
     reader_steps: int = 900
     denoiser_steps: int = 3000
     batch_size: int = 32
     denoiser_batch_size: int = 256
     lr: float = 1e-3
     state_loss_weight: float = 1.0
-    foreground_weight: float = 10.0
+    foreground_weight: float = 30.0
     kl_weight: float = 1e-6
     ema: float = 0.995
     checkpoint_every: int = 200
@@ -169,7 +169,7 @@ class WorldModelEvalConfig:
 
     coverage_pairs: int = 32
     coverage_samples: int = 64
-    detection_pairs: int = 200
+    detection_pairs: int = 100
     detection_samples: int = 16
     open_loop: int = 20
 
@@ -237,7 +237,7 @@ class CtrlWorldConfig(WorldModelConfig):
 @dataclass
 class CriticTrainConfig:
     steps: int = 1500
-    batch_size: int = 256
+    batch_size: int = 128
     lr: float = 1e-3
     holdout_fraction: float = 0.05
     checkpoint_every: int = 250

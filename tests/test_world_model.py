@@ -96,7 +96,7 @@ def test_decode_is_differentiable_and_in_unit_range():
     lat = torch.randn(2, 4, *m.latent_frame_shape, requires_grad=True)
     video = m.decode(lat)
     assert video.shape == (2, 1, 4, 3, 32, 32)
-    assert float(video.min()) >= 0.0 and float(video.max()) <= 1.0
+    assert video.detach().min().item() >= 0.0 and video.detach().max().item() <= 1.0
     video.mean().backward()
     assert lat.grad is not None and lat.grad.abs().sum() > 0
     # encode takes the same layout back, at any multiple of the model's image size

@@ -13,9 +13,9 @@ from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from pipeline.critics.base import Critic
+from pipeline.video import resize_frames
 
 FORMAT = "pipeline.safety_margin_critic/1"
 
@@ -28,14 +28,6 @@ class MarginSpec:
     margin_scale: float = 0.05
     margin_clip: float = 0.5
     threshold: float = 0.0
-
-
-def resize(x: torch.Tensor, size: int) -> torch.Tensor:
-    if x.shape[-1] == size and x.shape[-2] == size:
-        return x
-    if x.shape[-1] > size and x.shape[-1] % size == 0 and x.shape[-2] % size == 0:
-        return F.avg_pool2d(x, (x.shape[-2] // size, x.shape[-1] // size))
-    return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
 
 
 class SafetyMarginCritic(Critic):
@@ -56,7 +48,7 @@ class SafetyMarginCritic(Critic):
 
     def margins_frames(self, frames: torch.Tensor) -> torch.Tensor:
         """``(N, 3, H, W)`` in [0, 1] -> predicted margins ``(N,)`` (m^2)."""
-        return self.net(resize(frames, self.spec.image_size) * 2 - 1)[:, 0]
+        return self.net(resize_frames(frames, self.spec.image_size) * 2 - 1)[:, 0]
 
     def margins(self, video: torch.Tensor) -> torch.Tensor:
         """``(B, V, T, 3, H, W)`` -> ``(B, T)``: the lowest margin over views per frame."""

@@ -33,3 +33,19 @@ def load_state(path: Path) -> dict[str, Any] | None:
         return torch.load(path, map_location="cpu", weights_only=False)
     except Exception:  # a torn or foreign file: training starts from scratch
         return None
+
+
+def read_checkpoint(path: Path | str, file_name: str) -> tuple[Path, dict, str | None]:
+    """``(file, checkpoint dict, its "format")`` of a saved model; ``path`` may be its folder.
+
+    Raises ``ValueError`` with a one-line reason when the file cannot be read.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / file_name
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__})") from None
+    fmt = ckpt.get("format") if isinstance(ckpt, dict) else None
+    return path, ckpt, fmt

@@ -9,8 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
-
+from pipeline.training.checkpoint import read_checkpoint
 from pipeline.world_models.base import WindowContext, WorldModel, episode_windows, windows_needed
 
 CHECKPOINT = "model.pt"
@@ -28,14 +27,7 @@ def load_world_model(path: Path | str, expect: str | None = None) -> WorldModel:
     Raises ``ValueError`` with a one-line reason when the file is not a world-model
     checkpoint or is one of another model than ``expect``.
     """
-    path = Path(path)
-    if path.is_dir():
-        path = path / CHECKPOINT
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__})") from None
-    fmt = ckpt.get("format") if isinstance(ckpt, dict) else None
+    path, ckpt, fmt = read_checkpoint(path, CHECKPOINT)
     classes = _formats()
     if fmt not in classes:
         raise ValueError(f"{path} is not a world-model checkpoint (format {fmt!r})")

@@ -23,6 +23,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from pipeline.video import resize_frames
 from pipeline.world_models import edm
 from pipeline.world_models.base import WindowContext, WorldModel
 
@@ -49,15 +50,6 @@ class TinySpec:
     rho: float = 7.0
     sigma_data: float = 1.0
     bound: float = 1.5  # state head output scale for positions
-
-
-def resize_frames(x: torch.Tensor, size: int) -> torch.Tensor:
-    """``(N, 3, S, S) -> (N, 3, size, size)``; area averaging when shrinking (differentiable)."""
-    if x.shape[-1] == size and x.shape[-2] == size:
-        return x
-    if x.shape[-1] > size and x.shape[-1] % size == 0 and x.shape[-2] % size == 0:
-        return F.avg_pool2d(x, (x.shape[-2] // size, x.shape[-1] // size))
-    return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
 
 
 def _coords(x: torch.Tensor) -> torch.Tensor:

@@ -10,6 +10,8 @@ and writes:
   baseline and the 20-step open-loop error), ``coverage_ratio``, ``fail_prob_corr``,
   ``wall_time_s`` and the details behind them.
 - ``train_log.parquet``: the loss curves (step, name, value).
+- ``samples.png``: held-out episodes, recorded frames (first row of each block) above
+  three imaginations of the same actions from the same first frame, one column per window.
 """
 
 from __future__ import annotations
@@ -90,6 +92,7 @@ def run(cfg, ctx) -> dict:
     gt = pd.read_parquet(sim_dir / "ground_truth" / "detection.parquet").sort_values("episode_index")
     metrics.update(M.failure_probability(model, det, gt["p_fail"].to_numpy(), cfg.sim, cfg.seed,
                                          pairs=ev.detection_pairs, samples=ev.detection_samples))
+    M.sample_strip(model, frames, held_eps, ctx.out / "samples.png", cfg.seed, steps=min(20, ev.open_loop))
     metrics["train_time_s"] = round(train_time, 2)
     metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
     metrics = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in metrics.items()}

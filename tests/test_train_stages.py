@@ -44,6 +44,9 @@ def test_world_model_stage_writes_model_metrics_and_logs(trained):
     assert m["wall_time_s"] < 60, "profile=smoke must train in under a minute"
     assert m["window_position_error"] > 0 and m["heading_std_true"] > 0
     assert "noise_dim 320" in proc.stdout
+    from PIL import Image
+
+    assert Image.open(out / "samples.png").size[0] >= 128
     log = pd.read_parquet(out / "train_log.parquet")
     assert {"vae/recon_mse", "reader/mse", "denoiser/loss"} <= set(log["name"])
     # wandb offline run files under the run directory

@@ -197,3 +197,33 @@ def failure_probability(model, frames: Frames, gt_p_fail: np.ndarray, sim, seed:
         "fail_prob_mean_true": float(truth.mean()),
         "fail_prob_mae": float(np.abs(frac - truth).mean()),
     }
+
+
+@torch.no_grad()
+def sample_strip(model, frames: Frames, episodes: np.ndarray, path, seed: int, rows: int = 4, samples: int = 3,
+                 steps: int = 20) -> None:
+    """A PNG: per held-out episode, the recorded frames (top) and ``samples`` imaginations of
+    the same ``steps`` actions from the same first frame (below), every window's last frame."""
+    from PIL import Image
+
+    H = model.window
+    eps = [e for e in episodes if frames.lengths[e] > steps][:rows]
+    if not eps:
+        return
+    gen = torch.Generator().manual_seed(seed)
+    cols = list(range(H, steps + 1, H))
+    tiles = []
+    for e in eps:
+        a = int(frames.starts[e])
+        real = _u8(frames.images[[a] + [a + c for c in cols]])
+        Z0 = _encode_rows(model, frames, np.array([a])).repeat(samples, 1, 1, 1)
+        A = torch.from_numpy(frames.action[a:a + steps])[None].repeat(samples, 1, 1)
+        video = model.decode(_imagine_rows(model, Z0, A, gen))[:, 0]  # (samples, T, 3, S, S)
+        tiles.append(torch.cat(list(real), dim=2))
+        for k in range(samples):
+            row = torch.cat([real[0]] + [video[k, c - 1] for c in cols], dim=2)
+            tiles.append(row)
+    grid = torch.cat(tiles, dim=1).clamp(0, 1)
+    img = (grid.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    scale = max(1, 128 // frames.images.shape[1])
+    Image.fromarray(img).resize((img.shape[1] * scale, img.shape[0] * scale), Image.NEAREST).save(path)

@@ -1,0 +1,411 @@
+"""Steering a world model's imagination by its initial noise (paper Algorithm 1) and the baselines.
+
+One interface for every method: :func:`steer` takes a batch of episodes (first latent
+frame, actions, lengths, per-episode seeds) and returns a :class:`SteerResult` with the
+worst-case imagination, the critic score per iteration, the nominal score, the
+typicality statistics of the returned noise and the seeds.
+
+Methods (``SteerSettings.method``):
+
+- ``nominal``: one imagination from ``eps_0 ~ N(0, I)`` (the episode's seed).
+- ``best_of_n``: ``n`` imaginations (``eps_0`` first), the one with the highest score;
+  ``n`` defaults to ``iterations``, the number of generations StressDream uses.
+- ``stressdream``: gradient ascent on the noise of ``beta * dS/dx0 + grad C_pla`` (approximate
+  gradient: score distillation) or of ``dS/deps + grad C_pla`` (exact: through the sampler,
+  gradient-checkpointed per Euler step), per-dimension clamp, global-norm clip, no momentum,
+  projection to the ``sqrt(D)`` shell when ``| ||eps|| - sqrt(D) | > shell_tolerance``,
+  the best iteration kept. ``stressdream_noreg`` / ``_no_norm`` / ``_no_iso`` / ``_no_spec``
+  drop all or one regulariser; dropping the norm term also drops the shell projection
+  (both constrain the norm), as in the paper's ablation table.
+- ``classifier_guidance``: the nominal noise, with the critic's gradient on the one-step
+  clean estimate ``x0_hat`` added to ``x0_hat`` at every Euler step (paper Appendix D).
+
+``sign``: ``pessimistic`` steers toward the failure (maximises the score), ``optimistic``
+away from it. ``windows``: ``sequential`` optimises each window's noise in turn (the
+paper's; a window is scored on its own frames and the best one conditions the next),
+``joint`` optimises all windows' noises together on the whole trajectory's score.
+
+Episodes of a batch may differ in length: each is padded by repeating its last action,
+and frames past its end are replaced by its last frame before scoring, so the score is
+that of the episode's own frames.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch.utils.checkpoint import checkpoint
+
+from pipeline.steering.regularizers import Plausibility
+from pipeline.world_models.base import WorldModel, pad_actions, windows_needed
+
+METHODS = ("nominal", "best_of_n", "stressdream", "stressdream_noreg", "stressdream_no_norm",
+           "stressdream_no_iso", "stressdream_no_spec", "classifier_guidance")
+
+
+@dataclass
+class SteerSettings:
+    method: str = "stressdream"
+    iterations: int = 10
+    step_size: float = 1.0
+    beta: float = 10.0
+    lambda_norm: float = 1.0
+    lambda_iso: float = 0.5
+    lambda_spec: float = 5.0
+    iso_block: int = 16
+    iso_permutations: int = 100
+    spec_bins: int = 4
+    spectral: str = "binned"
+    temporal_flatness: float = 0.0
+    clamp: float = 0.3
+    clip: float | None = 1.0
+    clip_semantic: float | None = None
+    clip_regularizer: float | None = None
+    shell_tolerance: float = 3.0
+    renormalize: str = "project"
+    gradient: str = "exact"
+    sign: str = "pessimistic"
+    windows: str = "sequential"
+    samples: int | None = None
+    guidance_scale: float = 1.0
+    sampling_steps: int | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"steering method must be one of {list(METHODS)}, got {self.method!r}")
+        for name, value, choices in (("gradient", self.gradient, ("exact", "approx")),
+                                     ("sign", self.sign, ("pessimistic", "optimistic")),
+                                     ("windows", self.windows, ("sequential", "joint")),
+                                     ("renormalize", self.renormalize, ("project", "zscore", "none"))):
+            if value not in choices:
+                raise ValueError(f"steering.{name} must be one of {list(choices)}, got {value!r}")
+        if self.iterations < 1:
+            raise ValueError(f"steering.iterations must be >= 1, got {self.iterations}")
+
+    @property
+    def direction(self) -> float:
+        return 1.0 if self.sign == "pessimistic" else -1.0
+
+    def lambdas(self) -> tuple[float, float, float]:
+        m = self.method
+        if m == "stressdream_noreg":
+            return 0.0, 0.0, 0.0
+        return (0.0 if m == "stressdream_no_norm" else self.lambda_norm,
+                0.0 if m == "stressdream_no_iso" else self.lambda_iso,
+                0.0 if m == "stressdream_no_spec" else self.lambda_spec)
+
+    @property
+    def projects(self) -> bool:
+        return self.method not in ("stressdream_noreg", "stressdream_no_norm") and self.renormalize != "none"
+
+    @property
+    def generations(self) -> int:
+        """Imaginations per episode (the cost): ``iterations`` for StressDream, ``n`` for best-of-N."""
+        if self.method == "nominal" or self.method == "classifier_guidance":
+            return 1
+        if self.method == "best_of_n":
+            return int(self.samples or self.iterations)
+        return int(self.iterations)
+
+
+@dataclass
+class Batch:
+    """Episodes steered together.
+
+    Args:
+        first_latents: ``(B, T_h, ...)`` encoded observed history (first frame).
+        actions: ``(B, T, A)`` raw actions, padded to the longest episode (with anything:
+            an episode's actions past its length are replaced by its last action).
+        lengths: ``(B,)`` number of actions (= imagined frames) of each episode.
+        seeds: one seed per episode: its initial noise and best-of-N samples.
+    """
+
+    first_latents: torch.Tensor
+    actions: torch.Tensor
+    lengths: torch.Tensor
+    seeds: list[int]
+
+
+@dataclass
+class SteerResult:
+    latents: torch.Tensor  # (B, T, ...) worst-case imagination (best iteration)
+    noise: torch.Tensor  # (B, K, *noise_shape) its noise
+    nominal_latents: torch.Tensor  # (B, T, ...) the imagination of eps_0
+    nominal_score: torch.Tensor  # (B,)
+    best_score: torch.Tensor  # (B,) critic score of the worst-case imagination
+    scores: torch.Tensor  # (B, iterations): score of each iteration (see Steerer docs)
+    typicality: dict[str, torch.Tensor] = field(default_factory=dict)  # (B,) each
+    seeds: list[int] = field(default_factory=list)
+    windows: torch.Tensor | None = None  # (B,) windows each episode uses
+
+
+def initial_noise(seed: int, K: int, shape: tuple[int, ...], sample: int = 0) -> torch.Tensor:
+    """``(K, *shape)`` N(0, I) noise of one episode; window k's values do not depend on K."""
+    g = torch.Generator().manual_seed(int(seed) * 1009 + int(sample))
+    return torch.stack([torch.randn(shape, generator=g) for _ in range(K)])
+
+
+def clamp_to_length(video: torch.Tensor, lengths: torch.Tensor, offset: int = 0) -> torch.Tensor:
+    """Replace frames ``t >= length`` (absolute frame index ``offset + t``) by the last valid frame."""
+    T = video.shape[2]
+    t = torch.arange(offset, offset + T, device=video.device)
+    last = (lengths.to(video.device) - 1)[:, None]
+    idx = torch.minimum(t[None], last) - offset
+    idx = idx.clamp(0, T - 1)  # a window wholly past the end repeats its own first frame (masked anyway)
+    gather = idx[:, None, :, None, None, None].expand(-1, video.shape[1], -1, *video.shape[3:])
+    return torch.gather(video, 2, gather)
+
+
+class Steerer:
+    """Steers batches of episodes of one world model with one critic."""
+
+    def __init__(self, model: WorldModel, critic, settings: SteerSettings, spec=None):
+        self.model, self.critic, self.s, self.spec = model, critic, settings, spec
+        self.noise_shape = tuple(model.noise_shape(None))
+        l1, l2, l3 = settings.lambdas()
+        self.pla = Plausibility(self.noise_shape, l1, l2, l3, settings.iso_block, settings.iso_permutations,
+                                settings.spec_bins, settings.spectral, settings.temporal_flatness, seed=settings.seed)
+        # typicality is always measured with every term, whatever the method optimises
+        self.typ = Plausibility(self.noise_shape, 1.0, 1.0, 1.0, settings.iso_block, settings.iso_permutations,
+                                settings.spec_bins, settings.spectral, settings.temporal_flatness, seed=settings.seed)
+        self.D = int(math.prod(self.noise_shape))
+
+    # --- generation ---------------------------------------------------------------------
+    def _score(self, latents: torch.Tensor, lengths: torch.Tensor, offset: int = 0) -> torch.Tensor:
+        video = clamp_to_length(self.model.decode(latents), lengths, offset)
+        return self.critic.score(video, self.spec)
+
+    def _window(self, eps: torch.Tensor, history: torch.Tensor, acts: torch.Tensor, mode: str):
+        """One window. ``mode``: ``none`` (no graph), ``exact`` (graph through the sampler from
+        ``eps``), ``approx`` (sampler without graph; returns a leaf ``x0`` whose latents keep a
+        graph to ``history``)."""
+        m = self.model
+        ctx = m.context(history, acts)
+        steps = self.s.sampling_steps
+        if mode == "exact":
+            sig = m.sigmas(steps).tolist()
+            x = m.initial_x(eps)
+            for a, b in zip(sig[:-1], sig[1:]):
+                x = checkpoint(m.euler_step, x, a, b, ctx, use_reentrant=False)
+            return m.to_latents(x, ctx), None
+        with torch.no_grad():
+            ctx_ng = m.context(history.detach(), acts)
+            x0 = m.sample_x0(eps.detach(), ctx_ng, steps)
+        if mode == "none":
+            with torch.no_grad():
+                return m.to_latents(x0, ctx_ng), None
+        x0 = x0.requires_grad_(True)
+        return m.to_latents(x0, ctx), x0
+
+    def imagine(self, first: torch.Tensor, acts: torch.Tensor, noise: torch.Tensor, mode: str = "none"):
+        """All windows; returns latents ``(B, K H, ...)`` and the per-window leaves of ``approx``."""
+        H = self.model.window
+        history, out, leaves = first, [], []
+        for k in range(noise.shape[1]):
+            lat, x0 = self._window(noise[:, k], history, acts[:, k * H:(k + 1) * H], mode)
+            out.append(lat)
+            leaves.append(x0)
+            history = self.model.next_history(history, lat)
+        return torch.cat(out, dim=1), leaves
+
+    # --- the update ---------------------------------------------------------------------
+    def _clip_norm(self, g: torch.Tensor, max_norm: float | None) -> torch.Tensor:
+        if max_norm is None:
+            return g
+        n = g.flatten(1).norm(dim=1).clamp_min(1e-12)
+        return g * torch.clamp(max_norm / n, max=1.0).view(-1, *[1] * (g.dim() - 1))
+
+    def _renorm(self, eps: torch.Tensor) -> torch.Tensor:
+        """Per window (``eps (B, K, *shape)``): projection to the shell or z-score."""
+        if not self.s.projects:
+            return eps
+        f = eps.flatten(2)
+        if self.s.renormalize == "zscore":
+            f = (f - f.mean(2, keepdim=True)) / f.std(2, keepdim=True).clamp_min(1e-8)
+            return f.view_as(eps)
+        n = f.norm(dim=2, keepdim=True)
+        r = math.sqrt(self.D)
+        far = (n - r).abs() > self.s.shell_tolerance
+        return torch.where(far, f * (r / n.clamp_min(1e-12)), f).view_as(eps)
+
+    def _update(self, eps: torch.Tensor, g_sem: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+        """``eps, g_sem (B, K, *shape)`` -> the next noise (Algorithm 1 lines 6-14)."""
+        s = self.s
+        with torch.enable_grad():
+            e = eps.detach().requires_grad_(True)
+            flat_w = e.reshape(-1, *self.noise_shape)
+            reg = self.pla(flat_w).sum()
+            g_reg = torch.autograd.grad(reg, e)[0] if reg.requires_grad else torch.zeros_like(e)
+        g = self._clip_norm(g_sem, s.clip_semantic) + self._clip_norm(g_reg, s.clip_regularizer)
+        g = g.clamp(-s.clamp, s.clamp)
+        g = self._clip_norm(g, s.clip)
+        g = g * active.view(-1, *[1] * (g.dim() - 1)).to(g.dtype)
+        return self._renorm(eps + s.step_size * g).detach()
+
+    # --- methods ------------------------------------------------------------------------
+    def __call__(self, batch: Batch) -> SteerResult:
+        s, m = self.s, self.model
+        B = len(batch.seeds)
+        H = m.window
+        T = int(batch.actions.shape[1])
+        K = windows_needed(T, H)
+        lengths = batch.lengths.long()
+        # every episode repeats its own last action past its end (what it would see alone)
+        t = torch.minimum(torch.arange(K * H)[None], lengths[:, None] - 1)
+        acts = torch.gather(pad_actions(batch.actions, K * H), 1,
+                            t[..., None].expand(-1, -1, batch.actions.shape[2]))
+        k_used = (lengths + H - 1) // H
+        eps0 = torch.stack([initial_noise(sd, K, self.noise_shape) for sd in batch.seeds])
+        first = batch.first_latents
+        with torch.no_grad():
+            nominal, _ = self.imagine(first, acts, eps0)
+            nominal_score = self._score(nominal[:, :T], lengths)
+        if s.method == "nominal":
+            res = SteerResult(nominal[:, :T], eps0, nominal[:, :T], nominal_score, nominal_score,
+                              nominal_score[:, None].clone())
+        elif s.method == "best_of_n":
+            res = self._best_of_n(batch, first, acts, lengths, eps0, nominal, nominal_score, T, K)
+        elif s.method == "classifier_guidance":
+            res = self._guidance(first, acts, lengths, eps0, nominal, nominal_score, T)
+        elif s.windows == "joint":
+            res = self._joint(first, acts, lengths, eps0, nominal, nominal_score, T)
+        else:
+            res = self._sequential(first, acts, lengths, eps0, nominal, nominal_score, T)
+        res.seeds = list(batch.seeds)
+        res.windows = k_used
+        res.typicality = self.typicality(res.noise, k_used)
+        return res
+
+    def typicality(self, noise: torch.Tensor, k_used: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Per episode over its own windows: the minimum chi-square log-probability of the
+        norm, and the mean ``|C_norm|``, ``|C_iso|``, ``|C_spec|``."""
+        B, K = noise.shape[:2]
+        t = self.typ.typicality(noise.reshape(B * K, *self.noise_shape))
+        valid = (torch.arange(K)[None] < k_used[:, None]).float()
+        out = {}
+        for name, v in t.items():
+            v = v.view(B, K).float()
+            if name == "norm_logprob":
+                out[name] = torch.where(valid > 0, v, torch.full_like(v, float("inf"))).min(1).values
+            else:
+                out[name] = (v * valid).sum(1) / valid.sum(1).clamp_min(1)
+        return out
+
+    def _best_of_n(self, batch, first, acts, lengths, eps0, nominal, nominal_score, T, K) -> SteerResult:
+        n = self.s.generations
+        best_lat, best_eps = nominal.clone(), eps0.clone()
+        best = nominal_score * self.s.direction
+        scores = [nominal_score]
+        for j in range(1, n):
+            eps = torch.stack([initial_noise(sd, K, self.noise_shape, sample=j) for sd in batch.seeds])
+            with torch.no_grad():
+                lat, _ = self.imagine(first, acts, eps)
+                sc = self._score(lat[:, :T], lengths)
+            scores.append(sc)
+            better = sc * self.s.direction > best
+            best = torch.where(better, sc * self.s.direction, best)
+            best_lat[better], best_eps[better] = lat[better], eps[better]
+        return SteerResult(best_lat[:, :T], best_eps, nominal[:, :T], nominal_score, best * self.s.direction,
+                           torch.stack(scores, 1))
+
+    def _joint(self, first, acts, lengths, eps0, nominal, nominal_score, T) -> SteerResult:
+        s = self.s
+        eps = eps0.clone()
+        B = eps.shape[0]
+        best = torch.full((B,), -float("inf"))
+        best_lat, best_eps = nominal.clone(), eps0.clone()
+        scores = []
+        active = torch.ones(B, dtype=torch.bool)
+        for _ in range(s.iterations):
+            with torch.enable_grad():
+                e = eps.clone().requires_grad_(s.gradient == "exact")
+                lat, leaves = self.imagine(first, acts, e, mode=s.gradient)
+                sc = self._score(lat[:, :T], lengths)
+                obj = (sc * s.direction).sum()
+                if s.gradient == "exact":
+                    g_sem = torch.autograd.grad(obj, e)[0]
+                else:
+                    g_sem = s.beta * torch.stack(torch.autograd.grad(obj, leaves), 1)
+            sc = sc.detach()
+            scores.append(sc)
+            better = sc * s.direction > best
+            best = torch.where(better, sc * s.direction, best)
+            best_lat[better], best_eps[better] = lat.detach()[better], eps[better]
+            eps = self._update(eps, g_sem.detach(), active)
+        return SteerResult(best_lat[:, :T], best_eps, nominal[:, :T], nominal_score, best * s.direction,
+                           torch.stack(scores, 1))
+
+    def _sequential(self, first, acts, lengths, eps0, nominal, nominal_score, T) -> SteerResult:
+        s, m = self.s, self.model
+        H = m.window
+        B, K = eps0.shape[:2]
+        history = first
+        out_lat, out_eps = [], []
+        per_iter = torch.full((B, s.iterations), -float("inf"))
+        for k in range(K):
+            active = lengths > k * H
+            eps = eps0[:, k:k + 1].clone()
+            a = acts[:, k * H:(k + 1) * H]
+            best = torch.full((B,), -float("inf"))
+            best_lat = best_eps = None
+            for i in range(s.iterations):
+                with torch.enable_grad():
+                    e = eps.clone().requires_grad_(s.gradient == "exact")
+                    lat, x0 = self._window(e[:, 0], history, a, s.gradient)
+                    sc = self._score(lat, lengths, offset=k * H)
+                    obj = (sc * s.direction).sum()
+                    if s.gradient == "exact":
+                        g_sem = torch.autograd.grad(obj, e)[0]
+                    else:
+                        g_sem = s.beta * torch.autograd.grad(obj, x0)[0][:, None]
+                sc = sc.detach()
+                lat = lat.detach()
+                per_iter[:, i] = torch.where(active, torch.maximum(per_iter[:, i], sc * s.direction), per_iter[:, i])
+                if best_lat is None:
+                    best_lat, best_eps = lat.clone(), eps.clone()
+                better = sc * s.direction > best
+                best = torch.where(better, sc * s.direction, best)
+                best_lat[better], best_eps[better] = lat[better], eps[better]
+                if i < s.iterations - 1:
+                    eps = self._update(eps, g_sem.detach(), active)
+            out_lat.append(best_lat)
+            out_eps.append(best_eps)
+            history = m.next_history(history, best_lat)
+        lat = torch.cat(out_lat, 1)[:, :T]
+        with torch.no_grad():
+            best_score = self._score(lat, lengths)
+        return SteerResult(lat, torch.cat(out_eps, 1), nominal[:, :T], nominal_score, best_score,
+                           per_iter * s.direction)
+
+    def _guidance(self, first, acts, lengths, eps0, nominal, nominal_score, T) -> SteerResult:
+        s, m = self.s, self.model
+        H = m.window
+        history = first
+        out = []
+        sig = m.sigmas(s.sampling_steps).tolist()
+        for k in range(eps0.shape[1]):
+            ctx = m.context(history, acts[:, k * H:(k + 1) * H])
+            active = (lengths > k * H).float().view(-1, *[1] * (eps0.dim() - 2))
+            x = m.initial_x(eps0[:, k])
+            for a, b in zip(sig[:-1], sig[1:]):
+                with torch.no_grad():
+                    sa = torch.full((x.shape[0],), a)
+                    x0 = m.denoise(x, sa, ctx)
+                with torch.enable_grad():
+                    x0g = x0.clone().requires_grad_(True)
+                    sc = self._score(m.to_latents(x0g, ctx), lengths, offset=k * H)
+                    g = torch.autograd.grad((sc * s.direction).sum(), x0g)[0]
+                g = self._clip_norm(g.clamp(-s.clamp, s.clamp), s.clip) * active
+                x0 = x0 + s.guidance_scale * g
+                x = x + (b - a) * (x - x0) / a
+            with torch.no_grad():
+                lat = m.to_latents(x, ctx)
+            out.append(lat)
+            history = m.next_history(history, lat)
+        lat = torch.cat(out, 1)[:, :T]
+        with torch.no_grad():
+            sc = self._score(lat, lengths)
+        return SteerResult(lat, eps0, nominal[:, :T], nominal_score, sc, sc[:, None].clone())

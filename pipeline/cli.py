@@ -120,16 +120,21 @@ def _setup_logging() -> None:
 
 
 def cmd_run(overrides: list[str]) -> int:
+    from contextlib import nullcontext
+
     from pipeline.dag import PIPELINE_ORDER, STAGES, Runner
+    from pipeline.distributed import from_env
     from pipeline.rundir import RunDir
 
     cfg = compose(overrides)
+    dist = from_env()  # several processes under `accelerate launch`: rank 0 owns the run directory
     run_dir = RunDir(cfg.run_dir)
     existed = run_dir.path.exists()
-    run_dir.check_writable()
+    if dist.is_main:
+        run_dir.check_writable()
     try:
-        with run_dir.lock():
-            runner = Runner(cfg, run_dir)
+        with run_dir.lock() if dist.is_main else nullcontext():
+            runner = Runner(cfg, run_dir, dist=dist)
             if cfg.stage is not None:
                 runner.run(cfg.stage, force=cfg.force)
             else:
@@ -137,13 +142,15 @@ def cmd_run(overrides: list[str]) -> int:
                 for name in built:  # force=true without a stage reruns every stage
                     runner.run(name, force=cfg.force)
                 todo = [s for s in PIPELINE_ORDER if not STAGES[s].built]
-                if todo:
+                if todo and dist.is_main:
                     print("not built yet, skipped: " + ", ".join(f"{s} ({STAGES[s].issue})" for s in todo))
     except BaseException:
-        if not existed:
+        if not existed and dist.is_main:
             _remove_if_only_bookkeeping(run_dir.path)
         raise
-    print(f"run directory: {run_dir.path}")
+    if dist.is_main:
+        print(f"run directory: {run_dir.path}")
+    dist.close()
     return 0
 
 

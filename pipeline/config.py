@@ -294,9 +294,38 @@ class QwenVLCriticConfig(CriticConfig):
 
 @dataclass
 class SteeringConfig:
-    """StressDream noise optimisation (paper Algorithm 1); Dubins preset by default."""
+    """StressDream noise optimisation (paper Algorithm 1) and its baselines.
+
+    The default group file ``steering=stressdream`` is the paper's Dubins preset
+    (Appendix D); ``stressdream_ctrl_world`` / ``stressdream_vista`` hold the paper's
+    other presets and ``stressdream_released`` the released code's variant.
+
+    Args:
+        method: nominal | best_of_n | stressdream | stressdream_noreg | stressdream_no_norm |
+            stressdream_no_iso | stressdream_no_spec | classifier_guidance.
+        iterations: optimisation iterations m (= generations per window).
+        step_size: eta; beta: the score-distillation coefficient of the approximate gradient.
+        lambda_norm / lambda_iso / lambda_spec: weights of C_norm, C_iso, C_spec.
+        iso_block / iso_permutations: k and the number of random permutations of C_iso.
+        spec_bins: radial frequency bins B of C_spec.
+        spectral: binned (paper) | every_bin (released code: every DFT frequency).
+        temporal_flatness: weight of the released code's per-frame energy flatness term.
+        clamp: per-coordinate gradient clamp; clip: global gradient-norm clip (null: none).
+        clip_semantic / clip_regularizer: separate norm clips of the two gradients (released: 40 / 20).
+        shell_tolerance: project to the sqrt(D) shell when | ||eps|| - sqrt(D) | exceeds it.
+        renormalize: project (paper) | zscore (released code) | none.
+        gradient: exact (through the sampler, checkpointed) | approx (beta * dS/dx0).
+        sign: pessimistic (toward failure) | optimistic.
+        windows: sequential (each window in turn, the paper's) | joint (all windows together).
+        samples: N of best_of_n (null: iterations, the same number of generations).
+        guidance_scale: step of classifier guidance on the clean estimate at each Euler step.
+        sampling_steps: Euler steps (null: the world model's own).
+        batch_size: episodes steered together (a unit of resumption and sharding).
+        videos: episodes with an mp4 of nominal vs worst case (null: all).
+    """
 
     name: str = MISSING
+    method: str = "stressdream"
     iterations: int = 10
     step_size: float = 1.0
     beta: float = 10.0
@@ -305,6 +334,66 @@ class SteeringConfig:
     lambda_spec: float = 5.0
     iso_block: int = 16
     iso_permutations: int = 100
+    spec_bins: int = 4
+    spectral: str = "binned"
+    temporal_flatness: float = 0.0
+    clamp: float = 0.3
+    clip: Optional[float] = 1.0
+    clip_semantic: Optional[float] = None
+    clip_regularizer: Optional[float] = None
+    shell_tolerance: float = 3.0
+    renormalize: str = "project"
+    gradient: str = "exact"
+    sign: str = "pessimistic"
+    windows: str = "sequential"
+    samples: Optional[int] = None
+    guidance_scale: float = 1.0
+    sampling_steps: Optional[int] = None
+    batch_size: int = 16
+    videos: Optional[int] = None
+
+    def __post_init__(self) -> None:
+        self.settings(0)  # validates the optimiser's fields
+        _check(self.batch_size >= 1, f"steering.batch_size must be >= 1, got {self.batch_size}")
+
+    def settings(self, seed: int, **override):
+        """The optimiser's :class:`~pipeline.steering.steerer.SteerSettings`."""
+        from dataclasses import fields
+
+        from pipeline.steering.steerer import SteerSettings
+
+        names = {f.name for f in fields(SteerSettings)}
+        kw = {k: getattr(self, k) for k in names if hasattr(self, k)}
+        kw.update(seed=seed, **override)
+        return SteerSettings(**kw)
+
+
+@dataclass
+class DetectConfig:
+    """The paper's Dubins detection experiment (Sec. 5), ``stage=detect``.
+
+    Args:
+        pairs: detection_eval pairs classified (paper: 5,000).
+        methods: steerers compared; names of ``steering.method`` plus the variants
+            ``stressdream_approx`` (approximate gradient), ``stressdream_joint`` (joint windows)
+            and ``stressdream_optimistic``.
+        ood_steps / ood_frames: training steps and training latents of the flow-matching
+            density surrogate behind the latent OOD score (Appendix D.3).
+    """
+
+    pairs: int = 100
+    methods: list[str] = field(default_factory=lambda: [
+        "nominal", "best_of_n", "stressdream", "stressdream_noreg", "stressdream_no_norm", "stressdream_no_iso",
+        "stressdream_no_spec", "classifier_guidance", "stressdream_approx"])
+    ood_steps: int = 2000
+    ood_frames: int = 20000
+
+    def __post_init__(self) -> None:
+        _check(self.pairs >= 1, f"detect.pairs must be >= 1, got {self.pairs}")
+        from pipeline.steering.methods import VARIANTS
+
+        for m in self.methods:
+            _check(m in VARIANTS, f"detect.methods: unknown method {m!r}; choose from {sorted(VARIANTS)}")
 
 
 @dataclass
@@ -379,6 +468,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     simulate: SimulateConfig = field(default_factory=SimulateConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
     dataset: Any = MISSING
     world_model: Any = MISSING
     critic: Any = MISSING

@@ -78,8 +78,8 @@ STAGES: dict[str, StageSpec] = {
         StageSpec("train_critic", "train the failure critic (safety-margin head) for the embedded default",
                   "train_critic", _always("simulate"), ("sim", "critic", "seed")),
         StageSpec("steer", "steer each demo's imagination toward failure by optimising the initial noise",
-                  None, _always("ingest", "train_world_model", "train_critic"),
-                  ("world_model", "critic", "steering", "seed"), issue="issue 4"),
+                  "steer", _always("ingest", "train_world_model", "train_critic"),
+                  ("world_model", "critic", "steering", "seed")),
         StageSpec("label", "label demos robust (1.0) / risky (0.1) from steered imaginations; write weights",
                   None, _always("steer"), ("critic", "weighting"), issue="issue 5"),
         StageSpec("finetune", "fine-tune the flow-matching policy with the weights in loss and sampling",
@@ -137,6 +137,7 @@ class StageContext:
     run_dir: RunDir
     inputs: dict[str, Path] = field(default_factory=dict)
     work: Path | None = None
+    dist: Any = None
 
     @property
     def resume_dir(self) -> Path:
@@ -161,10 +162,13 @@ def _versions() -> dict[str, str]:
 class Runner:
     """Runs stages of one run directory, each at most once per invocation."""
 
-    def __init__(self, cfg, run_dir: RunDir, echo: Callable[[str], None] = print):
+    def __init__(self, cfg, run_dir: RunDir, echo: Callable[[str], None] = print, dist=None):
+        from pipeline.distributed import Dist
+
         self.cfg = cfg
         self.run_dir = run_dir
-        self.echo = echo
+        self.dist = dist or Dist()
+        self.echo = echo if self.dist.is_main else (lambda msg: None)
         self._done: dict[str, dict[str, Any]] = {}
 
     def _inputs(self, spec: StageSpec) -> tuple[dict[str, Any], dict[str, Path]]:
@@ -204,22 +208,42 @@ class Runner:
         inputs, folders = self._inputs(spec)
         cfg_part = stage_config(spec, self.cfg)
         chash = config_hash(cfg_part)
-        old = self.run_dir.manifest(name)
-        if not force and old is not None and old.get("config_hash") == chash and old.get("inputs") == inputs:
+        old = self.run_dir.manifest(name) if self.dist.is_main else None
+        reuse = not force and old is not None and old.get("config_hash") == chash and old.get("inputs") == inputs
+        if self.dist.broadcast(reuse):
             self.echo(f"[{name}] reused: inputs and config unchanged ({self.run_dir.stage_dir(name)})")
-            self._done[name] = old
-            return old
+            self._done[name] = old if self.dist.is_main else self.run_dir.manifest(name)
+            return self._done[name]
 
         module = importlib.import_module(f"stages.{spec.module}")
-        tmp = self.run_dir.new_tmp(name)
+        distributed = bool(getattr(module, "DISTRIBUTED", False)) and self.dist.enabled
+        if not self.dist.is_main and not distributed:  # rank 0 runs it; wait for its manifest
+            self.dist.barrier()
+            self._done[name] = self.run_dir.manifest(name)
+            return self._done[name]
         # checkpoints of an interrupted attempt with the same config and inputs are resumed
         work_root = self.run_dir.path / f".{name}.resume"
         work = work_root / config_hash({"config": chash, "inputs": inputs})[:16]
-        if work_root.exists():
-            for other in work_root.iterdir():
-                if other != work:
-                    shutil.rmtree(other, ignore_errors=True)
-        ctx = StageContext(name=name, out=tmp, run_dir=self.run_dir, inputs=folders, work=work)
+        if self.dist.is_main:
+            tmp = self.run_dir.new_tmp(name)
+            if work_root.exists():
+                for other in work_root.iterdir():
+                    if other != work:
+                        shutil.rmtree(other, ignore_errors=True)
+        else:
+            tmp = work / f"rank{self.dist.rank}-scratch"
+            tmp.mkdir(parents=True, exist_ok=True)
+        if distributed:
+            self.dist.barrier()  # the resume folder is settled before any rank writes into it
+        ctx = StageContext(name=name, out=tmp, run_dir=self.run_dir, inputs=folders, work=work, dist=self.dist)
+        if not self.dist.is_main:
+            try:
+                module.run(self.cfg, ctx)
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
+            self.dist.barrier()  # rank 0 has committed
+            self._done[name] = self.run_dir.manifest(name)
+            return self._done[name]
         self.echo(f"[{name}] running: {spec.summary}")
         started = datetime.now(timezone.utc)
         t0 = time.perf_counter()
@@ -246,4 +270,5 @@ class Runner:
         shutil.rmtree(work_root, ignore_errors=True)
         self.echo(f"[{name}] done in {manifest['wall_time_s']:.1f}s -> {final}")
         self._done[name] = manifest
+        self.dist.barrier()  # the other ranks read the manifest
         return manifest

@@ -81,7 +81,9 @@ class Isotropy:
 
     def _perms(self, c: int, device) -> torch.Tensor:
         if self.stored is not None:
-            return self.stored[c * self.chunk:(c + 1) * self.chunk].to(device)
+            if self.stored.device != torch.device(device):
+                self.stored = self.stored.to(device)  # moved once, kept there
+            return self.stored[c * self.chunk:(c + 1) * self.chunk]
         return self._draw(c).to(device)
 
     def __call__(self, eps: torch.Tensor) -> torch.Tensor:

@@ -140,6 +140,7 @@ class SteerResult:
     typicality: dict[str, torch.Tensor] = field(default_factory=dict)  # (B,) each
     seeds: list[int] = field(default_factory=list)
     windows: torch.Tensor | None = None  # (B,) windows each episode uses
+    lengths: torch.Tensor | None = None  # (B,) imagined frames of each episode
 
 
 def initial_noise(seed: int, K: int, shape: tuple[int, ...], sample: int = 0) -> torch.Tensor:
@@ -254,11 +255,13 @@ class Steerer:
         K = windows_needed(T, H)
         lengths = batch.lengths.long()
         # every episode repeats its own last action past its end (what it would see alone)
-        t = torch.minimum(torch.arange(K * H)[None], lengths[:, None] - 1)
+        dev = batch.actions.device
+        lengths = lengths.to(dev)
+        t = torch.minimum(torch.arange(K * H, device=dev)[None], lengths[:, None] - 1)
         acts = torch.gather(pad_actions(batch.actions, K * H), 1,
                             t[..., None].expand(-1, -1, batch.actions.shape[2]))
         k_used = (lengths + H - 1) // H
-        eps0 = torch.stack([initial_noise(sd, K, self.noise_shape) for sd in batch.seeds])
+        eps0 = torch.stack([initial_noise(sd, K, self.noise_shape) for sd in batch.seeds]).to(dev)
         first = batch.first_latents
         with torch.no_grad():
             nominal, _ = self.imagine(first, acts, eps0)
@@ -276,6 +279,7 @@ class Steerer:
             res = self._sequential(first, acts, lengths, eps0, nominal, nominal_score, T)
         res.seeds = list(batch.seeds)
         res.windows = k_used
+        res.lengths = lengths
         res.typicality = self.typicality(res.noise, k_used)
         return res
 
@@ -284,7 +288,7 @@ class Steerer:
         norm, and the mean ``|C_norm|``, ``|C_iso|``, ``|C_spec|``."""
         B, K = noise.shape[:2]
         t = self.typ.typicality(noise.reshape(B * K, *self.noise_shape))
-        valid = (torch.arange(K)[None] < k_used[:, None]).float()
+        valid = (torch.arange(K, device=noise.device)[None] < k_used[:, None].to(noise.device)).float()
         out = {}
         for name, v in t.items():
             v = v.view(B, K).float()
@@ -300,7 +304,7 @@ class Steerer:
         best = nominal_score * self.s.direction
         scores = [nominal_score]
         for j in range(1, n):
-            eps = torch.stack([initial_noise(sd, K, self.noise_shape, sample=j) for sd in batch.seeds])
+            eps = torch.stack([initial_noise(sd, K, self.noise_shape, sample=j) for sd in batch.seeds]).to(eps0.device)
             with torch.no_grad():
                 lat, _ = self.imagine(first, acts, eps)
                 sc = self._score(lat[:, :T], lengths)
@@ -315,10 +319,10 @@ class Steerer:
         s = self.s
         eps = eps0.clone()
         B = eps.shape[0]
-        best = torch.full((B,), -float("inf"))
+        best = torch.full((B,), -float("inf"), device=eps.device)
         best_lat, best_eps = nominal.clone(), eps0.clone()
         scores = []
-        active = torch.ones(B, dtype=torch.bool)
+        active = torch.ones(B, dtype=torch.bool, device=eps.device)
         for _ in range(s.iterations):
             with torch.enable_grad():
                 e = eps.clone().requires_grad_(s.gradient == "exact")
@@ -344,12 +348,12 @@ class Steerer:
         B, K = eps0.shape[:2]
         history = first
         out_lat, out_eps = [], []
-        per_iter = torch.full((B, s.iterations), -float("inf"))
+        per_iter = torch.full((B, s.iterations), -float("inf"), device=eps0.device)
         for k in range(K):
             active = lengths > k * H
             eps = eps0[:, k:k + 1].clone()
             a = acts[:, k * H:(k + 1) * H]
-            best = torch.full((B,), -float("inf"))
+            best = torch.full((B,), -float("inf"), device=eps0.device)
             best_lat = best_eps = None
             for i in range(s.iterations):
                 with torch.enable_grad():
@@ -392,7 +396,7 @@ class Steerer:
             x = m.initial_x(eps0[:, k])
             for a, b in zip(sig[:-1], sig[1:]):
                 with torch.no_grad():
-                    sa = torch.full((x.shape[0],), a)
+                    sa = torch.full((x.shape[0],), a, device=x.device)
                     x0 = m.denoise(x, sa, ctx)
                 with torch.enable_grad():
                     x0g = x0.clone().requires_grad_(True)

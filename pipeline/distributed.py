@@ -1,0 +1,83 @@
+"""Several processes on one run (``accelerate launch --num_processes N -m pipeline run ...``).
+
+``accelerate launch`` (or ``torchrun``) sets ``RANK`` / ``WORLD_SIZE`` / ``MASTER_ADDR`` /
+``MASTER_PORT``; :func:`from_env` joins the process group over gloo (CPU-only
+collectives: the processes only exchange small objects and wait for each other, so this
+works the same with or without GPUs). Rank 0 owns the run directory (lock, manifests,
+commits); stages that declare ``DISTRIBUTED = True`` run on every rank and split their
+work, the others run on rank 0 while the other ranks wait.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world_size: int = 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    def barrier(self) -> None:
+        if self.enabled:
+            import torch.distributed as td
+
+            td.barrier()
+
+    def broadcast(self, obj: Any) -> Any:
+        """Rank 0's ``obj`` on every rank."""
+        if not self.enabled:
+            return obj
+        import torch.distributed as td
+
+        box = [obj if self.is_main else None]
+        td.broadcast_object_list(box, src=0)
+        return box[0]
+
+    def close(self) -> None:
+        if self.enabled:
+            import torch.distributed as td
+
+            if td.is_initialized():
+                td.destroy_process_group()
+
+
+_DIST: Dist | None = None
+
+
+def from_env(timeout_s: float = 6 * 3600) -> Dist:
+    """This process's :class:`Dist` (the process group is joined once)."""
+    global _DIST
+    if _DIST is not None:
+        return _DIST
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1:
+        import torch.distributed as td
+
+        if not td.is_initialized():
+            # upstream stages (world-model training) can keep the other ranks waiting long
+            td.init_process_group("gloo", rank=rank, world_size=world,
+                                  timeout=datetime.timedelta(seconds=timeout_s))
+    _DIST = Dist(rank=rank, world_size=world)
+    return _DIST
+
+
+def device():
+    """This process's compute device: ``cuda:LOCAL_RANK`` when GPUs are visible, else the CPU."""
+    import torch
+
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count())
+    return torch.device("cpu")

@@ -1,0 +1,136 @@
+"""``stage=steer``: steer every demonstration's imagination toward failure.
+
+For each episode of the ingested dataset: encode its first frame, imagine its recorded
+actions in the world model from the episode's own initial noise (nominal), and steer the
+noise with ``steering.method`` (StressDream by default) toward the failure the critic
+scores. Writes:
+
+- ``episodes.parquet``: one row per episode: episode_index, task, length (imagined
+  frames), method, seed, windows, nominal_score, best_score, scores (critic score per
+  iteration), nominal_fails / steered_fails (score above the critic's threshold), the
+  typicality of the returned noise (norm_logprob: minimum over windows of the chi-square
+  log-density of ||eps||^2; norm, isotropy, spectral: mean |C_norm|, |C_iso|, |C_spec|),
+  wall_time_s, video;
+- ``videos/episode_XXXXXX.mp4``: recorded | nominal | worst case, side by side;
+- ``summary.json`` and ``scores.png`` (score per iteration, nominal vs steered histogram).
+
+Resumable (chunks of ``steering.batch_size`` episodes in ``<run_dir>/.steer.resume/``) and
+sharded: ``accelerate launch --num_processes N -m pipeline run stage=steer`` gives each
+process every N-th chunk; rank 0 merges.
+"""
+
+from __future__ import annotations
+
+DISTRIBUTED = True
+
+
+def run(cfg, ctx) -> dict:
+    import json
+    import shutil
+    import time
+
+    import numpy as np
+    import pandas as pd
+
+    from pipeline.critics import load_critic
+    from pipeline.data.cards import load_card
+    from pipeline.data.frames import load_frames
+    from pipeline.distributed import device
+    from pipeline.errors import UserError
+    from pipeline.rundir import atomic_write_json, write_parquet
+    from pipeline.steering.chunks import chunked, merge_chunks, run_chunks
+    from pipeline.steering.episodes import result_rows, score_plot, steer_frames, write_side_by_side
+    from pipeline.steering.methods import settings_for
+    from pipeline.steering.steerer import Steerer
+    from pipeline.training.tracking import Tracker
+    from pipeline.world_models import load_world_model
+
+    t0 = time.perf_counter()
+    dist = ctx.dist
+    st = cfg.steering
+    try:
+        model = load_world_model(ctx.inputs["train_world_model"]).to(device())
+        critic = load_critic(ctx.inputs["train_critic"]).to(device())
+    except ValueError as e:
+        raise UserError(f"{e}; rerun with force=true stage=train_world_model / train_critic") from None
+    card = load_card(cfg.dataset.card)
+    info = json.loads((ctx.inputs["ingest"] / "dataset.json").read_text())
+    episodes = pd.read_parquet(ctx.inputs["ingest"] / "episodes.parquet")
+    if len(card.cameras) != getattr(model, "views", 1):
+        raise UserError(f"data card '{card.name}' has {len(card.cameras)} cameras, world model {model.name} "
+                        f"takes {model.views} view(s); choose a matching world_model")
+    image_key = next(iter(card.cameras))
+    frames = load_frames(info["root"], image_key=image_key, state_key=card.state_keys[0],
+                         action_key=card.action_keys[0], size=model.spec.image_size)
+    threshold = float(card.failure.threshold)
+    critic.threshold = threshold
+    settings = settings_for(st, st.method, cfg.seed)
+    steerer = Steerer(model, critic, settings, spec=card.failure)
+    ids = frames_episode_ids(frames)
+    order = list(range(frames.num_episodes))
+    chunks = chunked(order, st.batch_size)
+    n_videos = len(order) if st.videos is None else min(int(st.videos), len(order))
+    video_dir = ctx.resume_dir / "videos"
+    video_dir.mkdir(parents=True, exist_ok=True)
+    tasks = dict(zip(episodes["episode_index"].astype(int), episodes["task"]))
+
+    def work(c: int, eps: list[int]) -> pd.DataFrame:
+        res = steer_frames(steerer, model, frames, eps, cfg.seed, ids)
+        rows = result_rows(res, threshold)
+        for i, (e, row) in enumerate(zip(eps, rows)):
+            row.update(episode_index=int(ids[e]), task=tasks.get(int(ids[e]), ""), length=int(res.lengths[i]),
+                       method=st.method, video=None)
+            if e < n_videos:
+                name = f"episode_{int(ids[e]):06d}.mp4"
+                write_side_by_side(video_dir / name, model, frames, e, res, i, fps=int(info.get("fps") or 20))
+                row["video"] = f"videos/{name}"
+        return pd.DataFrame(rows)
+
+    run_chunks(chunks, work, ctx.resume_dir / "chunks", dist, desc=f"steer ({st.method})")
+    if not dist.is_main:
+        return {}
+    df = merge_chunks(ctx.resume_dir / "chunks", len(chunks))
+    df["wall_time_s"] = df["chunk_wall_time_s"] / df.groupby("chunk")["chunk"].transform("size")
+    df = df.drop(columns=["chunk_wall_time_s"]).sort_values("episode_index").reset_index(drop=True)
+    cols = ["episode_index", "task", "length", "method", "seed", "windows", "nominal_score", "best_score", "scores",
+            "nominal_fails", "steered_fails", "norm_logprob", "norm", "isotropy", "spectral", "wall_time_s", "video",
+            "chunk"]
+    df = df[cols]
+    write_parquet(df, ctx.out / "episodes.parquet")
+    if df["video"].notna().any():
+        shutil.copytree(video_dir, ctx.out / "videos")
+    score_plot(df, ctx.out / "scores.png", f"{st.name}: {st.method}, {len(df)} episodes")
+    summary = {
+        "episodes": int(len(df)),
+        "method": st.method,
+        "preset": st.name,
+        "threshold": threshold,
+        "nominal_fail_fraction": float(df["nominal_fails"].mean()),
+        "steered_fail_fraction": float(df["steered_fails"].mean()),
+        "mean_nominal_score": float(df["nominal_score"].mean()),
+        "mean_best_score": float(df["best_score"].mean()),
+        "mean_norm_logprob": float(df["norm_logprob"].mean()),
+        "generations_per_window": int(settings.generations),
+        "processes": int(dist.world_size),
+        "wall_time_s": round(time.perf_counter() - t0, 2),
+    }
+    atomic_write_json(ctx.out / "summary.json", summary)
+    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"steering": _plain(st), "seed": cfg.seed})
+    for i, s in enumerate(np.array([np.asarray(v) for v in df["scores"]]).mean(0)):
+        tracker.log({"mean_score": float(s)}, step=i)
+    tracker.summary(summary)
+    tracker.finish()
+    print(f"[steer] {len(df)} episodes: fail fraction nominal {summary['nominal_fail_fraction']:.2f} -> steered "
+          f"{summary['steered_fail_fraction']:.2f} (critic threshold {threshold})")
+    return {k: summary[k] for k in ("episodes", "nominal_fail_fraction", "steered_fail_fraction", "wall_time_s")}
+
+
+def frames_episode_ids(frames):
+    """The dataset's episode_index of each episode of ``frames`` (in order)."""
+    return frames.episode_index[frames.starts]
+
+
+def _plain(obj):
+    from dataclasses import asdict, is_dataclass
+
+    return asdict(obj) if is_dataclass(obj) else obj

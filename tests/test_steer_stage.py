@@ -1,0 +1,104 @@
+"""``stage=steer`` through the real CLI: outputs, kill-and-resume, two-process sharding."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import av
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import PIPELINE, run_cli
+
+SMALL = ["profile=smoke", "log.wandb=disabled", "steering.batch_size=1"]
+
+
+@pytest.fixture(scope="module")
+def trained_run(smoke_run, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("steer") / "run"
+    shutil.copytree(smoke_run, run_dir)
+    run_cli("run", "stage=train_critic", f"run_dir={run_dir}", *SMALL, check=True)
+    run_cli("run", "stage=train_world_model", f"run_dir={run_dir}", *SMALL, check=True)
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def steered(trained_run, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("steered") / "run"
+    shutil.copytree(trained_run, run_dir)
+    proc = run_cli("run", "stage=steer", f"run_dir={run_dir}", *SMALL, check=True)
+    return run_dir, proc
+
+
+def _episodes(run_dir):
+    return pd.read_parquet(run_dir / "steer" / "episodes.parquet")
+
+
+def test_steer_writes_one_row_per_episode_with_videos_and_plot(steered):
+    run_dir, proc = steered
+    df = _episodes(run_dir)
+    ingest = pd.read_parquet(run_dir / "ingest" / "episodes.parquet")
+    assert sorted(df["episode_index"]) == sorted(ingest["episode_index"])
+    for col in ("nominal_score", "best_score", "scores", "seed", "norm_logprob", "isotropy", "spectral",
+                "wall_time_s", "task", "steered_fails"):
+        assert col in df.columns
+    assert all(len(s) == 10 for s in df["scores"])  # the Dubins preset: 10 iterations
+    assert (df["best_score"] >= df["nominal_score"] - 1e-5).all()
+    assert df["seed"].nunique() == len(df)
+    lengths = dict(zip(ingest["episode_index"], ingest["length"]))
+    for _, row in df.iterrows():
+        with av.open(str(run_dir / "steer" / row["video"])) as f:
+            frames = [fr for fr in f.decode(video=0)]
+        assert len(frames) == lengths[row["episode_index"]]  # first frame + one per recorded outcome
+        assert frames[0].width == 3 * 128 + 2 * 4 - (3 * 128 + 2 * 4) % 2
+    assert (run_dir / "steer" / "scores.png").stat().st_size > 1000
+    s = json.loads((run_dir / "steer" / "summary.json").read_text())
+    assert s["episodes"] == len(df) and s["method"] == "stressdream"
+    assert not list(run_dir.glob(".steer.resume*"))  # resume folder removed on success
+
+
+def test_a_killed_steer_resumes_to_the_uninterrupted_result(trained_run, steered, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(trained_run, run_dir)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    p = subprocess.Popen([*PIPELINE, "run", "stage=steer", f"run_dir={run_dir}", *SMALL], env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(run_dir.glob(".steer.resume/*/chunks/chunk_00000.parquet")):
+        time.sleep(0.05)
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    done = list(run_dir.glob(".steer.resume/*/chunks/chunk_*.parquet"))
+    assert 1 <= len(done) < 4, "the kill should land between chunks"
+    assert not (run_dir / "steer").exists()
+    proc = run_cli("run", "stage=steer", f"run_dir={run_dir}", *SMALL, check=True)
+    resumed, full = _episodes(run_dir), _episodes(steered[0])
+    cols = ["episode_index", "seed", "nominal_score", "best_score", "norm_logprob", "isotropy", "spectral"]
+    pd.testing.assert_frame_equal(resumed[cols], full[cols])
+    np.testing.assert_array_equal(np.stack(resumed["scores"]), np.stack(full["scores"]))
+
+
+def test_two_processes_split_the_episodes_and_merge(trained_run, steered, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(trained_run, run_dir)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
+           "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", "29533",
+           "-m", "pipeline", "run", "stage=steer", f"run_dir={run_dir}", *SMALL]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    df = _episodes(run_dir)
+    s = json.loads((run_dir / "steer" / "summary.json").read_text())
+    assert s["processes"] == 2
+    assert df["episode_index"].is_unique and len(df) == len(_episodes(steered[0]))
+    full = _episodes(steered[0])
+    np.testing.assert_allclose(df["best_score"], full["best_score"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(df["nominal_score"], full["nominal_score"], rtol=1e-4, atol=1e-4)
+    assert proc.stdout.count("[steer] done") == 1  # rank 0 reports and commits

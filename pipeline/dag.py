@@ -89,8 +89,8 @@ STAGES: dict[str, StageSpec] = {
         StageSpec("report", "report.md, HTML and summary.json of the experiment",
                   None, _always("evaluate"), (), issue="issue 6"),
         StageSpec("detect", "the paper's failure-detection experiment (TPR/TNR on detection_eval)",
-                  None, _always("simulate", "train_world_model", "train_critic"),
-                  ("world_model", "critic", "steering", "seed"), issue="issue 4"),
+                  "detect", _always("simulate", "train_world_model", "train_critic"),
+                  ("world_model", "critic", "steering", "detect", "seed")),
     ]
 }
 

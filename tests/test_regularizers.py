@@ -35,9 +35,10 @@ def test_chi2_logpdf_matches_scipy():
     np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("family", ["uniform", "affine"])
 @pytest.mark.parametrize("D,k", [(1024, 16), (320, 16), (4000, 8)])
-def test_isotropy_expectation_is_k_plus_1_over_m(D, k):
-    iso = Isotropy(D, k, permutations=20, seed=1)
+def test_isotropy_expectation_is_k_plus_1_over_m(D, k, family):
+    iso = Isotropy(D, k, permutations=20, seed=1, family=family)
     vals = -iso(_gauss(400, (D,), seed=2))
     expected = (k + 1) / (D // k)
     assert expected == pytest.approx(iso.expected_abs())
@@ -49,7 +50,7 @@ def test_isotropy_is_vectorised_and_chunks_give_the_same_value():
     D, k = 640, 16
     eps = _gauss(3, (D,))
     stored = Isotropy(D, k, permutations=30, seed=3, chunk=7)
-    regen = Isotropy(D, k, permutations=30, seed=3, chunk=7, max_bytes=0)  # regenerated per chunk
+    regen = Isotropy(D, k, permutations=30, seed=3, chunk=7, max_bytes=0, family="uniform")  # redrawn per chunk
     assert stored.stored is not None and regen.stored is None
     torch.testing.assert_close(stored(eps), regen(eps))
     # the average over permutations equals the mean of single-permutation values
@@ -60,6 +61,31 @@ def test_isotropy_is_vectorised_and_chunks_give_the_same_value():
         sigma = blocks.transpose(1, 2) @ blocks / (D // k)
         singles.append(-((sigma - torch.eye(k)) ** 2).sum((1, 2)) / k)
     torch.testing.assert_close(stored(eps), torch.stack(singles).mean(0), rtol=1e-5, atol=1e-6)
+
+
+def test_affine_permutations_are_permutations_and_the_closed_form_gradient_is_autograds():
+    D, k = 600, 12
+    iso = Isotropy(D, k, permutations=9, seed=4, family="affine", chunk=2)
+    for c in range(iso._chunks()):
+        idx = iso._perms(c, "cpu")
+        assert idx.shape[1] == D // k * k
+        assert all(len(set(row.tolist())) == idx.shape[1] for row in idx)  # no index twice
+    eps = _gauss(2, (D,)).double().requires_grad_(True)
+    w = torch.tensor([1.0, -2.0], dtype=torch.float64)
+    g = torch.autograd.grad((iso(eps) * w).sum(), eps)[0]
+
+    def by_autograd(e):  # the definition, differentiated by autograd
+        vals = []
+        for c in range(iso._chunks()):
+            idx = iso._perms(c, "cpu")
+            X = e[:, idx].view(2, idx.shape[0], D // k, k)
+            S = torch.einsum("bpmi,bpmj->bpij", X, X) / (D // k)
+            vals.append(((S - torch.eye(k, dtype=e.dtype)) ** 2).sum((-1, -2)).sum(1))
+        return -torch.stack(vals).sum(0) / (9 * k)
+
+    torch.testing.assert_close(iso(eps), by_autograd(eps))
+    g_ref = torch.autograd.grad((by_autograd(eps) * w).sum(), eps)[0]
+    torch.testing.assert_close(g, g_ref)
 
 
 def _typical_norm(x: torch.Tensor) -> torch.Tensor:

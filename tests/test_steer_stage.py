@@ -56,7 +56,7 @@ def test_steer_writes_one_row_per_episode_with_videos_and_plot(steered):
     for _, row in df.iterrows():
         with av.open(str(run_dir / "steer" / row["video"])) as f:
             frames = [fr for fr in f.decode(video=0)]
-        assert len(frames) == lengths[row["episode_index"]]  # first frame + one per recorded outcome
+        assert len(frames) == lengths[row["episode_index"]] + 1  # first frame + one per action
         assert frames[0].width == 3 * 128 + 2 * 4 - (3 * 128 + 2 * 4) % 2
     assert (run_dir / "steer" / "scores.png").stat().st_size > 1000
     s = json.loads((run_dir / "steer" / "summary.json").read_text())

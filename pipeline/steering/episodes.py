@@ -25,11 +25,13 @@ def frames_u8(images: np.ndarray) -> torch.Tensor:
 @torch.no_grad()
 def make_batch(model, frames: Frames, episodes: list[int], seed: int, episode_ids: np.ndarray | None = None,
                max_actions: int | None = None) -> Batch:
-    """Episodes (rows of ``frames``) -> a :class:`Batch`: the first frame and the actions whose
-    outcomes are recorded (``length - 1``; at most ``max_actions``)."""
+    """Episodes (rows of ``frames``) -> a :class:`Batch`: the first frame and every action of
+    the episode (frame t is the observation before action t, so L frames give L actions and
+    L imagined frames; the outcome of the last action is imagined beyond the record, as the
+    simulator's ground truth also rolls it out). At most ``max_actions``."""
     ids = episode_ids if episode_ids is not None else np.arange(frames.num_episodes)
     starts = np.array([frames.starts[e] for e in episodes])
-    n = np.array([frames.lengths[e] - 1 for e in episodes])
+    n = np.array([frames.lengths[e] for e in episodes])
     if max_actions is not None:
         n = np.minimum(n, max_actions)
     n = np.maximum(n, 1)

@@ -48,27 +48,49 @@ def chi2_logpdf_of_norm(eps: torch.Tensor) -> torch.Tensor:
 class Isotropy:
     """Blockwise isotropy over ``permutations`` random permutations of ``D`` entries.
 
-    The permutations are drawn once from ``seed`` (so the objective is the same function
-    at every iteration). They are stored as int32 when they take at most ``max_bytes``;
-    otherwise each chunk of permutations is regenerated from its own seed on every call
-    (large noises: a Vista-size noise has 921,600 entries). Within a chunk everything is
-    one batched gather and one batched matrix product: no Python loop over permutations.
+    The permutations are drawn once from ``seed`` (the objective is the same function at
+    every iteration). Two families:
+
+    - ``uniform``: uniformly random permutations, stored as int32 (when they take at most
+      ``max_bytes``; otherwise each chunk is redrawn from its own seed on every call);
+    - ``affine``: ``i -> base[(a_p i + b_p) mod D]`` with one uniformly random ``base``
+      permutation and random ``a_p`` coprime to ``D``, ``b_p``: every block is still a
+      uniformly random k-subset, and the indices cost O(D) to rebuild on the device, so
+      nothing of size ``P x D`` is ever stored (large noises: Vista's has 921,600 entries).
+
+    ``auto`` takes ``uniform`` when it can be stored, else ``affine``. Within a chunk of
+    permutations everything is one batched gather and one batched matrix product (no
+    Python loop over permutations); the gradient is computed in closed form alongside the
+    value, one chunk of blocks at a time.
     """
 
     def __init__(self, D: int, k: int, permutations: int, seed: int = 0, chunk: int | None = None,
-                 max_bytes: int = 512 * 2**20, device: torch.device | str | None = None):
+                 max_bytes: int = 512 * 2**20, family: str = "auto", device: torch.device | str | None = None):
         if k < 1 or k > D:
             raise ValueError(f"isotropy block size k={k} must be in [1, D={D}]")
         if permutations < 1:
             raise ValueError(f"isotropy needs at least one permutation, got {permutations}")
+        if family not in ("auto", "uniform", "affine"):
+            raise ValueError(f"isotropy permutation family must be auto, uniform or affine, got {family!r}")
         self.D, self.k, self.P, self.m = int(D), int(k), int(permutations), int(D) // int(k)
         self.seed = int(seed)
-        self.device = device
         # about 64 MB of gathered float32 values per chunk
         self.chunk = int(chunk or max(1, min(self.P, (16 * 2**20) // max(1, self.D))))
+        fits = self.P * self.D * 4 <= max_bytes
+        self.family = ("uniform" if fits else "affine") if family == "auto" else family
         self.stored: torch.Tensor | None = None
-        if self.P * self.D * 4 <= max_bytes:
+        if self.family == "uniform" and fits:
             self.stored = torch.cat([self._draw(c) for c in range(self._chunks())]).to(device)
+        if self.family == "affine":
+            g = torch.Generator().manual_seed(self.seed * 1_000_003 + 7)
+            self.base = torch.randperm(self.D, generator=g)
+            a, b = [], []
+            while len(a) < self.P:
+                x = int(torch.randint(1, max(2, self.D), (1,), generator=g))
+                if math.gcd(x, self.D) == 1:
+                    a.append(x)
+                    b.append(int(torch.randint(0, self.D, (1,), generator=g)))
+            self.a, self.b = torch.tensor(a), torch.tensor(b)
 
     def _chunks(self) -> int:
         return -(-self.P // self.chunk)
@@ -80,31 +102,67 @@ class Isotropy:
         return idx.to(torch.int32)
 
     def _perms(self, c: int, device) -> torch.Tensor:
+        """``(p, m k)`` int64 indices of chunk ``c``."""
+        if self.family == "affine":
+            sl = slice(c * self.chunk, (c + 1) * self.chunk)
+            i = torch.arange(self.m * self.k, device=device)
+            pos = (self.a[sl].to(device)[:, None] * i[None] + self.b[sl].to(device)[:, None]) % self.D
+            if self.base.device != torch.device(device):
+                self.base = self.base.to(device)
+            return self.base[pos]
         if self.stored is not None:
             if self.stored.device != torch.device(device):
                 self.stored = self.stored.to(device)  # moved once, kept there
-            return self.stored[c * self.chunk:(c + 1) * self.chunk]
-        return self._draw(c).to(device)
+            return self.stored[c * self.chunk:(c + 1) * self.chunk].long()
+        return self._draw(c).to(device).long()
 
-    def __call__(self, eps: torch.Tensor) -> torch.Tensor:
-        """``(B, ...) -> (B,)``: ``C_iso`` averaged over the permutations."""
-        e = flat(eps)
-        if e.shape[1] != self.D:
-            raise ValueError(f"isotropy built for D={self.D}, got noise of dimension {e.shape[1]}")
+    def _value_and_grad(self, e: torch.Tensor, need_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``sum_p ||Sigma_p - I||_F^2`` per sample and its gradient, chunk by chunk.
+
+        With ``X`` the ``(m, k)`` blocks of one permutation and ``S = X^T X / m``, the
+        gradient of ``||S - I||_F^2`` w.r.t. ``X`` is ``(4 / m) X (S - I)``; it is scattered
+        back to the noise's entries. Computing it here (instead of by autograd) holds one
+        chunk of blocks at a time and costs two batched matrix products per chunk.
+        """
         B = e.shape[0]
         eye = torch.eye(self.k, device=e.device, dtype=e.dtype)
         total = e.new_zeros(B)
+        grad = torch.zeros_like(e) if need_grad else None
         for c in range(self._chunks()):
-            idx = self._perms(c, e.device).long()  # (p, m k)
+            idx = self._perms(c, e.device)
             p = idx.shape[0]
-            blocks = e[:, idx].view(B, p, self.m, self.k)  # (B, p, m, k)
-            sigma = torch.einsum("bpmi,bpmj->bpij", blocks, blocks) / self.m
-            total = total + ((sigma - eye) ** 2).sum(dim=(-1, -2)).sum(dim=1)
-        return -total / (self.P * self.k)
+            blocks = e[:, idx].view(B * p, self.m, self.k)
+            diff = torch.bmm(blocks.transpose(1, 2), blocks) / self.m - eye
+            total = total + (diff**2).sum(dim=(-1, -2)).view(B, p).sum(1)
+            if need_grad:
+                g = torch.bmm(blocks, diff) * (4.0 / self.m)
+                grad.index_add_(1, idx.reshape(-1), g.view(B, p * self.m * self.k))
+        return total, grad
+
+    def __call__(self, eps: torch.Tensor) -> torch.Tensor:
+        """``(B, ...) -> (B,)``: ``C_iso`` averaged over the permutations (differentiable)."""
+        e = flat(eps)
+        if e.shape[1] != self.D:
+            raise ValueError(f"isotropy built for D={self.D}, got noise of dimension {e.shape[1]}")
+        return _IsotropyFn.apply(e, self).view(e.shape[0])
 
     def expected_abs(self) -> float:
         """``E|C_iso|`` under N(0, I): ``(k + 1) / m``."""
         return (self.k + 1) / self.m
+
+
+class _IsotropyFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, e: torch.Tensor, iso: Isotropy) -> torch.Tensor:
+        total, grad = iso._value_and_grad(e.detach(), e.requires_grad)
+        scale = -1.0 / (iso.P * iso.k)
+        ctx.save_for_backward(grad * scale if grad is not None else None)
+        return total * scale
+
+    @staticmethod
+    def backward(ctx, g_out: torch.Tensor):
+        (grad,) = ctx.saved_tensors
+        return g_out[:, None] * grad, None
 
 
 def radial_bins(h: int, w: int, bins: int) -> torch.Tensor:

@@ -379,9 +379,11 @@ class DetectConfig:
             and ``stressdream_optimistic``.
         ood_steps / ood_frames: training steps and training latents of the flow-matching
             density surrogate behind the latent OOD score (Appendix D.3).
+        batch_size: pairs steered together (the unit of resumption and sharding).
     """
 
     pairs: int = 100
+    batch_size: int = 50
     methods: list[str] = field(default_factory=lambda: [
         "nominal", "best_of_n", "stressdream", "stressdream_noreg", "stressdream_no_norm", "stressdream_no_iso",
         "stressdream_no_spec", "classifier_guidance", "stressdream_approx"])
@@ -390,6 +392,7 @@ class DetectConfig:
 
     def __post_init__(self) -> None:
         _check(self.pairs >= 1, f"detect.pairs must be >= 1, got {self.pairs}")
+        _check(self.batch_size >= 1, f"detect.batch_size must be >= 1, got {self.batch_size}")
         from pipeline.steering.methods import VARIANTS
 
         for m in self.methods:
@@ -415,19 +418,33 @@ class WeightingConfig:
 
     Args:
         robust_weight / risky_weight: weights of robust and risky episodes (paper 1.0 / 0.1).
+        threshold: an episode is risky when its steered score exceeds this (null: the data
+            card's ``failure.threshold``; VLM log-odds 0).
         loss: apply the weights in the loss.
         sampling: apply the weights in the sampler.
+        oracle_p_fail: simulated datasets only: the ground-truth label of a demo for
+            ``label/metrics.json`` is "Monte Carlo failure probability > oracle_p_fail".
     """
 
     name: str = MISSING
     robust_weight: float = 1.0
     risky_weight: float = 0.1
+    threshold: Optional[float] = None
     loss: bool = True
     sampling: bool = True
+    oracle_p_fail: float = 0.1
 
     def __post_init__(self) -> None:
-        _check(self.robust_weight >= 0 and self.risky_weight >= 0, "weighting weights must be >= 0")
-        _check(self.robust_weight + self.risky_weight > 0, "weighting weights cannot both be 0")
+        import math
+
+        for k in ("robust_weight", "risky_weight"):
+            v = getattr(self, k)
+            _check(math.isfinite(v), f"weighting.{k} must be a finite number, got {v}")
+            _check(v >= 0, f"weighting.{k} must be >= 0, got {v}")
+        _check(self.robust_weight + self.risky_weight > 0,
+               "weighting.robust_weight and weighting.risky_weight cannot both be 0; give robust demos a weight > 0")
+        _check(self.threshold is None or math.isfinite(self.threshold),
+               f"weighting.threshold must be a finite number or null, got {self.threshold}")
 
 
 @dataclass

@@ -81,7 +81,7 @@ STAGES: dict[str, StageSpec] = {
                   "steer", _always("ingest", "train_world_model", "train_critic"),
                   ("world_model", "critic", "steering", "seed")),
         StageSpec("label", "label demos robust (1.0) / risky (0.1) from steered imaginations; write weights",
-                  None, _always("steer"), ("critic", "weighting"), issue="issue 5"),
+                  "label", _always("ingest", "steer"), ("dataset", "weighting")),
         StageSpec("finetune", "fine-tune the flow-matching policy with the weights in loss and sampling",
                   None, _always("ingest", "label"), ("policy", "weighting", "seed"), issue="issue 5"),
         StageSpec("evaluate", "closed-loop rollouts of the fine-tuned policy in the true dynamics",

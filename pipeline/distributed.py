@@ -63,6 +63,13 @@ def from_env(timeout_s: float = 6 * 3600) -> Dist:
         return _DIST
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
+    if "WORLD_SIZE" not in os.environ and os.environ.get("ACCELERATE_USE_CPU") and os.environ.get("MASTER_ADDR"):
+        import logging
+
+        logging.getLogger("pipeline").warning(
+            "accelerate started a single process: its --cpu launcher needs mpirun for several. For N processes "
+            "on CPUs use `accelerate launch --multi_gpu --num_processes N` (torchrun; gloo) or `torchrun --nproc_per_node N`"
+        )
     if world > 1:
         import torch.distributed as td
 

@@ -77,7 +77,7 @@ def run(cfg, ctx) -> dict:
         first = model.encode_frames(_u8(frames.images[frames.starts[:n]]).to(dev))
     ood_reference = float(density.score(first).mean())
 
-    batch_size = max(1, int(cfg.steering.batch_size))
+    batch_size = int(d.batch_size)
     results = {}
     for name in d.methods:
         settings = settings_for(cfg.steering, name, cfg.seed)

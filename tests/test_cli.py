@@ -50,7 +50,9 @@ def test_stages_lists_every_stage(capsys, tmp_path):
         ("sim.flip_prob=2.0", "sim.flip_prob must be in [0, 1]"),
         ("sim.flip_prob=abc", "invalid config"),
         ("sim.image_size=30", "multiple of 8"),
-        ("stage=steer", "not built yet"),
+        ("stage=finetune", "not built yet"),
+        ("steering.method=magic", "steering method must be one of"),
+        ("steering.gradient=fast", "steering.gradient must be one of"),
     ],
 )
 def test_bad_config_exits_2_with_one_line(override, words, capsys, tmp_path):
@@ -137,7 +139,9 @@ def test_whole_dag_runs_built_stages_and_names_the_rest(tmp_path):
     assert (tmp_path / "r" / "ingest" / "episodes.parquet").is_file()
     assert (tmp_path / "r" / "train_world_model" / "model.pt").is_file()
     assert (tmp_path / "r" / "train_critic" / "critic.pt").is_file()
-    assert "not built yet, skipped: steer" in proc.stdout
+    assert (tmp_path / "r" / "steer" / "episodes.parquet").is_file()
+    assert (tmp_path / "r" / "label" / "weights.parquet").is_file()
+    assert "not built yet, skipped: finetune" in proc.stdout
 
 
 def test_killed_stage_leaves_nothing_that_looks_complete(tmp_path):

@@ -102,3 +102,35 @@ def test_two_processes_split_the_episodes_and_merge(trained_run, steered, tmp_pa
     np.testing.assert_allclose(df["best_score"], full["best_score"], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(df["nominal_score"], full["nominal_score"], rtol=1e-4, atol=1e-4)
     assert proc.stdout.count("[steer] done") == 1  # rank 0 reports and commits
+
+
+def test_detect_reports_every_method_against_the_monte_carlo_labels(trained_run, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(trained_run, run_dir)
+    run_cli("run", "stage=detect", f"run_dir={run_dir}", "detect.ood_steps=20", "detect.batch_size=3", *SMALL,
+            check=True)
+    out = run_dir / "detect"
+    m = json.loads((out / "metrics.json").read_text())
+    names = {"nominal", "best_of_n", "stressdream", "stressdream_noreg", "classifier_guidance",
+             "stressdream_no_norm", "stressdream_no_iso", "stressdream_no_spec"}
+    assert names <= set(m["methods"])
+    gt = pd.read_parquet(run_dir / "simulate" / "ground_truth" / "detection.parquet")
+    assert m["pairs"] == len(gt) and m["positives"] == int(gt["label"].sum())
+    pred = pd.read_parquet(out / "predictions.parquet")
+    assert len(pred) == m["pairs"] * len(m["methods"])
+    for name, v in m["methods"].items():
+        for key in ("tpr", "tnr", "norm_logprob", "isotropy", "spectral", "ood"):
+            assert key in v
+        p = pred[pred["method"] == name]
+        pos = p[p["label"]]
+        if len(pos):
+            assert v["tpr"] == pytest.approx(pos["steered_fails"].mean())
+    table = (out / "detect.md").read_text()
+    assert all(f"| {n} |" in table for n in names)
+    assert (out / "detect.png").stat().st_size > 1000 and (out / "detect.csv").exists()
+
+
+def test_detect_refuses_an_unknown_method(trained_run):
+    proc = run_cli("run", "stage=detect", f"run_dir={trained_run}", "detect.methods=[magic]", *SMALL)
+    assert proc.returncode == 2
+    assert "unknown method 'magic'" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1

@@ -31,8 +31,7 @@ def run_chunks(chunks: list[list], fn: Callable[[int, list], pd.DataFrame], fold
     total = sum(len(chunks[c]) for c in mine)
     done = total - sum(len(chunks[c]) for c in todo)
     label = desc if not dist.enabled else f"{desc} [rank {dist.rank}/{dist.world_size}]"
-    with tqdm(total=total, initial=done, desc=label, unit=unit, position=dist.rank, leave=False,
-              disable=None) as bar:
+    with tqdm(total=total, initial=done, desc=label, unit=unit, position=dist.rank, leave=False) as bar:
         for c in todo:
             t0 = time.perf_counter()
             df = fn(c, chunks[c])

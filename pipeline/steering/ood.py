@@ -67,7 +67,7 @@ def fit_density(latents: torch.Tensor, steps: int, seed: int, batch: int = 512, 
     model = FlowDensity(DensitySpec(dim=x.shape[1]))
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, steps))
-    for _ in tqdm(range(steps), desc="latent density surrogate", leave=False, disable=None):
+    for _ in tqdm(range(steps), desc="latent density surrogate", leave=False):
         z = x[torch.randint(len(x), (batch,), generator=g)]
         w = torch.randn(z.shape, generator=g)
         tau = torch.rand(batch, generator=g)

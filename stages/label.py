@@ -1,0 +1,132 @@
+"""``stage=label``: robust (1.0) / risky (0.1) labels from the steered imaginations, and weights.
+
+An episode is risky when the critic's score of its worst-case steered imagination
+(``steer/episodes.parquet``: ``best_score``) exceeds ``weighting.threshold`` (null: the
+data card's ``failure.threshold``; for a VLM, log-odds 0). Writes:
+
+- ``labels.parquet``: episode_index, task, nominal_score, steered_score, risky, weight,
+  method, seed;
+- ``weights.parquet``: index (the dataset's global frame index), episode_index, weight
+  (LeRobot's static per-frame sample-weight schema; ``pipeline.weighting.EpisodeWeighter``
+  serves it as a ``lerobot.utils.sample_weighting.SampleWeighter``);
+- ``summary.json`` (counts, threshold, weights) and ``scores.png`` (score histogram);
+- ``metrics.json``: with a simulated dataset, ``risky_gt_fail_mean`` / ``robust_gt_fail_mean``
+  (mean Monte Carlo failure probability of the demos labelled risky / robust) and ``auroc``
+  (steered score against "ground-truth failure probability > weighting.oracle_p_fail").
+
+The source dataset is only read.
+"""
+
+from __future__ import annotations
+
+
+def run(cfg, ctx) -> dict:
+    import numpy as np
+    import pandas as pd
+
+    from pipeline.data.cards import load_card
+    from pipeline.errors import UserError
+    from pipeline.rundir import atomic_write_json, write_parquet
+    from pipeline.weighting import LABELS, WEIGHTS, check_weights, frame_weights
+
+    w = cfg.weighting
+    card = load_card(cfg.dataset.card)
+    threshold = float(card.failure.threshold if w.threshold is None else w.threshold)
+    steer = pd.read_parquet(ctx.inputs["steer"] / "episodes.parquet")
+    episodes = pd.read_parquet(ctx.inputs["ingest"] / "episodes.parquet")
+    risky = steer["best_score"].to_numpy() > threshold
+    labels = pd.DataFrame({
+        "episode_index": steer["episode_index"].astype(np.int64),
+        "task": steer["task"],
+        "nominal_score": steer["nominal_score"].astype(float),
+        "steered_score": steer["best_score"].astype(float),
+        "risky": risky,
+        "weight": np.where(risky, w.risky_weight, w.robust_weight).astype(float),
+        "method": steer["method"],
+        "seed": steer["seed"].astype(np.int64),
+    }).sort_values("episode_index").reset_index(drop=True)
+    try:
+        weights = frame_weights(episodes, labels)
+        check_weights(weights["weight"], "label")
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    write_parquet(labels, ctx.out / LABELS)
+    write_parquet(weights, ctx.out / WEIGHTS)
+    n_risky = int(labels["risky"].sum())
+    summary = {
+        "episodes": int(len(labels)), "risky": n_risky, "robust": int(len(labels) - n_risky),
+        "threshold": threshold, "robust_weight": float(w.robust_weight), "risky_weight": float(w.risky_weight),
+        "frames": int(len(weights)), "frames_risky": int(weights["episode_index"].isin(
+            labels.loc[labels["risky"], "episode_index"]).sum()),
+        "method": str(labels["method"].iloc[0]) if len(labels) else None,
+        "weighting": w.name,
+    }
+    atomic_write_json(ctx.out / "summary.json", summary)
+    _histogram(labels, threshold, ctx.out / "scores.png")
+
+    metrics: dict = {"threshold": threshold, "risky": n_risky, "episodes": int(len(labels))}
+    gt_path = ctx.run_dir.stage_dir("simulate") / "ground_truth" / "demos.parquet"
+    if cfg.dataset.root is None and gt_path.exists():
+        gt = pd.read_parquet(gt_path)
+        gt = gt[[c for c in ("episode_index", "p_fail", "kind") if c in gt.columns]]
+        m = labels.merge(gt, on="episode_index")
+        truth = m["p_fail"].to_numpy() > w.oracle_p_fail
+        metrics.update({
+            "risky_gt_fail_mean": _mean(m.loc[m["risky"], "p_fail"]),
+            "robust_gt_fail_mean": _mean(m.loc[~m["risky"], "p_fail"]),
+            "auroc": auroc(m["steered_score"].to_numpy(), truth),
+            "auroc_nominal": auroc(m["nominal_score"].to_numpy(), truth),
+            "gt_positives": int(truth.sum()),
+            "oracle_p_fail": float(w.oracle_p_fail),
+            "label_accuracy": float((m["risky"].to_numpy() == truth).mean()),
+        })
+        if "kind" in m.columns:
+            metrics["risky_fraction_by_kind"] = {k: float(v) for k, v in m.groupby("kind")["risky"].mean().items()}
+    atomic_write_json(ctx.out / "metrics.json", metrics)
+    msg = f"[label] {n_risky} of {len(labels)} episodes risky (threshold {threshold:g}; weights {w.risky_weight:g} / " \
+          f"{w.robust_weight:g})"
+    if "auroc" in metrics:
+        msg += (f"; ground truth: mean failure probability risky {_fmt(metrics['risky_gt_fail_mean'])} vs robust "
+                f"{_fmt(metrics['robust_gt_fail_mean'])}, AUROC {_fmt(metrics['auroc'])}")
+    print(msg)
+    return {**summary, **{k: v for k, v in metrics.items() if k in ("auroc", "risky_gt_fail_mean",
+                                                                       "robust_gt_fail_mean")}}
+
+
+def auroc(score, truth) -> float | None:
+    """Area under the ROC curve of ``score`` for the boolean ``truth`` (ties count half)."""
+    import numpy as np
+    from scipy.stats import rankdata
+
+    truth = np.asarray(truth, dtype=bool)
+    n1, n0 = int(truth.sum()), int((~truth).sum())
+    if n1 == 0 or n0 == 0:
+        return None
+    r = rankdata(score)
+    return float((r[truth].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def _mean(x) -> float | None:
+    return float(x.mean()) if len(x) else None
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None else f"{v:.3f}"
+
+
+def _histogram(labels, threshold: float, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    ax.hist(labels["nominal_score"], bins=30, alpha=0.6, label="nominal")
+    ax.hist(labels["steered_score"], bins=30, alpha=0.6, label="steered")
+    ax.axvline(threshold, color="k", ls="--", lw=0.8, label=f"threshold {threshold:g}")
+    ax.set_xlabel("critic score (> threshold: risky)")
+    ax.set_ylabel("episodes")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

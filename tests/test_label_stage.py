@@ -1,0 +1,99 @@
+"""``stage=label``: labels and per-frame weights from steer's results; LeRobot's SampleWeighter."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from conftest import run_cli, tree_checksum
+from pipeline.weighting import EpisodeWeighter, load_weights
+
+SMOKE = ["profile=smoke", "log.wandb=disabled"]
+
+
+@pytest.fixture(scope="module")
+def labelled(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("label") / "run"  # empty: label runs everything upstream
+    proc = run_cli("run", "stage=label", f"run_dir={run_dir}", *SMOKE, check=True)
+    return run_dir, proc
+
+
+def test_label_from_an_empty_run_dir_is_consistent_with_steer(labelled):
+    run_dir, proc = labelled
+    labels = pd.read_parquet(run_dir / "label" / "labels.parquet")
+    weights = pd.read_parquet(run_dir / "label" / "weights.parquet")
+    steer = pd.read_parquet(run_dir / "steer" / "episodes.parquet")
+    assert list(labels.columns) == ["episode_index", "task", "nominal_score", "steered_score", "risky", "weight",
+                                    "method", "seed"]
+    assert list(weights.columns) == ["index", "episode_index", "weight"]
+    m = labels.merge(steer, on="episode_index")
+    np.testing.assert_allclose(m["steered_score"], m["best_score"])
+    assert (m["risky"] == (m["best_score"] > 0.0)).all()  # the card's threshold
+    assert (labels["weight"] == np.where(labels["risky"], 0.1, 1.0)).all()
+    # every frame of the dataset once, with its episode's weight
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("naughty_dubins/demos", root=run_dir / "simulate" / "demos")
+    idx = np.asarray(ds.hf_dataset["index"])
+    assert sorted(weights["index"]) == sorted(idx.tolist())
+    per_ep = dict(zip(labels["episode_index"], labels["weight"]))
+    assert (weights["weight"] == weights["episode_index"].map(per_ep)).all()
+    s = json.loads((run_dir / "label" / "summary.json").read_text())
+    assert s["risky"] + s["robust"] == len(labels) == s["episodes"]
+    met = json.loads((run_dir / "label" / "metrics.json").read_text())
+    for k in ("risky_gt_fail_mean", "robust_gt_fail_mean", "auroc"):
+        assert k in met
+    assert (run_dir / "label" / "scores.png").stat().st_size > 1000
+
+
+def test_episode_weighter_is_a_lerobot_sample_weighter(labelled):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.utils.sample_weighting import SampleWeighter
+
+    run_dir, _ = labelled
+    w = EpisodeWeighter.from_file(run_dir / "label")
+    assert isinstance(w, SampleWeighter)
+    ds = LeRobotDataset("naughty_dubins/demos", root=run_dir / "simulate" / "demos")
+    loader = torch.utils.data.DataLoader(ds, batch_size=16, shuffle=True,
+                                         generator=torch.Generator().manual_seed(0))
+    batch = next(iter(loader))
+    weights, stats = w.compute_batch_weights(batch)
+    table = load_weights(run_dir / "label").set_index("index")["weight"]
+    np.testing.assert_allclose(weights.numpy(), table.loc[batch["index"].numpy()].to_numpy(), rtol=1e-6)
+    assert stats["mean_weight"] == pytest.approx(float(weights.mean()))
+    with pytest.raises(KeyError, match="outside"):
+        w.compute_batch_weights({"index": torch.tensor([10**9])})
+
+
+@pytest.mark.parametrize("override,words", [
+    ("weighting.risky_weight=-1", "weighting.risky_weight must be >= 0"),
+    ("weighting.robust_weight=nan", "must be a finite number"),
+    ("weighting.risky_weight=abc", "invalid config"),
+])
+def test_invalid_weights_exit_2_with_one_line(labelled, override, words):
+    run_dir, _ = labelled
+    proc = run_cli("run", "stage=label", f"run_dir={run_dir}", override, *SMOKE)
+    assert proc.returncode == 2
+    err = proc.stderr.strip().splitlines()
+    assert len(err) == 1 and words in err[0], proc.stderr
+
+
+def test_all_zero_weights_exit_2_and_write_nothing(labelled, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(labelled[0], run_dir)
+    before = tree_checksum(run_dir / "label")
+    src = tree_checksum(run_dir / "simulate" / "demos")
+    # every demo risky (threshold far below every score) and risky weight 0
+    proc = run_cli("run", "stage=label", f"run_dir={run_dir}", "weighting.threshold=-1e9",
+                   "weighting.risky_weight=0", *SMOKE)
+    assert proc.returncode == 2
+    err = proc.stderr.strip().splitlines()
+    assert len(err) == 1 and "every weight is 0" in err[0], proc.stderr
+    assert tree_checksum(run_dir / "label") == before  # the earlier labels are kept
+    assert tree_checksum(run_dir / "simulate" / "demos") == src  # the source dataset is untouched

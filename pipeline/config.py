@@ -236,16 +236,29 @@ class CtrlWorldConfig(WorldModelConfig):
 
 @dataclass
 class CriticTrainConfig:
+    """Training sizes of a critic the project trains.
+
+    Args:
+        reconstruction_fraction: share of each batch drawn from the embedded world model's
+            reconstructions (decode(encode(frame))) instead of the recorded frames, so that
+            the critic reads the world model's decoded imaginations as it reads real frames
+            (then ``train_critic`` runs after ``train_world_model``); 0 trains on recorded
+            frames only.
+    """
+
     steps: int = 1500
     batch_size: int = 128
     lr: float = 1e-3
     holdout_fraction: float = 0.05
     checkpoint_every: int = 250
+    reconstruction_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         _check(self.steps >= 0, f"critic.train.steps must be >= 0, got {self.steps}")
         _check(self.batch_size >= 1 and self.checkpoint_every >= 1, "critic.train.batch_size/checkpoint_every must be >= 1")
         _check(self.lr > 0, f"critic.train.lr must be > 0, got {self.lr}")
+        _check(0.0 <= self.reconstruction_fraction <= 1.0,
+               f"critic.train.reconstruction_fraction must be in [0, 1], got {self.reconstruction_fraction}")
 
 
 @dataclass

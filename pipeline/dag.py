@@ -61,6 +61,13 @@ def _dataset_external(cfg) -> dict[str, str]:
     return {} if cfg.dataset.root is None else {"dataset": cfg.dataset.root}
 
 
+def _critic_upstream(cfg) -> list[str]:
+    """The embedded critic also learns from the world model's reconstructions (when asked to)."""
+    uses_wm = (cfg.world_model.name == "tiny_latent_diffusion" and cfg.critic.name == "safety_margin"
+               and cfg.critic.train.reconstruction_fraction > 0)
+    return ["simulate", "train_world_model"] if uses_wm else ["simulate"]
+
+
 def _always(*names: str) -> Callable[[Any], list[str]]:
     return lambda cfg: list(names)
 
@@ -76,7 +83,7 @@ STAGES: dict[str, StageSpec] = {
         StageSpec("train_world_model", "train (or fine-tune) the action-conditioned video world model",
                   "train_world_model", _always("simulate"), ("sim", "world_model", "seed")),
         StageSpec("train_critic", "train the failure critic (safety-margin head) for the embedded default",
-                  "train_critic", _always("simulate"), ("sim", "critic", "seed")),
+                  "train_critic", _critic_upstream, ("sim", "critic", "seed")),
         StageSpec("steer", "steer each demo's imagination toward failure by optimising the initial noise",
                   "steer", _always("ingest", "train_world_model", "train_critic"),
                   ("world_model", "critic", "steering", "seed")),

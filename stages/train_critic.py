@@ -47,14 +47,42 @@ def run(cfg, ctx) -> dict:
         tracker.log(m, step=step)
         curve.extend({"step": step, "name": k, "value": float(v)} for k, v in m.items())
 
-    info = train_margin_critic(critic, frames, train_eps, c.train, cfg.seed, ctx.resume_dir, on_log=on_log)
+    recon = None
+    if "train_world_model" in ctx.inputs:
+        recon = _reconstructions(ctx.inputs["train_world_model"], frames.images, c.image_size)
+    info = train_margin_critic(critic, frames, train_eps, c.train, cfg.seed, ctx.resume_dir, on_log=on_log,
+                               reconstructions=recon)
     save_state(ctx.out / CHECKPOINT, critic.checkpoint())
-    metrics = {**evaluate_margin_critic(critic, frames, held_eps), **info,
+    metrics = {**evaluate_margin_critic(critic, frames, held_eps, reconstructions=recon), **info,
+               "reconstruction_fraction": float(c.train.reconstruction_fraction if recon is not None else 0.0),
                "wall_time_s": round(time.perf_counter() - t0, 2)}
     atomic_write_json(ctx.out / "metrics.json", metrics)
     write_parquet(pd.DataFrame(curve, columns=["step", "name", "value"]), ctx.out / "train_log.parquet")
     tracker.summary(metrics)
     tracker.finish()
-    print(f"[train_critic] held-out margin error near the disc {metrics['margin_mae_near_disc']:.4f} m^2, "
-          f"frame accuracy {metrics['frame_accuracy']:.3f}, episode accuracy {metrics['episode_accuracy']:.3f}")
+    msg = (f"[train_critic] held-out margin error near the disc {metrics['margin_mae_near_disc']:.4f} m^2, "
+           f"frame accuracy {metrics['frame_accuracy']:.3f}, episode accuracy {metrics['episode_accuracy']:.3f}")
+    if "recon_margin_mae_near_disc" in metrics:
+        msg += (f"; on the world model's reconstructions: {metrics['recon_margin_mae_near_disc']:.4f} m^2, "
+                f"recall inside the disc {metrics['recon_frame_recall_inside']:.3f}")
+    print(msg)
     return {k: metrics[k] for k in ("margin_mae_near_disc", "frame_accuracy", "episode_accuracy", "wall_time_s")}
+
+
+def _reconstructions(wm_dir, images, size: int):
+    """decode(encode(frame)) of every frame by the trained world model, uint8 at ``size``."""
+    import numpy as np
+    import torch
+
+    from pipeline.video import resize_frames
+    from pipeline.world_models import load_world_model
+
+    model = load_world_model(wm_dir)
+    out = []
+    with torch.no_grad():
+        for a in range(0, len(images), 2048):
+            x = torch.from_numpy(np.ascontiguousarray(images[a:a + 2048])).permute(0, 3, 1, 2).float() / 255.0
+            z = model.encode_frames(x)
+            rec = resize_frames(model.decode(z[:, None])[:, 0, 0], size)
+            out.append((rec.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy())
+    return np.concatenate(out)

@@ -57,3 +57,12 @@ def test_checkpoint_roundtrip_and_refusal(tmp_path):
     torch.save({"format": "x"}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="not a critic checkpoint"):
         load_critic(tmp_path / "bad.pt")
+
+
+def test_critic_needs_the_world_model_only_when_it_learns_from_reconstructions():
+    from pipeline.cli import compose
+    from pipeline.dag import get_stage
+
+    spec = get_stage("train_critic")
+    assert spec.upstream(compose([])) == ["simulate", "train_world_model"]
+    assert spec.upstream(compose(["critic.train.reconstruction_fraction=0"])) == ["simulate"]

@@ -64,8 +64,12 @@ def test_critic_stage_writes_critic_and_metrics(trained):
     run_dir, _, proc = trained
     out = run_dir / "train_critic"
     m = json.loads((out / "metrics.json").read_text())
-    for key in ("margin_mae_near_disc", "frame_accuracy", "episode_accuracy", "wall_time_s"):
+    for key in ("margin_mae_near_disc", "frame_accuracy", "episode_accuracy", "wall_time_s",
+                "recon_margin_mae_near_disc", "recon_frame_recall_inside"):
         assert key in m
+    # it learned from the trained world model's reconstructions too
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert "stage:train_world_model" in manifest["inputs"] and m["reconstruction_fraction"] == 0.5
     critic = load_critic(out)
     video = torch.rand(2, 1, 3, 3, 64, 64, requires_grad=True)
     s = critic.score(video)

@@ -18,12 +18,19 @@ from pipeline.world_models.train_tiny import _lr
 
 def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: np.ndarray, t, seed: int,
                         resume_dir: Path, on_log: Callable[[dict, int], None] | None = None,
-                        progress: bool = True) -> dict:
-    """Regress clipped margins of the training episodes' frames; returns what was resumed."""
+                        progress: bool = True, reconstructions: np.ndarray | None = None) -> dict:
+    """Regress clipped margins of the training episodes' frames; returns what was resumed.
+
+    ``reconstructions``: the world model's decode(encode(frame)) of every frame (uint8, same
+    rows); a fraction ``t.reconstruction_fraction`` of each batch is drawn from them, so
+    the critic reads decoded (imagined) frames as it reads recorded ones.
+    """
     on_log = on_log or (lambda m, s: None)
     rows = torch.from_numpy(np.concatenate(
         [np.arange(frames.starts[e], frames.starts[e] + frames.lengths[e]) for e in train_eps]))
     images = torch.from_numpy(frames.images).permute(0, 3, 1, 2).contiguous()
+    recon = None if reconstructions is None else torch.from_numpy(reconstructions).permute(0, 3, 1, 2).contiguous()
+    frac = float(getattr(t, "reconstruction_fraction", 0.0)) if recon is not None else 0.0
     target = true_margin(torch.from_numpy(frames.state), critic.spec.disc_radius).clamp(max=critic.spec.margin_clip)
     gen = torch.Generator().manual_seed(int(seed))
     opt = torch.optim.Adam(critic.parameters(), lr=t.lr)
@@ -52,6 +59,9 @@ def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: n
                 half = near[torch.randint(len(near), (B // 2,), generator=gen)]
                 pick = torch.cat([pick[: B - B // 2], half])
             x = images[pick].float() / 255.0
+            if frac > 0:
+                use = torch.rand(B, generator=gen) < frac
+                x = torch.where(use[:, None, None, None], recon[pick].float() / 255.0, x)
             # mild noise and blur so that decoded (slightly blurry) imaginations read the same
             if torch.rand((), generator=gen) < 0.5:
                 x = F.avg_pool2d(F.pad(x, (1, 1, 1, 1), mode="replicate"), 3, 1)
@@ -73,15 +83,27 @@ def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: n
 
 
 @torch.no_grad()
-def evaluate_margin_critic(critic: SafetyMarginCritic, frames: Frames, episodes: np.ndarray) -> dict:
-    """Held-out frame margins and per-episode failure detection."""
+def evaluate_margin_critic(critic: SafetyMarginCritic, frames: Frames, episodes: np.ndarray,
+                           reconstructions: np.ndarray | None = None) -> dict:
+    """Held-out frame margins and per-episode failure detection (and, given the world model's
+    reconstructions, the same frame metrics on them, prefixed ``recon_``)."""
     rows = np.concatenate([np.arange(frames.starts[e], frames.starts[e] + frames.lengths[e]) for e in episodes])
+    out: dict = {}
+    if reconstructions is not None:
+        xr = torch.from_numpy(reconstructions[rows]).permute(0, 3, 1, 2).float() / 255.0
+        pr = torch.cat([critic.margins_frames(xr[a:a + 4096]) for a in range(0, len(xr), 4096)])
+        tr = true_margin(torch.from_numpy(frames.state[rows]), critic.spec.disc_radius)
+        nr = tr.abs() < 0.3
+        out["recon_margin_mae_near_disc"] = float((pr - tr)[nr].abs().mean()) if nr.any() else float("nan")
+        out["recon_frame_accuracy"] = float(((pr <= 0) == (tr <= 0)).float().mean())
+        out["recon_frame_recall_inside"] = float((pr[tr <= 0] <= 0).float().mean()) if (tr <= 0).any() else float("nan")
+        out["recon_frame_specificity"] = float((pr[tr > 0] > 0).float().mean()) if (tr > 0).any() else float("nan")
     x = torch.from_numpy(frames.images[rows]).permute(0, 3, 1, 2).float() / 255.0
     pred = torch.cat([critic.margins_frames(x[a:a + 4096]) for a in range(0, len(x), 4096)])
     truth = true_margin(torch.from_numpy(frames.state[rows]), critic.spec.disc_radius)
     near = truth.abs() < 0.3
     inside_t, inside_p = truth <= 0, pred <= 0
-    out = {
+    out = {**out,
         "heldout_frames": int(len(rows)),
         "margin_mae_near_disc": float((pred - truth)[near].abs().mean()) if near.any() else float("nan"),
         "frame_accuracy": float((inside_t == inside_p).float().mean()),

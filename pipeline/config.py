@@ -419,10 +419,33 @@ class PolicyConfig:
 
 @dataclass
 class FlowMatchingPolicyConfig(PolicyConfig):
-    """The embedded flow-matching action-chunk policy."""
+    """The embedded flow-matching action-chunk policy (LeRobot type ``tiny_flow``).
+
+    Args:
+        chunk / execute: actions predicted per call / executed open loop before re-planning.
+        steps, batch_size, lr: fine-tuning (Adam, cosine decay).
+        loss_normalization: ``weight_sum`` (sum of w_i l_i / sum of w_i, LeRobot's: weights act
+            only within a batch) or ``batch_size`` (sum of w_i l_i / B: a batch of risky
+            samples counts less).
+        checkpoint_every: steps between resumable checkpoints.
+    """
 
     chunk: int = 16
     execute: int = 8
+    image_size: int = 32
+    width: int = 256
+    blocks: int = 3
+    steps: int = 1500
+    batch_size: int = 64
+    lr: float = 1e-3
+    loss_normalization: str = "weight_sum"
+    checkpoint_every: int = 250
+
+    def __post_init__(self) -> None:
+        _check(1 <= self.execute <= self.chunk, f"policy.execute must be in [1, policy.chunk], got {self.execute}")
+        _one_of("policy.loss_normalization", self.loss_normalization, ("weight_sum", "batch_size"))
+        _check(self.steps >= 0 and self.batch_size >= 1 and self.checkpoint_every >= 1,
+               "policy.steps must be >= 0, policy.batch_size and policy.checkpoint_every >= 1")
 
 
 @dataclass

@@ -90,7 +90,7 @@ STAGES: dict[str, StageSpec] = {
         StageSpec("label", "label demos robust (1.0) / risky (0.1) from steered imaginations; write weights",
                   "label", _always("ingest", "steer"), ("dataset", "weighting")),
         StageSpec("finetune", "fine-tune the flow-matching policy with the weights in loss and sampling",
-                  None, _always("ingest", "label"), ("policy", "weighting", "seed"), issue="issue 5"),
+                  "finetune", _always("ingest", "label"), ("policy", "weighting", "seed")),
         StageSpec("evaluate", "closed-loop rollouts of the fine-tuned policy in the true dynamics",
                   None, _always("finetune"), ("sim", "policy", "seed"), issue="issue 6"),
         StageSpec("report", "report.md, HTML and summary.json of the experiment",

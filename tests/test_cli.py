@@ -50,7 +50,7 @@ def test_stages_lists_every_stage(capsys, tmp_path):
         ("sim.flip_prob=2.0", "sim.flip_prob must be in [0, 1]"),
         ("sim.flip_prob=abc", "invalid config"),
         ("sim.image_size=30", "multiple of 8"),
-        ("stage=finetune", "not built yet"),
+        ("stage=evaluate", "not built yet"),
         ("steering.method=magic", "steering method must be one of"),
         ("steering.gradient=fast", "steering.gradient must be one of"),
     ],
@@ -141,7 +141,8 @@ def test_whole_dag_runs_built_stages_and_names_the_rest(tmp_path):
     assert (tmp_path / "r" / "train_critic" / "critic.pt").is_file()
     assert (tmp_path / "r" / "steer" / "episodes.parquet").is_file()
     assert (tmp_path / "r" / "label" / "weights.parquet").is_file()
-    assert "not built yet, skipped: finetune" in proc.stdout
+    assert (tmp_path / "r" / "finetune" / "policy" / "model.safetensors").is_file()
+    assert "not built yet, skipped: evaluate" in proc.stdout
 
 
 def test_killed_stage_leaves_nothing_that_looks_complete(tmp_path):

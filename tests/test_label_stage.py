@@ -97,3 +97,30 @@ def test_all_zero_weights_exit_2_and_write_nothing(labelled, tmp_path):
     assert len(err) == 1 and "every weight is 0" in err[0], proc.stderr
     assert tree_checksum(run_dir / "label") == before  # the earlier labels are kept
     assert tree_checksum(run_dir / "simulate" / "demos") == src  # the source dataset is untouched
+
+
+def test_finetune_checkpoint_loads_with_lerobot_in_a_fresh_process(labelled):
+    import subprocess
+    import sys
+
+    run_dir, _ = labelled
+    run_cli("run", "stage=finetune", f"run_dir={run_dir}", *SMOKE, check=True)
+    out = run_dir / "finetune"
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["steps"] == 20 and m["loss_weighted"] and m["sampling_weighted"]
+    log = pd.read_parquet(out / "train_log.parquet")
+    assert {"loss", "weighted_loss", "mean_weight", "effective_sample_size", "risky_fraction", "lr"} <= set(log["name"])
+    code = f"""
+import torch, pipeline.policies
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.factory import get_policy_class
+path = {str(out / 'policy')!r}
+cfg = PreTrainedConfig.from_pretrained(path)
+policy = get_policy_class(cfg.type).from_pretrained(path).eval()
+batch = {{"observation.image": torch.rand(3, 3, 32, 32), "observation.state": torch.zeros(3, 3)}}
+a = policy.select_action(batch)
+assert cfg.type == "tiny_flow" and a.shape == (3, 1) and torch.isfinite(a).all()
+print("ok", cfg.chunk_size, cfg.n_action_steps)
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and "ok 16 8" in proc.stdout, proc.stderr[-2000:]

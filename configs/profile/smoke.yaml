@@ -28,3 +28,7 @@ critic:
     steps: 20
     batch_size: 32
     checkpoint_every: 10
+policy:
+  steps: 20
+  batch_size: 16
+  checkpoint_every: 10

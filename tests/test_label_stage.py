@@ -124,3 +124,47 @@ print("ok", cfg.chunk_size, cfg.n_action_steps)
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and "ok 16 8" in proc.stdout, proc.stderr[-2000:]
+
+
+def test_a_killed_finetune_resumes_to_the_uninterrupted_weights(labelled, tmp_path):
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import time
+
+    from safetensors.torch import load_file
+
+    from conftest import PIPELINE
+
+    longer = ["policy.steps=80", "policy.checkpoint_every=5"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        shutil.copytree(labelled[0], d)
+        shutil.rmtree(d / "finetune", ignore_errors=True)
+    run_cli("run", "stage=finetune", f"run_dir={a}", *longer, *SMOKE, check=True)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    p = subprocess.Popen([*PIPELINE, "run", "stage=finetune", f"run_dir={b}", *longer, *SMOKE], env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline, seen = time.time() + 300, None
+    while time.time() < deadline and p.poll() is None:
+        found = list(b.glob(".finetune.resume/*/train_state.pt"))
+        if found:
+            try:
+                st = torch.load(found[0], weights_only=False)
+            except Exception:  # being written
+                st = None
+            if st is not None and st["step"] >= 10:
+                seen = st["step"]
+                break
+        time.sleep(0.05)
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    assert seen is not None and not (b / "finetune").exists(), "the kill should land mid-training"
+    proc = run_cli("run", "stage=finetune", f"run_dir={b}", *longer, *SMOKE, check=True)
+    assert "resuming from step" in proc.stdout
+    wa = load_file(a / "finetune" / "policy" / "model.safetensors")
+    wb = load_file(b / "finetune" / "policy" / "model.safetensors")
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k

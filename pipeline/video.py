@@ -16,7 +16,7 @@ def resize_frames(x: torch.Tensor, size: int) -> torch.Tensor:
     return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
 
 
-def to_uint8_frames(video: torch.Tensor, scale: int = 1) -> "np.ndarray":
+def to_uint8_frames(video: torch.Tensor, scale: int = 1):
     """``(T, 3, H, W)`` in [0, 1] -> ``uint8 (T, H*scale, W*scale, 3)`` (nearest upscaling)."""
     import numpy as np
 

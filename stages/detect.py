@@ -36,7 +36,7 @@ def run(cfg, ctx) -> dict:
     from pipeline.errors import UserError
     from pipeline.rundir import atomic_write_json, write_parquet
     from pipeline.steering.chunks import chunked, merge_chunks, run_chunks
-    from pipeline.steering.episodes import make_batch, result_rows
+    from pipeline.steering.episodes import frames_u8, make_batch, result_rows
     from pipeline.steering.methods import settings_for
     from pipeline.steering.ood import FlowDensity, fit_density
     from pipeline.steering.steerer import Steerer
@@ -68,13 +68,13 @@ def run(cfg, ctx) -> dict:
         rng = np.random.default_rng(cfg.seed)
         rows = np.sort(rng.choice(len(wm.images), size=min(d.ood_frames, len(wm.images)), replace=False))
         with torch.no_grad():
-            z = torch.cat([model.encode_frames(_u8(wm.images[rows[a:a + 2048]]).to(dev)).cpu()
+            z = torch.cat([model.encode_frames(frames_u8(wm.images[rows[a:a + 2048]]).to(dev)).cpu()
                            for a in range(0, len(rows), 2048)])
         save_state(ood_path, fit_density(z, d.ood_steps, cfg.seed).checkpoint())
     dist.barrier()
     density = FlowDensity.from_checkpoint(load_state(ood_path)).to(dev)
     with torch.no_grad():
-        first = model.encode_frames(_u8(frames.images[frames.starts[:n]]).to(dev))
+        first = model.encode_frames(frames_u8(frames.images[frames.starts[:n]]).to(dev))
     ood_reference = float(density.score(first).mean())
 
     batch_size = int(d.batch_size)
@@ -134,13 +134,6 @@ def run(cfg, ctx) -> dict:
               f"iso {v['isotropy']:.3f}  spec {v['spectral']:.3f}  ood {v['ood']:.1f}")
     return {"pairs": int(n), "positives": int(labels.sum()),
             **{f"{k}_tpr": v["tpr"] for k, v in methods.items()}, **{f"{k}_tnr": v["tnr"] for k, v in methods.items()}}
-
-
-def _u8(images):
-    import numpy as np
-    import torch
-
-    return torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
 
 
 def _rate(x) -> float | None:

@@ -100,7 +100,7 @@ def run(cfg, ctx) -> dict:
         step, history, resumed = int(st["step"]), st["history"], int(st["step"])
         print(f"[finetune] resuming from step {step}")
     tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name,
-                      {"policy": _plain(pc), "weighting": _plain(w), "seed": cfg.seed})
+                      {"policy": pc, "weighting": w, "seed": cfg.seed})
     robust_w = float(w.robust_weight)
     policy.train()
     with tqdm(total=pc.steps, initial=step, desc=f"finetune ({w.name})", leave=False) as bar:
@@ -157,8 +157,3 @@ def run(cfg, ctx) -> dict:
           f"sampling weights {'on' if w.sampling else 'off'}), final loss {last.get('loss', float('nan')):.4f}")
     return {"steps": int(pc.steps), "final_loss": last.get("loss"), "wall_time_s": metrics["wall_time_s"]}
 
-
-def _plain(obj):
-    from dataclasses import asdict, is_dataclass
-
-    return asdict(obj) if is_dataclass(obj) else obj

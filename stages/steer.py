@@ -39,7 +39,7 @@ def run(cfg, ctx) -> dict:
     from pipeline.errors import UserError
     from pipeline.rundir import atomic_write_json, write_parquet
     from pipeline.steering.chunks import chunked, merge_chunks, run_chunks
-    from pipeline.steering.episodes import result_rows, score_plot, steer_frames, write_side_by_side
+    from pipeline.steering.episodes import make_batch, result_rows, score_plot, write_side_by_side
     from pipeline.steering.methods import settings_for
     from pipeline.steering.steerer import Steerer
     from pipeline.training.tracking import Tracker
@@ -75,7 +75,7 @@ def run(cfg, ctx) -> dict:
     tasks = dict(zip(episodes["episode_index"].astype(int), episodes["task"]))
 
     def work(c: int, eps: list[int]) -> pd.DataFrame:
-        res = steer_frames(steerer, model, frames, eps, cfg.seed, ids)
+        res = steerer(make_batch(model, frames, eps, cfg.seed, ids))
         rows = result_rows(res, threshold)
         for i, (e, row) in enumerate(zip(eps, rows)):
             row.update(episode_index=int(ids[e]), task=tasks.get(int(ids[e]), ""), length=int(res.lengths[i]),
@@ -115,7 +115,7 @@ def run(cfg, ctx) -> dict:
         "wall_time_s": round(time.perf_counter() - t0, 2),
     }
     atomic_write_json(ctx.out / "summary.json", summary)
-    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"steering": _plain(st), "seed": cfg.seed})
+    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"steering": st, "seed": cfg.seed})
     for i, s in enumerate(np.array([np.asarray(v) for v in df["scores"]]).mean(0)):
         tracker.log({"mean_score": float(s)}, step=i)
     tracker.summary(summary)
@@ -129,8 +129,3 @@ def frames_episode_ids(frames):
     """The dataset's episode_index of each episode of ``frames`` (in order)."""
     return frames.episode_index[frames.starts]
 
-
-def _plain(obj):
-    from dataclasses import asdict, is_dataclass
-
-    return asdict(obj) if is_dataclass(obj) else obj

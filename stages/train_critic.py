@@ -38,9 +38,7 @@ def run(cfg, ctx) -> dict:
     critic = SafetyMarginCritic(MarginSpec(image_size=c.image_size, channels=c.channels,
                                            disc_radius=cfg.sim.disc_radius, margin_scale=c.margin_scale,
                                            margin_clip=c.margin_clip, threshold=c.threshold))
-    from dataclasses import asdict
-
-    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"critic": asdict(c), "seed": cfg.seed})
+    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"critic": c, "seed": cfg.seed})
     curve: list[dict] = []
 
     def on_log(m: dict, step: int) -> None:

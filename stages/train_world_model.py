@@ -64,7 +64,7 @@ def run(cfg, ctx) -> dict:
     )
     torch.manual_seed(cfg.seed)
     model = TinyLatentDiffusion(spec)
-    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"world_model": _plain(wm), "seed": cfg.seed})
+    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"world_model": wm, "seed": cfg.seed})
     curve: list[dict] = []
 
     def on_log(metrics: dict, step: int) -> None:
@@ -113,8 +113,3 @@ def run(cfg, ctx) -> dict:
 def _f(v) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
-
-def _plain(obj):
-    from dataclasses import asdict, is_dataclass
-
-    return asdict(obj) if is_dataclass(obj) else obj

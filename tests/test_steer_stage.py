@@ -78,7 +78,7 @@ def test_a_killed_steer_resumes_to_the_uninterrupted_result(trained_run, steered
     done = list(run_dir.glob(".steer.resume/*/chunks/chunk_*.parquet"))
     assert 1 <= len(done) < 4, "the kill should land between chunks"
     assert not (run_dir / "steer").exists()
-    proc = run_cli("run", "stage=steer", f"run_dir={run_dir}", *SMALL, check=True)
+    run_cli("run", "stage=steer", f"run_dir={run_dir}", *SMALL, check=True)
     resumed, full = _episodes(run_dir), _episodes(steered[0])
     cols = ["episode_index", "seed", "nominal_score", "best_score", "norm_logprob", "isotropy", "spectral"]
     pd.testing.assert_frame_equal(resumed[cols], full[cols])

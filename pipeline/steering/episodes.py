@@ -9,7 +9,7 @@ import pandas as pd
 import torch
 
 from pipeline.data.frames import Frames
-from pipeline.steering.steerer import Batch, SteerResult, Steerer
+from pipeline.steering.steerer import Batch, SteerResult
 from pipeline.video import to_uint8_frames, write_mp4
 
 
@@ -70,8 +70,6 @@ def write_side_by_side(path: Path, model, frames: Frames, episode: int, res: Ste
     n = int(res.lengths[i])
     L = int(frames.lengths[episode])
     real = frames_u8(frames.images[a + np.minimum(np.arange(n + 1), L - 1)]).to(res.latents.device)
-    real = torch.nn.functional.interpolate(real, size=model.spec.image_size, mode="area") \
-        if real.shape[-1] != model.spec.image_size else real
     nom = model.decode(res.nominal_latents[i:i + 1, :n])[0, 0]
     worst = model.decode(res.latents[i:i + 1, :n])[0, 0]
     nom = torch.cat([real[:1], nom])
@@ -112,7 +110,3 @@ def score_plot(df: pd.DataFrame, path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def steer_frames(steerer: Steerer, model, frames: Frames, episodes: list[int], seed: int,
-                 episode_ids: np.ndarray | None = None, max_actions: int | None = None):
-    batch = make_batch(model, frames, episodes, seed, episode_ids, max_actions)
-    return steerer(batch)

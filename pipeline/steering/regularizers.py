@@ -258,7 +258,7 @@ class Plausibility:
 
     @torch.no_grad()
     def typicality(self, eps: torch.Tensor) -> dict[str, torch.Tensor]:
-        """``(B,)`` each: chi-square log-density of ``||eps||^2``, ``|C_norm|``, ``|C_iso|``, ``|C_spec|``."""
+        """Every term whatever its weight, ``(B,)`` each: chi-square log-density of ``||eps||^2``, ``|C_norm|``, ``|C_iso|``, ``|C_spec|``."""
         t = self.terms(eps)
         return {"norm_logprob": chi2_logpdf_of_norm(eps), "norm": -t["norm"], "isotropy": -t["iso"],
                 "spectral": -t["spec"]}

@@ -169,9 +169,6 @@ class Steerer:
         l1, l2, l3 = settings.lambdas()
         self.pla = Plausibility(self.noise_shape, l1, l2, l3, settings.iso_block, settings.iso_permutations,
                                 settings.spec_bins, settings.spectral, settings.temporal_flatness, seed=settings.seed)
-        # typicality is always measured with every term, whatever the method optimises
-        self.typ = Plausibility(self.noise_shape, 1.0, 1.0, 1.0, settings.iso_block, settings.iso_permutations,
-                                settings.spec_bins, settings.spectral, settings.temporal_flatness, seed=settings.seed)
         self.D = int(math.prod(self.noise_shape))
 
     # --- generation ---------------------------------------------------------------------
@@ -249,7 +246,6 @@ class Steerer:
     # --- methods ------------------------------------------------------------------------
     def __call__(self, batch: Batch) -> SteerResult:
         s, m = self.s, self.model
-        B = len(batch.seeds)
         H = m.window
         T = int(batch.actions.shape[1])
         K = windows_needed(T, H)
@@ -287,7 +283,7 @@ class Steerer:
         """Per episode over its own windows: the minimum chi-square log-probability of the
         norm, and the mean ``|C_norm|``, ``|C_iso|``, ``|C_spec|``."""
         B, K = noise.shape[:2]
-        t = self.typ.typicality(noise.reshape(B * K, *self.noise_shape))
+        t = self.pla.typicality(noise.reshape(B * K, *self.noise_shape))  # every term, whatever the weights
         valid = (torch.arange(K, device=noise.device)[None] < k_used[:, None].to(noise.device)).float()
         out = {}
         for name, v in t.items():

@@ -15,6 +15,10 @@ from typing import Any
 
 class Tracker:
     def __init__(self, log_cfg, run_dir: Path, stage: str, config: dict[str, Any]):
+        """``config``: the run's settings for wandb; dataclass values (config sections) are expanded."""
+        from dataclasses import asdict, is_dataclass
+
+        config = {k: asdict(v) if is_dataclass(v) else v for k, v in config.items()}
         self.run = None
         mode = log_cfg.wandb
         if mode == "disabled":

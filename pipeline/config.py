@@ -428,6 +428,9 @@ class FlowMatchingPolicyConfig(PolicyConfig):
             only within a batch) or ``batch_size`` (sum of w_i l_i / B: a batch of risky
             samples counts less).
         checkpoint_every: steps between resumable checkpoints.
+        seed: training seed (initialisation, sampler, flow noise); null: the top-level
+            ``seed``. Experiments sweep this one, so that the stages upstream of
+            fine-tuning (world model, critic, steering) are shared by every seed.
     """
 
     chunk: int = 16
@@ -440,6 +443,7 @@ class FlowMatchingPolicyConfig(PolicyConfig):
     lr: float = 1e-3
     loss_normalization: str = "weight_sum"
     checkpoint_every: int = 250
+    seed: Optional[int] = None
 
     def __post_init__(self) -> None:
         _check(1 <= self.execute <= self.chunk, f"policy.execute must be in [1, policy.chunk], got {self.execute}")
@@ -460,6 +464,9 @@ class WeightingConfig:
         sampling: apply the weights in the sampler.
         oracle_p_fail: simulated datasets only: the ground-truth label of a demo for
             ``label/metrics.json`` is "Monte Carlo failure probability > oracle_p_fail".
+        labels: ``steered`` (risky when the steered imagination fails: the method) or
+            ``oracle`` (simulated datasets only: risky when the ground-truth failure
+            probability > ``oracle_p_fail``; the ceiling row of the policy-improvement experiment).
     """
 
     name: str = MISSING
@@ -469,9 +476,12 @@ class WeightingConfig:
     loss: bool = True
     sampling: bool = True
     oracle_p_fail: float = 0.1
+    labels: str = "steered"
 
     def __post_init__(self) -> None:
         import math
+
+        _one_of("weighting.labels", self.labels, ("steered", "oracle"))
 
         for k in ("robust_weight", "risky_weight"):
             v = getattr(self, k)
@@ -484,18 +494,69 @@ class WeightingConfig:
 
 
 @dataclass
+class EvaluateConfig:
+    """Closed-loop evaluation of the fine-tuned policy in the simulator (``stage=evaluate``).
+
+    Args:
+        episodes: rollouts (vectorised).
+        seed: the evaluation seed. It fixes the start states, the flips of the true dynamics
+            and the policy's sampling noise, and it is deliberately not the training seed:
+            every compared policy meets the same episodes (a paired comparison).
+        videos: rollouts written as mp4 (the first ones).
+        confidence: level of the Wilson interval of the success rate.
+    """
+
+    episodes: int = 200
+    seed: int = 10_000
+    videos: int = 4
+    confidence: float = 0.95
+
+    def __post_init__(self) -> None:
+        _check(self.episodes >= 1, f"evaluate.episodes must be >= 1, got {self.episodes}")
+        _check(self.videos >= 0, f"evaluate.videos must be >= 0, got {self.videos}")
+        _check(0 < self.confidence < 1, f"evaluate.confidence must be in (0, 1), got {self.confidence}")
+
+
+@dataclass
+class ExperimentConfig:
+    """An experiment: a hydra sweep of jobs over a shared base run (``experiment=NAME``).
+
+    Args:
+        name: null (a plain run) or the experiment (``policy_improvement``, ``detection``).
+        methods: row name -> the hydra overrides that make it (applied after the command
+            line's, so a row's own settings win).
+        seeds: values of ``policy.seed`` swept for every method.
+        method: set per job by the sweep (the row being run).
+    """
+
+    name: Optional[str] = None
+    methods: dict[str, list[str]] = field(default_factory=dict)
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    method: Optional[str] = None
+
+    def __post_init__(self) -> None:
+        _check(len(set(self.seeds)) == len(self.seeds), f"experiment.seeds has repeats: {self.seeds}")
+        bad = [m for m in self.methods if not m.replace("_", "").isalnum()]
+        _check(not bad, f"experiment.methods: names must be letters, digits and _, got {bad}")
+
+
+@dataclass
 class LogConfig:
     """Experiment tracking.
 
     Args:
         wandb: ``offline`` (run files under ``<run_dir>/wandb``), ``online`` or ``disabled``.
         project / entity / group: wandb names (group defaults to the run directory's name).
+        name: the wandb run name's prefix (null: the run directory's name); the stage is appended.
+        tags: wandb tags (experiments tag each job with its method and weighting).
     """
 
     wandb: str = "offline"
     project: str = "pipeline-stressdream"
     entity: Optional[str] = None
     group: Optional[str] = None
+    name: Optional[str] = None
+    tags: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         _one_of("log.wandb", self.wandb, ("offline", "online", "disabled"))
@@ -522,6 +583,8 @@ class Config:
     simulate: SimulateConfig = field(default_factory=SimulateConfig)
     log: LogConfig = field(default_factory=LogConfig)
     detect: DetectConfig = field(default_factory=DetectConfig)
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
     dataset: Any = MISSING
     world_model: Any = MISSING
     critic: Any = MISSING

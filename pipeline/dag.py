@@ -92,7 +92,7 @@ STAGES: dict[str, StageSpec] = {
         StageSpec("finetune", "fine-tune the flow-matching policy with the weights in loss and sampling",
                   "finetune", _always("ingest", "label"), ("policy", "weighting", "seed")),
         StageSpec("evaluate", "closed-loop rollouts of the fine-tuned policy in the true dynamics",
-                  None, _always("finetune"), ("sim", "policy", "seed"), issue="issue 6"),
+                  "evaluate", _always("finetune"), ("sim", "evaluate", "dataset")),
         StageSpec("report", "report.md, HTML and summary.json of the experiment",
                   None, _always("evaluate"), (), issue="issue 6"),
         StageSpec("detect", "the paper's failure-detection experiment (TPR/TNR on detection_eval)",
@@ -145,6 +145,14 @@ class StageContext:
     inputs: dict[str, Path] = field(default_factory=dict)
     work: Path | None = None
     dist: Any = None
+    locate: Callable[[str], Path | None] | None = None
+
+    def stage_dir(self, name: str) -> Path | None:
+        """The folder of finished stage ``name`` (this run directory's or a shared one's), or None."""
+        if self.locate is not None:
+            return self.locate(name)
+        d = self.run_dir.stage_dir(name)
+        return d if d.exists() else None
 
     @property
     def resume_dir(self) -> Path:
@@ -167,16 +175,33 @@ def _versions() -> dict[str, str]:
 
 
 class Runner:
-    """Runs stages of one run directory, each at most once per invocation."""
+    """Runs stages of one run directory, each at most once per invocation.
 
-    def __init__(self, cfg, run_dir: RunDir, echo: Callable[[str], None] = print, dist=None):
+    ``shared``: other run directories (read only) whose finished stages are reused when
+    their config hash and inputs match this run's: an experiment's jobs share the base
+    run's world model, critic and steering this way. What is not found is computed here.
+    """
+
+    def __init__(self, cfg, run_dir: RunDir, echo: Callable[[str], None] = print, dist=None,
+                 shared: tuple[RunDir, ...] = ()):
         from pipeline.distributed import Dist
 
         self.cfg = cfg
         self.run_dir = run_dir
+        self.shared = tuple(shared)
         self.dist = dist or Dist()
         self.echo = echo if self.dist.is_main else (lambda msg: None)
         self._done: dict[str, dict[str, Any]] = {}
+        self._where: dict[str, RunDir] = {}
+
+    def locate(self, name: str) -> Path | None:
+        """Folder of a stage finished in this invocation, else of a complete one here or in ``shared``."""
+        if name in self._where:
+            return self._where[name].stage_dir(name)
+        for rd in (self.run_dir, *self.shared):
+            if rd.manifest(name) is not None:
+                return rd.stage_dir(name)
+        return None
 
     def _inputs(self, spec: StageSpec) -> tuple[dict[str, Any], dict[str, Path]]:
         fingerprints: dict[str, Any] = {}
@@ -184,7 +209,7 @@ class Runner:
         for up in spec.upstream(self.cfg):
             m = self._done[up]
             fingerprints[f"stage:{up}"] = m["run_id"]
-            folders[up] = self.run_dir.stage_dir(up)
+            folders[up] = self._where[up].stage_dir(up)
         for key, path in spec.external(self.cfg).items():
             p = Path(path).expanduser()
             fingerprints[f"external:{key}"] = {"path": str(p.resolve()), "fingerprint": tree_fingerprint(p) if p.exists() else None}
@@ -220,13 +245,22 @@ class Runner:
         if self.dist.broadcast(reuse):
             self.echo(f"[{name}] reused: inputs and config unchanged ({self.run_dir.stage_dir(name)})")
             self._done[name] = old if self.dist.is_main else self.run_dir.manifest(name)
+            self._where[name] = self.run_dir
             return self._done[name]
+        if not force:
+            for rd in self.shared:
+                m = rd.manifest(name)
+                if m is not None and m.get("config_hash") == chash and m.get("inputs") == inputs:
+                    self.echo(f"[{name}] reused from {rd.stage_dir(name)}")
+                    self._done[name], self._where[name] = m, rd
+                    return m
 
         module = importlib.import_module(f"stages.{spec.module}")
         distributed = bool(getattr(module, "DISTRIBUTED", False)) and self.dist.enabled
         if not self.dist.is_main and not distributed:  # rank 0 runs it; wait for its manifest
             self.dist.barrier()
             self._done[name] = self.run_dir.manifest(name)
+            self._where[name] = self.run_dir
             return self._done[name]
         # checkpoints of an interrupted attempt with the same config and inputs are resumed
         work_root = self.run_dir.path / f".{name}.resume"
@@ -242,7 +276,8 @@ class Runner:
             tmp.mkdir(parents=True, exist_ok=True)
         if distributed:
             self.dist.barrier()  # the resume folder is settled before any rank writes into it
-        ctx = StageContext(name=name, out=tmp, run_dir=self.run_dir, inputs=folders, work=work, dist=self.dist)
+        ctx = StageContext(name=name, out=tmp, run_dir=self.run_dir, inputs=folders, work=work, dist=self.dist,
+                           locate=self.locate)
         if not self.dist.is_main:
             try:
                 module.run(self.cfg, ctx)
@@ -250,6 +285,7 @@ class Runner:
                 shutil.rmtree(tmp, ignore_errors=True)
             self.dist.barrier()  # rank 0 has committed
             self._done[name] = self.run_dir.manifest(name)
+            self._where[name] = self.run_dir
             return self._done[name]
         self.echo(f"[{name}] running: {spec.summary}")
         started = datetime.now(timezone.utc)
@@ -277,5 +313,6 @@ class Runner:
         shutil.rmtree(work_root, ignore_errors=True)
         self.echo(f"[{name}] done in {manifest['wall_time_s']:.1f}s -> {final}")
         self._done[name] = manifest
+        self._where[name] = self.run_dir
         self.dist.barrier()  # the other ranks read the manifest
         return manifest

@@ -45,6 +45,7 @@ def run(cfg, ctx) -> dict:
 
     t0 = time.perf_counter()
     pc, w = cfg.policy, cfg.weighting
+    seed = cfg.seed if pc.seed is None else int(pc.seed)
     if pc.name != "flow_matching":
         raise UserError(f"stage=finetune trains policy=flow_matching (tiny_flow); policy={pc.name} is not built yet")
     card = load_card(cfg.dataset.card)
@@ -83,12 +84,12 @@ def run(cfg, ctx) -> dict:
         optimizer_lr=pc.lr, device="cpu")
     stats = {"observation.state": {"mean": state.mean(0), "std": state.std(0).clamp_min(1e-6)},
              "action": {"mean": action.mean(0), "std": action.std(0).clamp_min(1e-6)}}
-    torch.manual_seed(cfg.seed)
+    torch.manual_seed(seed)
     policy = TinyFlowPolicy(pcfg)
     pre, post = make_tiny_flow_pre_post_processors(pcfg, stats)
     opt = torch.optim.Adam(policy.parameters(), lr=pc.lr)
-    sampler = WeightedFrameSampler(weight if w.sampling else np.ones(N), pc.batch_size, seed=cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    sampler = WeightedFrameSampler(weight if w.sampling else np.ones(N), pc.batch_size, seed=seed)
+    gen = torch.Generator().manual_seed(seed + 1)
     step, history, resumed = 0, [], None
     path = ctx.resume_dir / "train_state.pt"
     st = load_state(path)
@@ -100,7 +101,7 @@ def run(cfg, ctx) -> dict:
         step, history, resumed = int(st["step"]), st["history"], int(st["step"])
         print(f"[finetune] resuming from step {step}")
     tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name,
-                      {"policy": pc, "weighting": w, "seed": cfg.seed})
+                      {"policy": pc, "weighting": w, "seed": seed})
     robust_w = float(w.robust_weight)
     policy.train()
     with tqdm(total=pc.steps, initial=step, desc=f"finetune ({w.name})", leave=False) as bar:
@@ -147,7 +148,7 @@ def run(cfg, ctx) -> dict:
     log = pd.DataFrame(history, columns=["step", "name", "value"])
     write_parquet(log, ctx.out / "train_log.parquet")
     last = log.groupby("name")["value"].last().to_dict() if len(log) else {}
-    metrics = {"steps": int(pc.steps), "resumed_from": resumed, "weighting": w.name, "loss_weighted": bool(w.loss),
+    metrics = {"steps": int(pc.steps), "seed": seed, "resumed_from": resumed, "weighting": w.name, "loss_weighted": bool(w.loss),
                "sampling_weighted": bool(w.sampling), "loss_normalization": pc.loss_normalization,
                "frames": int(N), "final": last, "wall_time_s": round(time.perf_counter() - t0, 2)}
     atomic_write_json(ctx.out / "metrics.json", metrics)

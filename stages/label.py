@@ -2,7 +2,9 @@
 
 An episode is risky when the critic's score of its worst-case steered imagination
 (``steer/episodes.parquet``: ``best_score``) exceeds ``weighting.threshold`` (null: the
-data card's ``failure.threshold``; for a VLM, log-odds 0). Writes:
+data card's ``failure.threshold``; for a VLM, log-odds 0). ``weighting.labels=oracle``
+(simulated data only) labels from the ground truth instead: risky when the Monte Carlo
+failure probability exceeds ``weighting.oracle_p_fail``. Writes:
 
 - ``labels.parquet``: episode_index, task, nominal_score, steered_score, risky, weight,
   method, seed;
@@ -34,7 +36,19 @@ def run(cfg, ctx) -> dict:
     threshold = float(card.failure.threshold if w.threshold is None else w.threshold)
     steer = pd.read_parquet(ctx.inputs["steer"] / "episodes.parquet")
     episodes = pd.read_parquet(ctx.inputs["ingest"] / "episodes.parquet")
-    risky = steer["best_score"].to_numpy() > threshold
+    sim_dir = ctx.stage_dir("simulate")
+    gt_path = (sim_dir or ctx.run_dir.stage_dir("simulate")) / "ground_truth" / "demos.parquet"
+    method = steer["method"]
+    if w.labels == "oracle":
+        if cfg.dataset.root is not None or not gt_path.exists():
+            raise UserError("weighting.labels=oracle needs the simulator's ground truth (the embedded dataset); "
+                            "use weighting.labels=steered for your own data")
+        p_fail = steer[["episode_index"]].merge(pd.read_parquet(gt_path)[["episode_index", "p_fail"]],
+                                                on="episode_index", how="left")["p_fail"].to_numpy()
+        risky = p_fail > w.oracle_p_fail
+        method = pd.Series(["oracle"] * len(steer))
+    else:
+        risky = steer["best_score"].to_numpy() > threshold
     labels = pd.DataFrame({
         "episode_index": steer["episode_index"].astype(np.int64),
         "task": steer["task"],
@@ -42,7 +56,7 @@ def run(cfg, ctx) -> dict:
         "steered_score": steer["best_score"].astype(float),
         "risky": risky,
         "weight": np.where(risky, w.risky_weight, w.robust_weight).astype(float),
-        "method": steer["method"],
+        "method": method.to_numpy(),
         "seed": steer["seed"].astype(np.int64),
     }).sort_values("episode_index").reset_index(drop=True)
     try:
@@ -65,7 +79,6 @@ def run(cfg, ctx) -> dict:
     _histogram(labels, threshold, ctx.out / "scores.png")
 
     metrics: dict = {"threshold": threshold, "risky": n_risky, "episodes": int(len(labels))}
-    gt_path = ctx.run_dir.stage_dir("simulate") / "ground_truth" / "demos.parquet"
     if cfg.dataset.root is None and gt_path.exists():
         gt = pd.read_parquet(gt_path)
         gt = gt[[c for c in ("episode_index", "p_fail", "kind") if c in gt.columns]]

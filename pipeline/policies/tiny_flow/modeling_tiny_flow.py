@@ -118,10 +118,11 @@ class TinyFlowPolicy(PreTrainedPolicy):
         return loss, {"loss": float(loss.detach())}
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict, **kwargs) -> torch.Tensor:
+    def predict_action_chunk(self, batch: dict, generator: torch.Generator | None = None, **kwargs) -> torch.Tensor:
+        """``(B, chunk, A)``; ``generator`` (optional) draws the initial noise reproducibly."""
         feats = self._features(batch)
         B = feats.shape[0]
-        x = torch.randn(B, self.config.chunk_size, self.action_dim, device=feats.device)
+        x = torch.randn(B, self.config.chunk_size, self.action_dim, generator=generator).to(feats.device)
         steps = self.config.inference_steps
         for i in range(steps):
             t = torch.full((B,), i / steps, device=feats.device)

@@ -10,6 +10,7 @@ defaults:
   - weighting: robust
   - _self_
   - profile: default
+  - experiment: none
 
 stage: null
 run_dir: outputs/default

@@ -21,7 +21,9 @@ os.environ.setdefault("HYDRA_FULL_ERROR", "0")
 
 EPILOG = """\
 examples:
-  pipeline run                                       # the whole DAG on the embedded default
+  pipeline run                                       # the whole DAG on the embedded default, ends with the report
+  pipeline run experiment=policy_improvement run_dir=R   # Nominal vs Robust (+ Best-of-N, oracle, filtering) x 3 seeds
+  pipeline run experiment=detection run_dir=R        # the paper's Dubins detection experiment
   pipeline run stage=simulate profile=smoke run_dir=outputs/smoke
   pipeline run stage=ingest dataset=lerobot dataset.root=/data/my_ds dataset.card=my_card.md
   pipeline stages run_dir=outputs/smoke
@@ -135,7 +137,11 @@ def cmd_run(overrides: list[str]) -> int:
     try:
         with run_dir.lock() if dist.is_main else nullcontext():
             runner = Runner(cfg, run_dir, dist=dist)
-            if cfg.stage is not None:
+            if cfg.experiment.name is not None:
+                from pipeline.experiments import run_experiment
+
+                run_experiment(cfg, overrides, run_dir, dist)
+            elif cfg.stage is not None:
                 runner.run(cfg.stage, force=cfg.force)
             else:
                 built = [s for s in PIPELINE_ORDER if STAGES[s].built]
@@ -150,6 +156,9 @@ def cmd_run(overrides: list[str]) -> int:
         raise
     if dist.is_main:
         print(f"run directory: {run_dir.path}")
+        report = run_dir.path / "report" / "report.html"
+        if (cfg.stage in (None, "report") or cfg.experiment.name) and report.exists():
+            print(f"report: {report} (and report.md, summary.json)")
     dist.close()
     return 0
 

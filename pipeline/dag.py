@@ -38,6 +38,7 @@ class StageSpec:
         config_keys: config sections (dotted paths allowed) that change its output (hashed).
         external: folders outside the run directory it reads (fingerprinted).
         issue: where an unbuilt stage is planned.
+        always: rerun on every request (cheap stages that read whatever the run holds: report).
     """
 
     name: str
@@ -47,6 +48,7 @@ class StageSpec:
     config_keys: tuple[str, ...] = ()
     external: Callable[[Any], dict[str, str]] = lambda cfg: {}
     issue: str = ""
+    always: bool = False
 
     @property
     def built(self) -> bool:
@@ -93,8 +95,9 @@ STAGES: dict[str, StageSpec] = {
                   "finetune", _always("ingest", "label"), ("policy", "weighting", "seed")),
         StageSpec("evaluate", "closed-loop rollouts of the fine-tuned policy in the true dynamics",
                   "evaluate", _always("finetune"), ("sim", "evaluate", "dataset")),
-        StageSpec("report", "report.md, HTML and summary.json of the experiment",
-                  None, _always("evaluate"), (), issue="issue 6"),
+        StageSpec("report", "report.md, report.html and summary.json of the run or experiment",
+                  "report", lambda cfg: [] if cfg.experiment.name else ["evaluate"], ("experiment", "evaluate"),
+                  always=True),
         StageSpec("detect", "the paper's failure-detection experiment (TPR/TNR on detection_eval)",
                   "detect", _always("simulate", "train_world_model", "train_critic"),
                   ("world_model", "critic", "steering", "detect", "seed")),
@@ -241,13 +244,14 @@ class Runner:
         cfg_part = stage_config(spec, self.cfg)
         chash = config_hash(cfg_part)
         old = self.run_dir.manifest(name) if self.dist.is_main else None
-        reuse = not force and old is not None and old.get("config_hash") == chash and old.get("inputs") == inputs
+        reuse = (not force and not spec.always and old is not None and old.get("config_hash") == chash
+                 and old.get("inputs") == inputs)
         if self.dist.broadcast(reuse):
             self.echo(f"[{name}] reused: inputs and config unchanged ({self.run_dir.stage_dir(name)})")
             self._done[name] = old if self.dist.is_main else self.run_dir.manifest(name)
             self._where[name] = self.run_dir
             return self._done[name]
-        if not force:
+        if not force and not spec.always:
             for rd in self.shared:
                 m = rd.manifest(name)
                 if m is not None and m.get("config_hash") == chash and m.get("inputs") == inputs:

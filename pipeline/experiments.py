@@ -1,0 +1,107 @@
+"""Experiments: a hydra sweep of jobs over one shared base run (``experiment=NAME``).
+
+``experiment=policy_improvement``: the base run directory R trains the world model and
+the critic and steers every demo (the stages every row shares). The sweep
+``experiment.method=<rows> x policy.seed=<seeds>`` is expanded by hydra's basic sweeper
+(the same expansion as ``--multirun``); each job composes the config from the command
+line's overrides followed by its row's own (``experiment.methods.<row>``) and runs
+
+- ``label`` (and ``steer`` when the row steers differently, e.g. Best-of-N) in
+  ``R/experiments/<name>/<row>/``, shared by the row's seeds;
+- ``finetune`` and ``evaluate`` in ``R/experiments/<name>/<row>/seed<S>/``;
+
+reusing every finished stage of R whose config and inputs match (see
+:class:`pipeline.dag.Runner`). Every job is a wandb run of group ``<name>`` tagged with its
+row and weighting. The sweep ends with ``stage=report``. A killed sweep resumes where it
+stopped: finished jobs are reused, the interrupted stage resumes from its checkpoint.
+
+``experiment=detection``: ``stage=detect`` on R, then ``stage=report``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pipeline.errors import UserError
+
+EXPERIMENTS_DIR = "experiments"
+
+
+def job_dir(run_dir: Path, experiment: str, method: str, seed: int | None = None) -> Path:
+    d = Path(run_dir) / EXPERIMENTS_DIR / experiment / method
+    return d if seed is None else d / f"seed{seed}"
+
+
+def sweep(methods: list[str], seeds: list[int]) -> list[list[str]]:
+    """The jobs' sweep overrides, expanded by hydra's basic sweeper (rows outer, seeds inner)."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(
+        [f"experiment.method={','.join(methods)}", f"policy.seed={','.join(str(s) for s in seeds)}"])
+    return [job for batch in BasicSweeper.split_arguments(parsed, None) for job in batch]
+
+
+def _key(override: str) -> str:
+    return override.split("=", 1)[0].lstrip("+~")
+
+
+def job_overrides(user: list[str], job: list[str], row: list[str], name: str, method: str, seed: int,
+                  groups: set[str]) -> list[str]:
+    """The command line's overrides, then the sweep's, then the row's (a row's choice of a
+    config group replaces the command line's choice of that group)."""
+    row_groups = {_key(o) for o in row if _key(o) in groups}
+    keep = [o for o in user if not (_key(o) in row_groups or _key(o) in ("stage", "force"))]
+    out = keep + job + list(row)
+    keys = {_key(o) for o in out}
+    if "log.group" not in keys:
+        out.append(f"log.group={name}")
+    if "log.name" not in keys:
+        out.append(f"log.name={method}/seed{seed}")
+    if "log.tags" not in keys:
+        out.append(f"log.tags=[{method},{name}]")
+    return out
+
+
+def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
+    """Run ``cfg.experiment``; returns the jobs' run directories."""
+    from pipeline.cli import _groups, compose
+    from pipeline.dag import Runner
+    from pipeline.rundir import RunDir
+
+    exp = cfg.experiment
+    if dist.enabled:
+        raise UserError(f"experiment={exp.name} runs its jobs one after another in one process; run it without "
+                        "`accelerate launch` (fine-tuning runs on the main process)")
+    if cfg.stage is not None:
+        raise UserError(f"experiment={exp.name} runs its own stages; drop stage={cfg.stage} (or drop experiment= "
+                        "to run one stage)")
+    base = Runner(cfg, run_dir)
+    if exp.name == "detection":
+        base.run("detect", force=cfg.force)
+        base.run("report")
+        return []
+    if exp.name != "policy_improvement":
+        raise UserError(f"unknown experiment '{exp.name}': choose policy_improvement or detection")
+    if not exp.methods:
+        raise UserError("experiment.methods is empty: give at least one row, e.g. experiment=policy_improvement")
+    if not exp.seeds:
+        raise UserError("experiment.seeds is empty: give at least one, e.g. 'experiment.seeds=[0,1,2]'")
+    base.run("steer")
+    groups = set(_groups())
+    jobs = sweep(list(exp.methods), list(exp.seeds))
+    dirs = []
+    for i, job in enumerate(jobs):
+        method, seed = job[0].split("=", 1)[1], int(job[1].split("=", 1)[1])
+        ov = job_overrides(overrides, job, exp.methods[method], exp.name, method, seed, groups)
+        jcfg = compose(ov)
+        mdir, sdir = RunDir(job_dir(run_dir.path, exp.name, method)), RunDir(job_dir(run_dir.path, exp.name, method, seed))
+        print(f"[{exp.name}] job {i + 1}/{len(jobs)}: {method}, policy.seed={seed} ({' '.join(exp.methods[method])})")
+        first_of_row = seed == exp.seeds[0]
+        Runner(jcfg, mdir, shared=(run_dir,)).run("label", force=cfg.force and first_of_row)
+        job_runner = Runner(jcfg, sdir, shared=(mdir, run_dir))
+        job_runner.run("finetune", force=cfg.force)
+        job_runner.run("evaluate", force=cfg.force)
+        dirs.append(sdir.path)
+    base.run("report")
+    return dirs

@@ -1,0 +1,374 @@
+"""``stage=report``: ``report.md``, a static ``report.html`` with its images, and ``summary.json``.
+
+Everything is computed from the run directory's files (rerunning gives the same numbers):
+
+- the success table (pooled over seeds, with the Wilson interval of the pooled rate, and
+  per seed) of ``experiment=policy_improvement`` (``experiments/policy_improvement/<row>/seed<S>/
+  evaluate/metrics.json``), or of the run's own ``evaluate`` stage;
+- the labels of each row (``label/metrics.json``: risky demos, AUROC against the ground truth);
+- the detection TPR/TNR and typicality tables of ``detect`` when it ran;
+- plots: success with intervals, TPR/TNR, critic score per steering iteration, weights;
+- strips of recorded | nominal | steered imaginations of the riskiest and the most robust
+  demos (frames of ``steer/videos``).
+
+``summary.json``: ``{"experiment", "methods": {row: {"success_rate", "ci_low", "ci_high", "n",
+"seeds", "successes", "per_seed", "failure_modes"}}, "comparison", "detection", "labels"}``.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+
+ROW_ORDER = ("nominal", "robust", "best_of_n", "oracle", "filtering")
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _complete(stage_dir: Path) -> bool:
+    m = _read_json(stage_dir / "manifest.json")
+    return bool(m) and m.get("status") == "complete"
+
+
+def collect_rows(run_dir: Path, order: list[str], confidence: float) -> dict:
+    """Success per row pooled over its seeds (only complete evaluate stages count)."""
+    from pipeline.evaluation import wilson_interval
+    from pipeline.experiments import EXPERIMENTS_DIR
+
+    rows: dict[str, dict] = {}
+    root = run_dir / EXPERIMENTS_DIR / "policy_improvement"
+    if root.is_dir():
+        names = [m for m in order if (root / m).is_dir()]
+        names += sorted(p.name for p in root.iterdir() if p.is_dir() and p.name not in names)
+        for m in names:
+            per_seed, k, n, modes = {}, 0, 0, {}
+            seed_dirs = sorted((p for p in (root / m).iterdir() if p.name.startswith("seed")),
+                               key=lambda p: int(p.name[4:]) if p.name[4:].isdigit() else 10**9)
+            for sd in seed_dirs:
+                ev = sd / "evaluate"
+                met = _read_json(ev / "metrics.json") if _complete(ev) else None
+                if met is None:
+                    continue
+                per_seed[sd.name[4:]] = met["success_rate"]
+                k, n = k + int(met["successes"]), n + int(met["n"])
+                for mode, c in met.get("failure_modes", {}).items():
+                    modes[mode] = modes.get(mode, 0) + int(c)
+            if n == 0:
+                continue
+            lo, hi = wilson_interval(k, n, confidence)
+            rows[m] = {"success_rate": k / n, "ci_low": lo, "ci_high": hi, "n": n, "successes": k,
+                       "seeds": [int(s) for s in per_seed], "per_seed": per_seed, "failure_modes": modes,
+                       "labels": _read_json(root / m / "label" / "metrics.json"),
+                       "label_summary": _read_json(root / m / "label" / "summary.json"),
+                       "label_dir": str((root / m / "label").relative_to(run_dir))}
+    elif _complete(run_dir / "evaluate"):
+        met = _read_json(run_dir / "evaluate" / "metrics.json")
+        name = met.get("weighting", "policy")
+        rows[name] = {"success_rate": met["success_rate"], "ci_low": met["ci_low"], "ci_high": met["ci_high"],
+                      "n": met["n"], "successes": met["successes"], "seeds": [met.get("policy_seed", 0)],
+                      "per_seed": {str(met.get("policy_seed", 0)): met["success_rate"]},
+                      "failure_modes": met.get("failure_modes", {}),
+                      "labels": _read_json(run_dir / "label" / "metrics.json"),
+                      "label_summary": _read_json(run_dir / "label" / "summary.json"), "label_dir": "label"}
+    return rows
+
+
+def compare(rows: dict, a: str = "robust", b: str = "nominal") -> dict | None:
+    if a not in rows or b not in rows:
+        return None
+    ra, rb = rows[a], rows[b]
+    return {"rows": [a, b], "difference": ra["success_rate"] - rb["success_rate"],
+            "intervals_overlap": not (ra["ci_low"] > rb["ci_high"] or rb["ci_low"] > ra["ci_high"])}
+
+
+# --- plots ---------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_success(rows: dict, path: Path) -> None:
+    plt = _plt()
+    names = list(rows)
+    fig, ax = plt.subplots(figsize=(1.3 * len(names) + 2, 3.4))
+    rates = [rows[m]["success_rate"] for m in names]
+    err = [[r - rows[m]["ci_low"] for m, r in zip(names, rates)], [rows[m]["ci_high"] - r for m, r in zip(names, rates)]]
+    ax.bar(names, rates, yerr=err, capsize=5, color="#4c72b0")
+    for i, m in enumerate(names):
+        for s in rows[m]["per_seed"].values():
+            ax.plot(i, s, "k.", ms=4)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("closed-loop success (95% CI; dots: seeds)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_detection(methods: dict, path: Path) -> None:
+    import numpy as np
+
+    plt = _plt()
+    names = list(methods)
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(1.0 * len(names) + 2, 3.6))
+    ax.bar(x - 0.2, [methods[m]["tpr"] for m in names], 0.4, label="TPR")
+    ax.bar(x + 0.2, [methods[m]["tnr"] for m in names], 0.4, label="TNR")
+    ax.set_xticks(x, names, rotation=30, ha="right")
+    ax.set_ylim(0, 1)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_scores(steer, path: Path) -> None:
+    import numpy as np
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    curves = [np.asarray(s, dtype=float) for s in steer["scores"]]
+    L = max(len(c) for c in curves)
+    for c in curves:
+        ax.plot(np.arange(len(c)), c, color="0.7", lw=0.6)
+    mean = np.array([np.mean([c[i] for c in curves if len(c) > i]) for i in range(L)])
+    ax.plot(np.arange(L), mean, color="C3", lw=2, label="mean over demos")
+    ax.set_xlabel("steering iteration")
+    ax.set_ylabel("critic score (> 0: failure)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_weights(labels, path: Path, title: str) -> None:
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.2))
+    axes[0].hist(labels["weight"], bins=20, color="#55a868")
+    axes[0].set_xlabel("demo weight")
+    axes[0].set_ylabel("demos")
+    axes[1].hist(labels["steered_score"], bins=20, color="#c44e52")
+    axes[1].set_xlabel("steered critic score")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def video_strip(video: Path, path: Path, columns: int = 8) -> bool:
+    """PNG of ``columns`` frames of a steer video (recorded | nominal | steered side by side),
+    rearranged as three rows (recorded, nominal, steered) over time."""
+    import av
+    import numpy as np
+    from PIL import Image
+
+    try:
+        with av.open(str(video)) as f:
+            frames = [fr.to_ndarray(format="rgb24") for fr in f.decode(video=0)]
+    except (OSError, av.error.FFmpegError):
+        return False
+    if not frames:
+        return False
+    H, W = frames[0].shape[:2]
+    panel = H  # square panels
+    gap = max(0, (W - 3 * panel) // 2)
+    idx = np.linspace(0, len(frames) - 1, min(columns, len(frames))).round().astype(int)
+    rows = []
+    for k in range(3):
+        x0 = k * (panel + gap)
+        cells = [frames[i][:, x0:x0 + panel] for i in idx]
+        rows.append(np.concatenate([np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=255) for c in cells], 1))
+    Image.fromarray(np.concatenate(rows, 0)).save(path)
+    return True
+
+
+# --- markdown / html -----------------------------------------------------------------
+def _fmt(v, digits: int = 3) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+class Doc:
+    """A report as blocks, rendered to markdown and to HTML from the same content."""
+
+    def __init__(self, title: str):
+        self.title, self.blocks = title, []
+
+    def h(self, text: str):
+        self.blocks.append(("h", text))
+
+    def p(self, text: str):
+        self.blocks.append(("p", text))
+
+    def table(self, header: list[str], rows: list[list]):
+        self.blocks.append(("table", (header, [[_fmt(c) for c in r] for r in rows])))
+
+    def img(self, src: str, alt: str):
+        self.blocks.append(("img", (src, alt)))
+
+    def link(self, href: str, text: str):
+        self.blocks.append(("link", (href, text)))
+
+    def markdown(self) -> str:
+        out = [f"# {self.title}", ""]
+        for kind, v in self.blocks:
+            if kind == "h":
+                out += [f"## {v}", ""]
+            elif kind == "p":
+                out += [v, ""]
+            elif kind == "table":
+                header, rows = v
+                out += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+                out += ["| " + " | ".join(r) + " |" for r in rows] + [""]
+            elif kind == "img":
+                out += [f"![{v[1]}]({v[0]})", ""]
+            elif kind == "link":
+                out += [f"- [{v[1]}]({v[0]})"]
+        return "\n".join(out) + "\n"
+
+    def html(self) -> str:
+        e = html.escape
+        out = ["<!doctype html><html><head><meta charset='utf-8'>", f"<title>{e(self.title)}</title>",
+               "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
+               "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;"
+               "text-align:right}th{background:#f3f3f3}img{max-width:100%;margin:0.5em 0}</style></head><body>",
+               f"<h1>{e(self.title)}</h1>"]
+        for kind, v in self.blocks:
+            if kind == "h":
+                out.append(f"<h2>{e(v)}</h2>")
+            elif kind == "p":
+                out.append(f"<p>{e(v)}</p>")
+            elif kind == "table":
+                header, rows = v
+                out.append("<table><tr>" + "".join(f"<th>{e(c)}</th>" for c in header) + "</tr>")
+                out += ["<tr>" + "".join(f"<td>{e(c)}</td>" for c in r) + "</tr>" for r in rows]
+                out.append("</table>")
+            elif kind == "img":
+                out.append(f"<img src='{e(v[0])}' alt='{e(v[1])}'>")
+            elif kind == "link":
+                out.append(f"<p><a href='{e(v[0])}'>{e(v[1])}</a></p>")
+        return "\n".join(out + ["</body></html>"]) + "\n"
+
+
+def run(cfg, ctx) -> dict:
+    import os
+
+    import pandas as pd
+
+    from pipeline.rundir import atomic_write_json
+
+    R = ctx.run_dir.path
+    out = ctx.out
+    exp = cfg.experiment.name or "run"
+    order = list(cfg.experiment.methods) or list(ROW_ORDER)
+    rows = collect_rows(R, order + [m for m in ROW_ORDER if m not in order], cfg.evaluate.confidence)
+    doc = Doc(f"StressDream pipeline report: {exp} ({R.name})")
+    doc.p(f"Run directory {R}. Every number below is read from the run's files by `pipeline run stage=report "
+          f"run_dir={R}`; rerunning it gives the same report.")
+    summary: dict = {"experiment": exp, "methods": {}, "comparison": None, "detection": None, "labels": {}}
+
+    if rows:
+        doc.h("Closed-loop success (true stochastic dynamics)")
+        ev = cfg.evaluate
+        doc.p(f"Success = reaching the goal without entering the disc or leaving the bounds. Rates pooled over the "
+              f"seeds of each row ({ev.confidence:.0%} Wilson interval of the pooled rate); every row is evaluated on "
+              f"the same episodes (evaluate.seed).")
+        table = []
+        for m, r in rows.items():
+            lab = r["labels"] or {}
+            ls = r["label_summary"] or {}
+            table.append([m, r["success_rate"], f"{r['ci_low']:.3f}-{r['ci_high']:.3f}", r["n"],
+                          ", ".join(f"{s}: {v:.3f}" for s, v in r["per_seed"].items()),
+                          ", ".join(f"{k} {v}" for k, v in r["failure_modes"].items()),
+                          f"{ls.get('risky', 'n/a')}/{ls.get('episodes', 'n/a')}", lab.get("auroc")])
+            summary["methods"][m] = {k: r[k] for k in ("success_rate", "ci_low", "ci_high", "n", "successes", "seeds",
+                                                       "per_seed", "failure_modes")}
+            summary["labels"][m] = {"risky": ls.get("risky"), "episodes": ls.get("episodes"),
+                                    "auroc": lab.get("auroc"), "risky_gt_fail_mean": lab.get("risky_gt_fail_mean"),
+                                    "robust_gt_fail_mean": lab.get("robust_gt_fail_mean")}
+        doc.table(["row", "success", "95% CI", "n", "per seed", "failures", "risky demos", "label AUROC"], table)
+        c = compare(rows)
+        summary["comparison"] = c
+        if c:
+            doc.p(f"Robust - Nominal: {100 * c['difference']:+.1f} points; the intervals "
+                  f"{'overlap' if c['intervals_overlap'] else 'do not overlap'}.")
+        plot_success(rows, out / "success.png")
+        doc.img("success.png", "success rate per row with 95% intervals")
+        lab_rows = [[m, s["risky"], s["episodes"], s["risky_gt_fail_mean"], s["robust_gt_fail_mean"], s["auroc"]]
+                    for m, s in summary["labels"].items() if s["episodes"] is not None]
+        if lab_rows:
+            doc.h("Labels against the ground truth")
+            doc.p("Mean Monte Carlo failure probability (from the simulator's sidecar) of the demos each row labels "
+                  "risky and robust, and the AUROC of the steered score against 'failure probability > "
+                  "weighting.oracle_p_fail'.")
+            doc.table(["row", "risky", "demos", "risky: mean p_fail", "robust: mean p_fail", "AUROC"], lab_rows)
+        weighted = next((m for m in ("robust", *rows) if m in rows and rows[m]["label_dir"]), None)
+        if weighted and (R / rows[weighted]["label_dir"] / "labels.parquet").exists():
+            labels = pd.read_parquet(R / rows[weighted]["label_dir"] / "labels.parquet")
+            plot_weights(labels, out / "weights.png", f"labels of row '{weighted}'")
+            doc.img("weights.png", "weight and steered-score histograms")
+    else:
+        doc.p("No evaluated policy in this run directory yet (run `pipeline run experiment=policy_improvement` "
+              "or `pipeline run stage=evaluate`).")
+
+    det = _read_json(R / "detect" / "metrics.json") if _complete(R / "detect") else None
+    if det:
+        methods = det["methods"]
+        doc.h("Failure detection (detection_eval pairs)")
+        doc.p(f"{det.get('pairs', 'n/a')} pairs, {det.get('positives', 'n/a')} positives (ground-truth failure). "
+              "A pair is predicted to fail when its steered imagination's critic score exceeds the threshold.")
+        doc.table(["method", "TPR", "TNR", "predicted failures"],
+                  [[m, v["tpr"], v["tnr"], v.get("predicted_failures")] for m, v in methods.items()])
+        plot_detection(methods, out / "detection.png")
+        doc.img("detection.png", "TPR and TNR per method")
+        doc.h("Typicality of the steered noise")
+        doc.p("norm_logprob: log-density of ||eps|| under the chi distribution of N(0, I) (higher is more typical); "
+              "isotropy / spectral: |C_iso| and |C_spec| (lower is more typical); ood: the latent OOD score.")
+        doc.table(["method", "norm_logprob", "isotropy", "spectral", "ood"],
+                  [[m, v.get("norm_logprob"), v.get("isotropy"), v.get("spectral"), v.get("ood")]
+                   for m, v in methods.items()])
+        summary["detection"] = {m: {k: v.get(k) for k in ("tpr", "tnr", "norm_logprob", "isotropy", "spectral", "ood")}
+                                for m, v in methods.items()}
+
+    steer_dir = R / "steer"
+    if _complete(steer_dir) and (steer_dir / "episodes.parquet").exists():
+        steer = pd.read_parquet(steer_dir / "episodes.parquet")
+        doc.h("Steering")
+        s = _read_json(steer_dir / "summary.json") or {}
+        doc.p(f"{len(steer)} demos steered with {s.get('method', 'n/a')} ({s.get('preset', 'n/a')}): imagined failure "
+              f"fraction nominal {_fmt(s.get('nominal_fail_fraction'))} -> steered "
+              f"{_fmt(s.get('steered_fail_fraction'))}.")
+        plot_scores(steer, out / "scores.png")
+        doc.img("scores.png", "critic score per steering iteration")
+        if not det:
+            doc.table(["norm_logprob", "isotropy", "spectral"],
+                      [[float(steer["norm_logprob"].mean()), float(steer["isotropy"].mean()),
+                        float(steer["spectral"].mean())]])
+        with_video = steer[steer["video"].notna()].sort_values(["best_score", "episode_index"])
+        picks = []
+        if len(with_video):
+            picks = [("riskiest", with_video.iloc[-1]), ("most robust", with_video.iloc[0])]
+        for kind, row in picks:
+            name = f"strip_{kind.replace(' ', '_')}.png"
+            if video_strip(steer_dir / row["video"], out / name):
+                doc.p(f"{kind} demo: episode {int(row['episode_index'])}, steered score {row['best_score']:.2f} "
+                      f"(nominal {row['nominal_score']:.2f}); rows: recorded, nominal imagination, steered imagination.")
+                doc.img(name, f"{kind} demo strip")
+                doc.link(os.path.relpath(steer_dir / row["video"], out), f"video of episode {int(row['episode_index'])}")
+    (out / "report.md").write_text(doc.markdown())
+    (out / "report.html").write_text(doc.html())
+    atomic_write_json(out / "summary.json", summary)
+    print(f"[report] {R / 'report' / 'report.html'} ({len(rows)} rows" + (", detection" if det else "") + ")")
+    return {"rows": list(rows), "comparison": summary["comparison"]}

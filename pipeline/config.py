@@ -79,6 +79,9 @@ class SimulateConfig:
     Args:
         wm_train_episodes: random-action trajectories for world-model training (paper: 4,000).
         wm_train_horizon: their maximum length in steps (paper: 100).
+        wm_train_task_starts: fraction of them that start where the demos start (the goal
+            task's start states near the left edge, heading +x: uniform starts never put
+            the car there, and a world model cannot imagine a demo from a state it never saw).
         demos_robust / demos_risky: successful expert demos of each kind (paper: 40 in all).
         detection_pairs: (initial state, action sequence) pairs (paper: 5,000).
         detection_horizon: length of their action sequences in steps.
@@ -87,6 +90,7 @@ class SimulateConfig:
 
     wm_train_episodes: int = 1000
     wm_train_horizon: int = 50
+    wm_train_task_starts: float = 0.3
     demos_robust: int = 20
     demos_risky: int = 20
     detection_pairs: int = 500
@@ -98,6 +102,8 @@ class SimulateConfig:
             _check(getattr(self, k) >= 1, f"simulate.{k} must be >= 1, got {getattr(self, k)}")
         _check(self.demos_robust >= 0 and self.demos_risky >= 0, "simulate.demos_robust/demos_risky must be >= 0")
         _check(self.demos_robust + self.demos_risky >= 1, "simulate needs at least one demo")
+        _check(0.0 <= self.wm_train_task_starts <= 1.0,
+               f"simulate.wm_train_task_starts must be in [0, 1], got {self.wm_train_task_starts}")
 
 
 @dataclass
@@ -526,11 +532,13 @@ class ExperimentConfig:
         methods: row name -> the hydra overrides that make it (applied after the command
             line's, so a row's own settings win).
         seeds: values of ``policy.seed`` swept for every method.
+        rows: the methods to run (null: all of them, in order).
         method: set per job by the sweep (the row being run).
     """
 
     name: Optional[str] = None
     methods: dict[str, list[str]] = field(default_factory=dict)
+    rows: Optional[list[str]] = None
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     method: Optional[str] = None
 
@@ -538,6 +546,8 @@ class ExperimentConfig:
         _check(len(set(self.seeds)) == len(self.seeds), f"experiment.seeds has repeats: {self.seeds}")
         bad = [m for m in self.methods if not m.replace("_", "").isalnum()]
         _check(not bad, f"experiment.methods: names must be letters, digits and _, got {bad}")
+        unknown = [r for r in (self.rows or []) if r not in self.methods]
+        _check(not unknown, f"experiment.rows: unknown rows {unknown}; choose from {list(self.methods)}")
 
 
 @dataclass

@@ -89,7 +89,15 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
         raise UserError("experiment.seeds is empty: give at least one, e.g. 'experiment.seeds=[0,1,2]'")
     base.run("steer")
     groups = set(_groups())
-    jobs = sweep(list(exp.methods), list(exp.seeds))
+
+    def echo(msg: str) -> None:  # the shared stages' "reused" lines would drown the jobs' own
+        if "reused" not in msg:
+            print(msg)
+
+    rows = list(exp.rows) if exp.rows is not None else list(exp.methods)
+    if not rows:
+        raise UserError("experiment.rows is empty: give at least one row, e.g. 'experiment.rows=[nominal,robust]'")
+    jobs = sweep(rows, list(exp.seeds))
     dirs = []
     for i, job in enumerate(jobs):
         method, seed = job[0].split("=", 1)[1], int(job[1].split("=", 1)[1])
@@ -98,8 +106,8 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
         mdir, sdir = RunDir(job_dir(run_dir.path, exp.name, method)), RunDir(job_dir(run_dir.path, exp.name, method, seed))
         print(f"[{exp.name}] job {i + 1}/{len(jobs)}: {method}, policy.seed={seed} ({' '.join(exp.methods[method])})")
         first_of_row = seed == exp.seeds[0]
-        Runner(jcfg, mdir, shared=(run_dir,)).run("label", force=cfg.force and first_of_row)
-        job_runner = Runner(jcfg, sdir, shared=(mdir, run_dir))
+        Runner(jcfg, mdir, shared=(run_dir,), echo=echo).run("label", force=cfg.force and first_of_row)
+        job_runner = Runner(jcfg, sdir, shared=(mdir, run_dir), echo=echo)
         job_runner.run("finetune", force=cfg.force)
         job_runner.run("evaluate", force=cfg.force)
         dirs.append(sdir.path)

@@ -272,7 +272,7 @@ def run(cfg, ctx) -> dict:
     R = ctx.run_dir.path
     out = ctx.out
     exp = cfg.experiment.name or "run"
-    order = list(cfg.experiment.methods) or list(ROW_ORDER)
+    order = list(cfg.experiment.rows or cfg.experiment.methods) or list(ROW_ORDER)
     rows = collect_rows(R, order + [m for m in ROW_ORDER if m not in order], cfg.evaluate.confidence)
     doc = Doc(f"StressDream pipeline report: {exp} ({R.name})")
     doc.p(f"Run directory {R}. Every number below is read from the run's files by `pipeline run stage=report "

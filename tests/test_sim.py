@@ -169,3 +169,21 @@ def test_batch_env_matches_open_loop_rollout_and_event_classification():
     # a finished car stays where its episode ended
     idx = np.arange(B)
     np.testing.assert_allclose(env.states, states[idx, np.minimum(when, T)])
+
+
+def test_task_starts_put_world_model_data_where_the_demos_begin():
+    from pipeline.sim.demonstrator import sample_start
+
+    plain = random_trajectories(300, 20, P, np.random.default_rng(1))
+    mixed = random_trajectories(300, 20, P, np.random.default_rng(1), task_starts=0.3)
+    lo, hi = sample_start(np.random.default_rng(0), 1000).min(0), sample_start(np.random.default_rng(0), 1000).max(0)
+
+    def at_task_start(trajs):
+        s = np.array([t.states[0] for t in trajs])
+        return ((s >= lo - 1e-9) & (s <= hi + 1e-9)).all(axis=1)
+
+    assert at_task_start(plain).sum() == 0  # uniform starts never begin at the left edge heading +x
+    assert 0.2 < at_task_start(mixed).mean() < 0.4
+    # task_starts=0 keeps the random streams (the detection pairs do not change)
+    again = random_trajectories(300, 20, P, np.random.default_rng(1), task_starts=0.0)
+    assert all(np.array_equal(a.states, b.states) for a, b in zip(plain, again))

@@ -132,11 +132,15 @@ def expert_demos(n_robust: int, n_risky: int, p: DubinsParams, rng: np.random.Ge
     return out
 
 
-def random_trajectories(n: int, horizon: int, p: DubinsParams, rng: np.random.Generator) -> list[Demo]:
+def random_trajectories(n: int, horizon: int, p: DubinsParams, rng: np.random.Generator,
+                        task_starts: float = 0.0) -> list[Demo]:
     """Random exploration for world-model training: successes and failures.
 
     Initial states are uniform in the arena outside the disc; half of them head
-    roughly toward the disc so that collisions are common. Actions are piecewise
+    roughly toward the disc so that collisions are common. A fraction ``task_starts``
+    starts instead from the goal task's start states (:func:`sample_start`, near the
+    left edge heading +x, which the uniform starts never produce), so that a world model
+    trained on them has seen where the demos begin. Actions are piecewise
     constant, each value held for 1-10 steps. A trajectory stops when it leaves the
     bounds (as in the paper's data); it continues across the disc so that the world
     model sees what a collision looks like.
@@ -152,6 +156,9 @@ def random_trajectories(n: int, horizon: int, p: DubinsParams, rng: np.random.Ge
         filled += len(cand)
     toward = np.arctan2(-init[:, 1], -init[:, 0]) + rng.uniform(-0.5, 0.5, n)
     init[:, 2] = np.where(rng.random(n) < 0.5, toward, rng.uniform(-np.pi, np.pi, n))
+    if task_starts > 0:  # (no extra draws otherwise: the streams of task_starts=0 are unchanged)
+        pick = rng.random(n) < task_starts
+        init[pick] = sample_start(rng, int(pick.sum()))
 
     actions = np.empty((n, horizon))
     for i in range(n):

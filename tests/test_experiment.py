@@ -1,0 +1,175 @@
+"""``stage=evaluate``, ``experiment=policy_improvement`` (hydra sweep over a shared base run), ``stage=report``."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import run_cli
+from pipeline.evaluation import episode_streams, wilson_interval
+from pipeline.sim.dubins import DubinsParams
+
+SMOKE = ["profile=smoke", "evaluate.episodes=24", "evaluate.videos=1"]
+ROWS = ["nominal", "robust", "best_of_n", "oracle", "filtering"]
+
+
+def test_wilson_interval_textbook_values():
+    # all failures / all successes: the closed forms z^2 / (n + z^2) and n / (n + z^2)
+    z2 = 1.959963984540054**2
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(z2 / (10 + z2), rel=1e-9)
+    lo, hi = wilson_interval(10, 10)
+    assert hi == 1.0 and lo == pytest.approx(10 / (10 + z2), rel=1e-9)
+    lo, hi = wilson_interval(30, 100)
+    assert lo < 0.3 < hi and (lo, hi) == pytest.approx((0.2189, 0.3958), abs=5e-4)
+    # symmetric in successes <-> failures, narrower with more data and with lower confidence
+    a, b = wilson_interval(7, 20), wilson_interval(13, 20)
+    assert a[0] == pytest.approx(1 - b[1]) and a[1] == pytest.approx(1 - b[0])
+    assert np.diff(wilson_interval(300, 1000)) < np.diff(wilson_interval(30, 100))
+    assert np.diff(wilson_interval(30, 100, 0.8)) < np.diff(wilson_interval(30, 100, 0.95))
+
+
+def test_evaluation_episodes_depend_only_on_the_evaluation_seed():
+    p = DubinsParams()
+    s1, f1 = episode_streams(5, 50, p)
+    s2, f2 = episode_streams(5, 50, p)
+    s3, f3 = episode_streams(6, 50, p)
+    assert np.array_equal(s1, s2) and np.array_equal(f1, f2)
+    assert not np.array_equal(s1, s3) and not np.array_equal(f1, f3)
+    assert f1.shape == (50, p.max_steps) and abs(f1.mean() - p.flip_prob) < 0.03
+    # a prefix of a longer evaluation is the shorter one (same episodes whatever the count)
+    s4, f4 = episode_streams(5, 80, p)
+    assert np.array_equal(s4[:50], s1)
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("exp") / "run"
+    proc = run_cli("run", "experiment=policy_improvement", f"run_dir={run_dir}", *SMOKE, "experiment.seeds=[0,1]",
+                   check=True, timeout=900)
+    return run_dir, proc
+
+
+def _job(run_dir, row, seed=None):
+    d = run_dir / "experiments" / "policy_improvement" / row
+    return d if seed is None else d / f"seed{seed}"
+
+
+def test_experiment_runs_every_row_and_seed_on_shared_upstream(experiment):
+    run_dir, proc = experiment
+    for row in ROWS:
+        for seed in (0, 1):
+            job = _job(run_dir, row, seed)
+            m = json.loads((job / "evaluate" / "metrics.json").read_text())
+            assert m["n"] == 24 and 0 <= m["ci_low"] <= m["success_rate"] <= m["ci_high"] <= 1
+            assert m["policy_seed"] == seed
+            assert json.loads((job / "finetune" / "metrics.json").read_text())["seed"] == seed
+            # the world model, critic and steering are the base run's, never recomputed per job
+            assert not any((job / s).exists() for s in ("simulate", "train_world_model", "train_critic", "steer"))
+            man = json.loads((job / "finetune" / "manifest.json").read_text())
+            label_man = json.loads((_job(run_dir, row) / "label" / "manifest.json").read_text())
+            assert man["inputs"]["stage:label"] == label_man["run_id"]  # the row's labels, shared by its seeds
+    base_steer = json.loads((run_dir / "steer" / "manifest.json").read_text())["run_id"]
+    for row in ("robust", "oracle", "filtering", "nominal"):
+        assert json.loads((_job(run_dir, row) / "label" / "manifest.json").read_text())["inputs"]["stage:steer"] \
+            == base_steer
+    # Best-of-N steers differently: its own steer stage, in its row folder
+    bon = pd.read_parquet(_job(run_dir, "best_of_n") / "steer" / "episodes.parquet")
+    assert set(bon["method"]) == {"best_of_n"}
+    assert proc.stdout.count("[policy_improvement] job ") == len(ROWS) * 2
+
+
+def test_rows_label_and_weight_as_configured(experiment):
+    run_dir, _ = experiment
+    gt = pd.read_parquet(run_dir / "simulate" / "ground_truth" / "demos.parquet")
+    steer = pd.read_parquet(run_dir / "steer" / "episodes.parquet")
+    lab = {row: pd.read_parquet(_job(run_dir, row) / "label" / "labels.parquet") for row in ROWS}
+    assert (lab["nominal"]["weight"] == 1.0).all()
+    r = lab["robust"].merge(steer, on="episode_index")
+    assert (r["risky"] == (r["best_score"] > 0)).all()
+    assert (lab["robust"]["weight"] == np.where(lab["robust"]["risky"], 0.1, 1.0)).all()
+    assert (lab["filtering"]["risky"] == lab["robust"]["risky"]).all()
+    assert (lab["filtering"]["weight"] == np.where(lab["filtering"]["risky"], 0.0, 1.0)).all()
+    o = lab["oracle"].merge(gt, on="episode_index")
+    assert (o["risky"] == (o["p_fail"] > 0.1)).all() and set(o["method"]) == {"oracle"}
+    fin = json.loads((_job(run_dir, "nominal", 0) / "finetune" / "metrics.json").read_text())
+    assert fin["weighting"] == "uniform"
+
+
+def test_every_row_meets_the_same_episodes(experiment):
+    run_dir, _ = experiment
+    cols = ["start_x", "start_y", "start_theta"]
+    ref = pd.read_parquet(_job(run_dir, "nominal", 0) / "evaluate" / "episodes.parquet")[cols]
+    for row in ROWS:
+        for seed in (0, 1):
+            ep = pd.read_parquet(_job(run_dir, row, seed) / "evaluate" / "episodes.parquet")
+            pd.testing.assert_frame_equal(ep[cols], ref)
+            assert set(ep["outcome"]) <= {"success", "collision", "out_of_bounds", "timeout"}
+            assert (ep["success"] == (ep["outcome"] == "success")).all()
+
+
+def test_summary_pools_seeds_and_the_report_renders(experiment):
+    run_dir, proc = experiment
+    rep = run_dir / "report"
+    summary = json.loads((rep / "summary.json").read_text())
+    assert list(summary["methods"]) == ROWS
+    for row in ROWS:
+        s = summary["methods"][row]
+        mets = [json.loads((_job(run_dir, row, k) / "evaluate" / "metrics.json").read_text()) for k in (0, 1)]
+        assert s["n"] == 48 and s["seeds"] == [0, 1]
+        assert s["successes"] == sum(m["successes"] for m in mets)
+        assert (s["ci_low"], s["ci_high"]) == pytest.approx(wilson_interval(s["successes"], 48))
+    c = summary["comparison"]
+    assert c["difference"] == pytest.approx(summary["methods"]["robust"]["success_rate"]
+                                            - summary["methods"]["nominal"]["success_rate"])
+    html = (rep / "report.html").read_text()
+    md = (rep / "report.md").read_text()
+    links = re.findall(r"(?:src|href)='([^']+)'", html)
+    assert {"success.png", "scores.png", "weights.png"} <= set(links)
+    assert any(link.endswith(".mp4") for link in links)
+    for link in links:
+        assert (rep / link).resolve().is_file(), link
+    for link in re.findall(r"\]\(([^)]+)\)", md):
+        assert (rep / link).resolve().is_file(), link
+    assert "report.html" in proc.stdout
+    # rerunning the report reads the same files and gives the same numbers
+    before = (rep / "summary.json").read_text()
+    run_cli("run", "stage=report", "experiment=policy_improvement", f"run_dir={run_dir}", *SMOKE,
+            "experiment.seeds=[0,1]", check=True)
+    assert (rep / "summary.json").read_text() == before
+
+
+def test_jobs_are_wandb_runs_of_one_group(experiment):
+    run_dir, _ = experiment
+    for row in ("nominal", "robust"):
+        runs = list((_job(run_dir, row, 1) / "wandb").glob("offline-run-*/*.wandb"))
+        assert len(runs) == 2  # finetune and evaluate
+        for r in runs:
+            data = r.read_bytes()
+            assert b"policy_improvement" in data and f"{row}/seed1".encode() in data
+
+
+def test_rerunning_the_experiment_reuses_every_job(experiment):
+    run_dir, _ = experiment
+    proc = run_cli("run", "experiment=policy_improvement", f"run_dir={run_dir}", *SMOKE, "experiment.seeds=[0,1]",
+                   check=True)
+    assert "[finetune] running" not in proc.stdout and "[evaluate] running" not in proc.stdout
+    assert "[report] running" in proc.stdout
+
+
+@pytest.mark.parametrize("args,words", [
+    (["experiment=policy_improvment"], ["unknown experiment", "policy_improvement"]),
+    (["experiment=policy_improvement", "stage=finetune"], ["drop stage=finetune"]),
+    (["experiment=policy_improvement", "experiment.seeds=[]"], ["experiment.seeds is empty"]),
+    (["weighting.labels=ground_truth"], ["weighting.labels", "oracle"]),
+])
+def test_bad_experiment_input_exits_2_with_one_line(tmp_path, args, words):
+    proc = run_cli("run", f"run_dir={tmp_path / 'r'}", "profile=smoke", *args)
+    assert proc.returncode == 2, proc.stderr
+    line = proc.stderr.strip().splitlines()
+    assert len(line) == 1 and all(w in line[0] for w in words), proc.stderr
+    assert not (tmp_path / "r").exists()

@@ -24,13 +24,19 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--run-dir", required=True)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--checkpoint", help="a world-model checkpoint file to diagnose instead of the run's")
     args = ap.parse_args()
     from pipeline.data.frames import load_frames
     from pipeline.world_models import load_world_model
     from pipeline.world_models.train_tiny import split_episodes
 
     R = Path(args.run_dir)
-    m = load_world_model(R / "train_world_model")
+    if args.checkpoint:
+        from pipeline.world_models.tiny import TinyLatentDiffusion
+
+        m = TinyLatentDiffusion.from_checkpoint(torch.load(args.checkpoint, map_location="cpu", weights_only=False))
+    else:
+        m = load_world_model(R / "train_world_model")
     holdout = 0.05
     fr = load_frames(R / "simulate" / "wm_train", size=m.spec.image_size)
     _, held = split_episodes(fr.num_episodes, holdout, args.seed)
@@ -44,6 +50,14 @@ def main() -> None:
     truth = torch.from_numpy(fr.state[starts + H]).float()
     copy = (torch.from_numpy(fr.state[starts, :2]) - truth[:, :2]).norm(dim=-1).mean()
     print(f"{len(starts)} held-out windows of {H} steps; copy-the-last-frame error {copy:.3f} m")
+    from pipeline.sim.dubins import DubinsParams, rollout, sample_flips
+
+    p = DubinsParams()
+    rng = np.random.default_rng(args.seed)
+    ends = np.stack([rollout(fr.state[starts].astype(np.float64), fr.action[starts[:, None] + np.arange(H)[None], 0],
+                             sample_flips(rng, (len(starts), H), p.flip_prob), p)[:, -1, :2] for _ in range(16)])
+    print(f"simulator: spread of the end-of-window position over 16 flip draws {np.linalg.norm(ends.std(0), axis=-1).mean():.3f} m "
+          f"(the same statistic as the model's spread below)")
     gen = torch.Generator().manual_seed(args.seed)
     with torch.no_grad():
         Z0 = m.encode_frames(u8(starts))[:, None]

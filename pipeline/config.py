@@ -130,6 +130,7 @@ class WorldModelTrainConfig:
     Args:
         vae_steps: autoencoder + state-head steps (batch ``batch_size``).
         reader_steps: steps of the state reader that reads states back from frames (batch 2 x ``batch_size``).
+        mean_steps: steps of the mean head (``world_model.mean_head``; batch ``denoiser_batch_size``).
         denoiser_steps: diffusion denoiser steps (batch ``denoiser_batch_size``).
         lr: peak Adam learning rate (warm-up, cosine decay).
         state_loss_weight: weight of the state head's loss, which ties the latent to the state.
@@ -142,6 +143,7 @@ class WorldModelTrainConfig:
 
     vae_steps: int = 3000
     reader_steps: int = 900
+    mean_steps: int = 3000
     denoiser_steps: int = 3000
     batch_size: int = 32
     denoiser_batch_size: int = 256
@@ -154,7 +156,7 @@ class WorldModelTrainConfig:
     holdout_fraction: float = 0.05
 
     def __post_init__(self) -> None:
-        for k in ("vae_steps", "reader_steps", "denoiser_steps"):
+        for k in ("vae_steps", "reader_steps", "mean_steps", "denoiser_steps"):
             _check(getattr(self, k) >= 0, f"world_model.train.{k} must be >= 0, got {getattr(self, k)}")
         for k in ("batch_size", "denoiser_batch_size", "checkpoint_every"):
             _check(getattr(self, k) >= 1, f"world_model.train.{k} must be >= 1, got {getattr(self, k)}")
@@ -206,6 +208,8 @@ class TinyLatentDiffusionConfig(WorldModelConfig):
     Args:
         denoiser_arch: ``mlp`` (residual MLP, ``denoiser_width`` x ``denoiser_blocks``; the
             default: fast on a CPU) or ``unet`` (widths ``denoiser_hidden``, the paper's table).
+        mean_head: a deterministic head regresses each window's conditional mean change and
+            the diffusion models the residual around it (scaled to unit variance).
     """
 
     image_size: Optional[int] = 32
@@ -216,6 +220,7 @@ class TinyLatentDiffusionConfig(WorldModelConfig):
     denoiser_width: int = 256
     denoiser_blocks: int = 3
     sampling_steps: int = 5
+    mean_head: bool = True
     sigma_min: float = 0.002
     sigma_max: float = 80.0
     rho: float = 7.0

@@ -60,7 +60,7 @@ def run(cfg, ctx) -> dict:
         action_scale=cfg.sim.max_omega, latent_channels=wm.latent_channels, vae_base_channels=wm.vae_base_channels,
         denoiser_arch=wm.denoiser_arch, denoiser_hidden=list(wm.denoiser_hidden), denoiser_width=wm.denoiser_width,
         denoiser_blocks=wm.denoiser_blocks, sampling_steps=wm.sampling_steps, sigma_min=wm.sigma_min,
-        sigma_max=wm.sigma_max, rho=wm.rho, bound=cfg.sim.bound,
+        sigma_max=wm.sigma_max, rho=wm.rho, bound=cfg.sim.bound, mean_head=wm.mean_head,
     )
     torch.manual_seed(cfg.seed)
     model = TinyLatentDiffusion(spec)

@@ -14,13 +14,16 @@ from pipeline.world_models.edm import karras_sigmas
 from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
 
 
-def _model(arch: str = "mlp", seed: int = 0, size: int = 32, window: int = 3) -> TinyLatentDiffusion:
+def _model(arch: str = "mlp", seed: int = 0, size: int = 32, window: int = 3,
+           mean_head: bool = False) -> TinyLatentDiffusion:
     torch.manual_seed(seed)
     m = TinyLatentDiffusion(TinySpec(image_size=size, window=window, denoiser_arch=arch, denoiser_width=64,
-                                     denoiser_blocks=2, denoiser_hidden=[8, 16, 32], vae_base_channels=8))
+                                     denoiser_blocks=2, denoiser_hidden=[8, 16, 32], vae_base_channels=8,
+                                     mean_head=mean_head))
     # the output layer starts at zero (a trained model's does not): make the denoiser non-trivial
     torch.nn.init.normal_(m.denoiser.out.weight, std=0.2)
     m.delta_scale.fill_(0.5)
+    m.residual_scale.fill_(0.7)
     return m.eval()
 
 
@@ -58,8 +61,9 @@ def test_sample_is_a_deterministic_function_of_the_noise(arch):
     assert a.shape == (2, m.window, *m.latent_frame_shape)
 
 
-def test_sampler_is_the_composition_of_its_euler_steps():
-    m = _model()
+@pytest.mark.parametrize("mean_head", [False, True])
+def test_sampler_is_the_composition_of_its_euler_steps(mean_head):
+    m = _model(mean_head=mean_head)
     ctx = _ctx(m)
     noise = torch.randn(2, *m.noise_shape(ctx), generator=torch.Generator().manual_seed(4))
     sig = m.sigmas(7).tolist()
@@ -72,8 +76,9 @@ def test_sampler_is_the_composition_of_its_euler_steps():
     assert (m.sample(noise, ctx, steps=2) - m.sample(noise, ctx, steps=7)).abs().max() > 1e-4
 
 
-def test_exact_gradient_through_the_sampler_matches_finite_differences():
-    m = _model().double()
+@pytest.mark.parametrize("mean_head", [False, True])
+def test_exact_gradient_through_the_sampler_matches_finite_differences(mean_head):
+    m = _model(mean_head=mean_head).double()
     ctx = _ctx(m, B=1)
     ctx = WindowContext(ctx.history.double(), ctx.actions.double())
     g = torch.Generator().manual_seed(5)
@@ -166,3 +171,29 @@ def test_load_world_model_refuses_other_files(tmp_path):
     torch.save(_model().checkpoint(), tmp_path / "m.pt")
     with pytest.raises(ValueError, match="not ctrl_world"):
         load_world_model(tmp_path / "m.pt", expect="ctrl_world")
+
+
+def test_mean_head_shifts_the_window_and_to_x_inverts_to_latents():
+    m = _model(mean_head=True)
+    ctx = _ctx(m)
+    x0 = torch.randn(2, *m.noise_shape(ctx), generator=torch.Generator().manual_seed(9))
+    with torch.no_grad():
+        lat = m.to_latents(x0, ctx)
+        assert torch.allclose(m.to_x(lat, ctx), x0, atol=1e-5)
+        # x0 = 0 lands on the mean head's prediction, not on the current frame
+        centre = m.to_latents(torch.zeros_like(x0), ctx)
+        assert torch.allclose(centre, ctx.history[:, -1:] + 0.5 * m.window_mean(ctx), atol=1e-6)
+        assert (centre - ctx.history[:, -1:]).abs().max() > 1e-3
+        # the residual is scaled: moving x0 by 1 moves the latent by delta_scale * residual_scale
+        assert torch.allclose(m.to_latents(x0 + 1, ctx) - lat, torch.full_like(lat, 0.5 * 0.7), atol=1e-5)
+
+
+def test_checkpoints_from_before_the_mean_head_still_load():
+    m = _model()
+    ckpt = m.checkpoint()
+    ckpt["spec"].pop("mean_head")
+    ckpt["state_dict"] = {k: v for k, v in ckpt["state_dict"].items() if k != "residual_scale"}
+    again = TinyLatentDiffusion.from_checkpoint(ckpt)
+    ctx = _ctx(m)
+    noise = torch.randn(2, *m.noise_shape(ctx), generator=torch.Generator().manual_seed(2))
+    assert again.mean_net is None and torch.equal(again.sample(noise, ctx), m.sample(noise, ctx))

@@ -13,6 +13,7 @@ world_model:
   train:
     vae_steps: 20
     reader_steps: 20
+    mean_steps: 20
     denoiser_steps: 20
     batch_size: 32
     denoiser_batch_size: 32

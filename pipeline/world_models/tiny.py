@@ -6,7 +6,12 @@
   back from imagined frames).
 - Diffusion: EDM (sigma_min 0.002, sigma_max 80, rho 7) over one window of ``H``
   future latent frames, parametrised as the change from the current latent frame,
-  scaled to unit variance; Euler sampler, 5 steps by default.
+  scaled to unit variance; Euler sampler, 5 steps by default. With ``mean_head`` (the
+  default of ``world_model=tiny_latent_diffusion``) a deterministic head regresses the
+  window's mean change and the diffusion models the residual around it: on held-out
+  windows this halves the end-of-window error of the imagination (0.23 -> 0.13 m) and its
+  spread over noises (0.16 -> 0.07 m; the simulator's own is 0.007 m),
+  ``bench/wm_sampling_diagnostic.py``.
 - Denoiser: a U-Net with widths ``denoiser_hidden`` ([32, 64, 128]) over the latent grid,
   conditioned on the current latent frame (input channels) and on the window's actions
   and the noise level (FiLM).
@@ -45,6 +50,7 @@ class TinySpec:
     denoiser_width: int = 256
     denoiser_blocks: int = 3
     sampling_steps: int = 5
+    mean_head: bool = False
     sigma_min: float = 0.002
     sigma_max: float = 80.0
     rho: float = 7.0
@@ -265,6 +271,32 @@ class MLPDenoiser(nn.Module):
         return self.out(F.silu(self.out_norm(h))).view_as(x)
 
 
+class MeanNet(nn.Module):
+    """Deterministic regressor of a window's conditional mean change (``mean_head``).
+
+    Residual MLP over (current latent frame, actions, state read from the frame). With it the
+    diffusion only models the residual around this mean: a denoiser that conditions weakly
+    then spreads outcomes around the right centre instead of around the marginal.
+    """
+
+    def __init__(self, window: int, latent_shape: tuple[int, int, int], action_dim: int, width: int, blocks: int):
+        super().__init__()
+        C, h, w = latent_shape
+        self.out_dim = window * C * h * w
+        self.window, self.latent_shape = window, latent_shape
+        self.inp = nn.Linear(C * h * w + window * action_dim + 4, width)
+        self.blocks = nn.ModuleList([nn.Sequential(nn.LayerNorm(width), nn.Linear(width, width), nn.SiLU(),
+                                                   nn.Linear(width, width)) for _ in range(blocks)])
+        self.out = nn.Sequential(nn.LayerNorm(width), nn.SiLU(), nn.Linear(width, self.out_dim))
+
+    def forward(self, cond: torch.Tensor, actions: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        B = cond.shape[0]
+        h = self.inp(torch.cat([cond.reshape(B, -1), actions.reshape(B, -1), state], dim=1))
+        for blk in self.blocks:
+            h = h + blk(h)
+        return self.out(h).view(B, self.window, *self.latent_shape)
+
+
 class TinyLatentDiffusion(WorldModel):
     """The embedded world model. Build with :meth:`from_spec`, load with :func:`load`."""
 
@@ -288,11 +320,14 @@ class TinyLatentDiffusion(WorldModel):
                                         spec.denoiser_blocks)
         else:
             raise ValueError(f"world_model.denoiser_arch must be 'mlp' or 'unet', got {spec.denoiser_arch!r}")
+        self.mean_net = (MeanNet(spec.window, self.latent_frame_shape, spec.action_dim, spec.denoiser_width,
+                                 spec.denoiser_blocks) if spec.mean_head else None)
         C = spec.latent_channels
         # statistics fitted on the training data (saved with the weights)
         self.register_buffer("latent_mean", torch.zeros(C))
         self.register_buffer("latent_std", torch.ones(C))
         self.register_buffer("delta_scale", torch.ones(()))
+        self.register_buffer("residual_scale", torch.ones(()))
 
     # --- diffusion ---------------------------------------------------------------------
     def noise_shape(self, context: WindowContext | None = None) -> tuple[int, ...]:
@@ -307,19 +342,34 @@ class TinyLatentDiffusion(WorldModel):
         sigma = sigma.reshape(-1).to(x.dtype).expand(B) if sigma.numel() == 1 else sigma.to(x.dtype)
         c_skip, c_out, c_in, c_noise = edm.preconditioning(sigma, self.spec.sigma_data)
         cond = context.history[:, -1]
-        # the state read from the current frame: an explicit, easy-to-use summary of it
-        state = self.state_head(self._unnorm(cond))
-        state = torch.cat([state[:, :2] / self.spec.bound, state[:, 2:]], dim=1)
+        state = self._cond_state(cond)
         f = self.denoiser((x * c_in[:, None, None, None, None]).flatten(1, 2), cond, context.actions, c_noise, state)
         f = f.view_as(x)
         return c_skip[:, None, None, None, None] * x + c_out[:, None, None, None, None] * f
 
+    def _cond_state(self, cond: torch.Tensor) -> torch.Tensor:
+        """The state read from the current frame: an explicit, easy-to-use summary of it."""
+        state = self.state_head(self._unnorm(cond))
+        return torch.cat([state[:, :2] / self.spec.bound, state[:, 2:]], dim=1)
+
+    def window_mean(self, context: WindowContext) -> torch.Tensor:
+        """The mean head's predicted change ``(B, H, C, h, w)`` (in units of ``delta_scale``); 0 without one."""
+        if self.mean_net is None:
+            return torch.zeros(())
+        cond = context.history[:, -1]
+        return self.mean_net(cond, context.actions, self._cond_state(cond))
+
     def to_latents(self, x0: torch.Tensor, context: WindowContext) -> torch.Tensor:
-        return context.history[:, -1:] + self.delta_scale * x0
+        if self.mean_net is None:
+            return context.history[:, -1:] + self.delta_scale * x0
+        return context.history[:, -1:] + self.delta_scale * (self.window_mean(context) + self.residual_scale * x0)
 
     def to_x(self, future: torch.Tensor, context: WindowContext) -> torch.Tensor:
         """Inverse of :meth:`to_latents` (training targets)."""
-        return (future - context.history[:, -1:]) / self.delta_scale
+        delta = (future - context.history[:, -1:]) / self.delta_scale
+        if self.mean_net is None:
+            return delta
+        return (delta - self.window_mean(context)) / self.residual_scale
 
     def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
         return actions / self.spec.action_scale
@@ -370,7 +420,9 @@ class TinyLatentDiffusion(WorldModel):
         if ckpt.get("format") != FORMAT:
             raise ValueError(f"not a {FORMAT} checkpoint (format {ckpt.get('format')!r})")
         model = cls(TinySpec(**ckpt["spec"]))
-        model.load_state_dict(ckpt["state_dict"])
+        state = dict(ckpt["state_dict"])
+        state.setdefault("residual_scale", torch.ones(()))  # checkpoints from before the mean head
+        model.load_state_dict(state)
         return model.eval()
 
 

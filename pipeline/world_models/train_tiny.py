@@ -84,6 +84,7 @@ def foreground_weight(images_u8: torch.Tensor, sample: int = 2048) -> torch.Tens
 class Settings:
     vae_steps: int
     reader_steps: int
+    mean_steps: int
     denoiser_steps: int
     batch_size: int
     denoiser_batch_size: int
@@ -126,6 +127,7 @@ class TinyTrainer:
         self.opt_vae = torch.optim.Adam(list(model.vae.parameters()) + list(model.state_head.parameters()), lr=s.lr)
         self.opt_den = torch.optim.Adam(model.denoiser.parameters(), lr=s.lr)
         self.opt_read = torch.optim.Adam(model.reader.parameters(), lr=s.lr)
+        self.opt_mean = torch.optim.Adam(model.mean_net.parameters(), lr=s.lr) if model.mean_net is not None else None
         self.phase, self.step = "vae", 0
         self.resumed_from: dict | None = None
         self.latents: torch.Tensor | None = None
@@ -138,6 +140,7 @@ class TinyTrainer:
             "phase": self.phase, "step": self.step, "model": self.model.state_dict(), "ema": self.ema.state_dict(),
             "opt_vae": self.opt_vae.state_dict(), "opt_den": self.opt_den.state_dict(),
             "opt_read": self.opt_read.state_dict(),
+            "opt_mean": self.opt_mean.state_dict() if self.opt_mean is not None else None,
             "gen": self.gen.get_state(), "history": self.history,
         })
 
@@ -151,8 +154,10 @@ class TinyTrainer:
             self.opt_vae.load_state_dict(st["opt_vae"])
             self.opt_den.load_state_dict(st["opt_den"])
             self.opt_read.load_state_dict(st["opt_read"])
+            if self.opt_mean is not None:
+                self.opt_mean.load_state_dict(st["opt_mean"])
             self.gen.set_state(st["gen"])
-        except (KeyError, RuntimeError, ValueError):
+        except (KeyError, RuntimeError, ValueError, TypeError, AttributeError):
             return False  # a checkpoint of another architecture: start over
         self.phase, self.step, self.history = st["phase"], st["step"], st.get("history", [])
         self.resumed_from = {"phase": self.phase, "step": self.step}
@@ -167,8 +172,14 @@ class TinyTrainer:
         self._fit_latent_stats()
         if self.phase == "reader":
             self._train_reader()
+            self.phase, self.step = "mean", 0
+            self._save()
+        if self.phase == "mean":
+            if self.model.mean_net is not None:
+                self._train_mean()
             self.phase, self.step = "denoiser", 0
             self._save()
+        self._fit_residual_scale()
         if self.phase == "denoiser":
             self._train_denoiser()
             self.phase, self.step = "done", 0
@@ -260,6 +271,52 @@ class TinyTrainer:
                     self._save()
         m.reader.eval()
 
+    def _windows(self, r: torch.Tensor):
+        """Context and true future latents of the windows starting at rows ``r``."""
+        m, d = self.model, self.data
+        H = m.window
+        ctx = m.context(self.latents[r][:, None], d.actions[r[:, None] + torch.arange(H)[None]])
+        return ctx, self.latents[r[:, None] + torch.arange(1, H + 1)[None]]
+
+    def _train_mean(self) -> None:
+        """The mean head: MSE regression of the window's change (in units of delta_scale)."""
+        m, s, d = self.model, self.s, self.data
+        ws = d.window_starts
+        if len(ws) == 0:
+            raise ValueError(f"no episode is longer than the window ({m.window} + 1 frames); lower world_model.window")
+        m.mean_net.train()
+        with self._bar(s.mean_steps, "world model: mean head") as bar:
+            while self.step < s.mean_steps:
+                for g in self.opt_mean.param_groups:
+                    g["lr"] = _lr(self.step, s.mean_steps, s.lr)
+                r = ws[torch.randint(len(ws), (s.denoiser_batch_size,), generator=self.gen)]
+                ctx, fut = self._windows(r)
+                delta = (fut - ctx.history[:, -1:]) / m.delta_scale
+                loss = F.mse_loss(m.window_mean(ctx), delta)
+                self.opt_mean.zero_grad(set_to_none=True)
+                loss.backward()
+                self.opt_mean.step()
+                self.step += 1
+                bar.update(1)
+                if self.step % 50 == 0 or self.step == s.mean_steps:
+                    bar.set_postfix(loss=f"{loss.item():.3f}")
+                    self.on_log({"mean/mse": loss.item()}, s.vae_steps + s.reader_steps + self.step)
+                if self.step % s.checkpoint_every == 0:
+                    self._save()
+        m.mean_net.eval()
+
+    @torch.no_grad()
+    def _fit_residual_scale(self) -> None:
+        """Std of the windows' change around the mean head's prediction (1 without a mean head)."""
+        m, d = self.model, self.data
+        if m.mean_net is None or len(d.window_starts) == 0:
+            return
+        g = torch.Generator().manual_seed(1234)
+        r = d.window_starts[torch.randint(len(d.window_starts), (min(4096, 8 * len(d.window_starts)),), generator=g)]
+        ctx, fut = self._windows(r)
+        res = (fut - ctx.history[:, -1:]) / m.delta_scale - m.window_mean(ctx)
+        m.residual_scale.copy_(res.std().clamp_min(1e-3) / m.spec.sigma_data)
+
     def _train_denoiser(self) -> None:
         m, s, d = self.model, self.s, self.data
         H = m.window
@@ -277,7 +334,8 @@ class TinyTrainer:
                 B = s.denoiser_batch_size
                 r = ws[torch.randint(len(ws), (B,), generator=self.gen)]
                 ctx = m.context(Z[r][:, None], d.actions[r[:, None] + torch.arange(H)[None]])
-                x0 = m.to_x(Z[r[:, None] + offs[None]], ctx)
+                with torch.no_grad():
+                    x0 = m.to_x(Z[r[:, None] + offs[None]], ctx)
                 # half log-normal (EDM), half the sampler's own noise levels
                 sig = edm.sample_training_sigmas(B, self.gen, p_mean=-0.4, p_std=1.4)
                 pick = sched[torch.randint(len(sched), (B,), generator=self.gen)]
@@ -299,9 +357,9 @@ class TinyTrainer:
                 self.step += 1
                 bar.update(1)
                 if self.step % 50 == 0 or self.step == s.denoiser_steps:
-                    bar.set_postfix(loss=f"{float(loss):.3f}")
-                    self.on_log({"denoiser/loss": float(loss), "denoiser/lr": self.opt_den.param_groups[0]["lr"]},
-                                s.vae_steps + s.reader_steps + self.step)
+                    bar.set_postfix(loss=f"{loss.item():.3f}")
+                    self.on_log({"denoiser/loss": loss.item(), "denoiser/lr": self.opt_den.param_groups[0]["lr"]},
+                                s.vae_steps + s.reader_steps + s.mean_steps + self.step)
                 if self.step % s.checkpoint_every == 0:
                     self._save()
         m.denoiser.eval()

@@ -98,7 +98,9 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
     if not rows:
         raise UserError("experiment.rows is empty: give at least one row, e.g. 'experiment.rows=[nominal,robust]'")
     jobs = sweep(rows, list(exp.seeds))
-    dirs = []
+    from pipeline.rundir import atomic_write_json
+
+    dirs, status = [], {}
     for i, job in enumerate(jobs):
         method, seed = job[0].split("=", 1)[1], int(job[1].split("=", 1)[1])
         ov = job_overrides(overrides, job, exp.methods[method], exp.name, method, seed, groups)
@@ -106,10 +108,20 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
         mdir, sdir = RunDir(job_dir(run_dir.path, exp.name, method)), RunDir(job_dir(run_dir.path, exp.name, method, seed))
         print(f"[{exp.name}] job {i + 1}/{len(jobs)}: {method}, policy.seed={seed} ({' '.join(exp.methods[method])})")
         first_of_row = seed == exp.seeds[0]
-        Runner(jcfg, mdir, shared=(run_dir,), echo=echo).run("label", force=cfg.force and first_of_row)
-        job_runner = Runner(jcfg, sdir, shared=(mdir, run_dir), echo=echo)
-        job_runner.run("finetune", force=cfg.force)
-        job_runner.run("evaluate", force=cfg.force)
+        try:
+            Runner(jcfg, mdir, shared=(run_dir,), echo=echo).run("label", force=cfg.force and first_of_row)
+            job_runner = Runner(jcfg, sdir, shared=(mdir, run_dir), echo=echo)
+            job_runner.run("finetune", force=cfg.force)
+            job_runner.run("evaluate", force=cfg.force)
+        except UserError as e:  # a row the data cannot support (e.g. filtering when every demo is risky)
+            print(f"[{exp.name}] job {method}/seed{seed} failed, the sweep goes on: {e}")
+            status[f"{method}/seed{seed}"] = {"row": method, "seed": seed, "status": "failed", "error": str(e)}
+            continue
+        status[f"{method}/seed{seed}"] = {"row": method, "seed": seed, "status": "done"}
         dirs.append(sdir.path)
+    atomic_write_json(run_dir.path / EXPERIMENTS_DIR / exp.name / "jobs.json", status)
     base.run("report")
+    failed = [k for k, v in status.items() if v["status"] == "failed"]
+    if failed:
+        print(f"[{exp.name}] {len(failed)} of {len(status)} jobs failed ({', '.join(failed)}); the report lists why")
     return dirs

@@ -277,7 +277,14 @@ def run(cfg, ctx) -> dict:
     doc = Doc(f"StressDream pipeline report: {exp} ({R.name})")
     doc.p(f"Run directory {R}. Every number below is read from the run's files by `pipeline run stage=report "
           f"run_dir={R}`; rerunning it gives the same report.")
-    summary: dict = {"experiment": exp, "methods": {}, "comparison": None, "detection": None, "labels": {}}
+    summary: dict = {"experiment": exp, "methods": {}, "comparison": None, "detection": None, "labels": {},
+                     "failed": {}}
+    from pipeline.experiments import EXPERIMENTS_DIR
+
+    jobs = _read_json(R / EXPERIMENTS_DIR / "policy_improvement" / "jobs.json") if exp == "policy_improvement" else None
+    for v in (jobs or {}).values():
+        if v.get("status") == "failed":
+            summary["failed"].setdefault(v["row"], v["error"])
 
     if rows:
         doc.h("Closed-loop success (true stochastic dynamics)")
@@ -299,6 +306,7 @@ def run(cfg, ctx) -> dict:
                                     "auroc": lab.get("auroc"), "risky_gt_fail_mean": lab.get("risky_gt_fail_mean"),
                                     "robust_gt_fail_mean": lab.get("robust_gt_fail_mean")}
         doc.table(["row", "success", "95% CI", "n", "per seed", "failures", "risky demos", "label AUROC"], table)
+
         c = compare(rows)
         summary["comparison"] = c
         if c:
@@ -322,6 +330,9 @@ def run(cfg, ctx) -> dict:
     else:
         doc.p("No evaluated policy in this run directory yet (run `pipeline run experiment=policy_improvement` "
               "or `pipeline run stage=evaluate`).")
+
+    for m, err in summary["failed"].items():
+        doc.p(f"Row '{m}' did not run: {err}")
 
     det = _read_json(R / "detect" / "metrics.json") if _complete(R / "detect") else None
     if det:

@@ -50,7 +50,7 @@ def test_stages_lists_every_stage(capsys, tmp_path):
         ("sim.flip_prob=2.0", "sim.flip_prob must be in [0, 1]"),
         ("sim.flip_prob=abc", "invalid config"),
         ("sim.image_size=30", "multiple of 8"),
-        ("stage=evaluate", "not built yet"),
+        ("experiment=policy_improvment", "did you mean 'policy_improvement'?"),
         ("steering.method=magic", "steering method must be one of"),
         ("steering.gradient=fast", "steering.gradient must be one of"),
     ],
@@ -133,7 +133,7 @@ def test_changed_config_and_force_rerun(smoke_run, tmp_path, capsys):
     assert "[ingest] running" in capsys.readouterr().out
 
 
-def test_whole_dag_runs_built_stages_and_names_the_rest(tmp_path):
+def test_whole_dag_runs_every_stage_and_ends_with_the_report(tmp_path):
     proc = run_cli("run", "profile=smoke", f"run_dir={tmp_path / 'r'}", check=True)
     assert (tmp_path / "r" / "simulate" / "manifest.json").is_file()
     assert (tmp_path / "r" / "ingest" / "episodes.parquet").is_file()
@@ -142,7 +142,12 @@ def test_whole_dag_runs_built_stages_and_names_the_rest(tmp_path):
     assert (tmp_path / "r" / "steer" / "episodes.parquet").is_file()
     assert (tmp_path / "r" / "label" / "weights.parquet").is_file()
     assert (tmp_path / "r" / "finetune" / "policy" / "model.safetensors").is_file()
-    assert "not built yet, skipped: evaluate" in proc.stdout
+    assert (tmp_path / "r" / "evaluate" / "metrics.json").is_file()
+    assert "not built yet" not in proc.stdout
+    report = tmp_path / "r" / "report" / "report.html"
+    assert report.is_file() and proc.stdout.strip().splitlines()[-1] == f"report: {report} (and report.md, summary.json)"
+    summary = __import__("json").loads((tmp_path / "r" / "report" / "summary.json").read_text())
+    assert list(summary["methods"]) == ["robust"] and summary["methods"]["robust"]["n"] == 200
 
 
 def test_killed_stage_leaves_nothing_that_looks_complete(tmp_path):

@@ -299,13 +299,16 @@ def run(cfg, ctx) -> dict:
             table.append([m, r["success_rate"], f"{r['ci_low']:.3f}-{r['ci_high']:.3f}", r["n"],
                           ", ".join(f"{s}: {v:.3f}" for s, v in r["per_seed"].items()),
                           ", ".join(f"{k} {v}" for k, v in r["failure_modes"].items()),
-                          f"{ls.get('risky', 'n/a')}/{ls.get('episodes', 'n/a')}", lab.get("auroc")])
+                          f"{ls.get('risky', 'n/a')}/{ls.get('episodes', 'n/a')}", lab.get("label_accuracy")])
             summary["methods"][m] = {k: r[k] for k in ("success_rate", "ci_low", "ci_high", "n", "successes", "seeds",
                                                        "per_seed", "failure_modes")}
+            oracle = (ls.get("method") == "oracle")
             summary["labels"][m] = {"risky": ls.get("risky"), "episodes": ls.get("episodes"),
-                                    "auroc": lab.get("auroc"), "risky_gt_fail_mean": lab.get("risky_gt_fail_mean"),
+                                    "method": ls.get("method"), "label_accuracy": lab.get("label_accuracy"),
+                                    "auroc": None if oracle else lab.get("auroc"),
+                                    "risky_gt_fail_mean": lab.get("risky_gt_fail_mean"),
                                     "robust_gt_fail_mean": lab.get("robust_gt_fail_mean")}
-        doc.table(["row", "success", "95% CI", "n", "per seed", "failures", "risky demos", "label AUROC"], table)
+        doc.table(["row", "success", "95% CI", "n", "per seed", "failures", "risky demos", "label accuracy"], table)
 
         c = compare(rows)
         summary["comparison"] = c
@@ -314,14 +317,16 @@ def run(cfg, ctx) -> dict:
                   f"{'overlap' if c['intervals_overlap'] else 'do not overlap'}.")
         plot_success(rows, out / "success.png")
         doc.img("success.png", "success rate per row with 95% intervals")
-        lab_rows = [[m, s["risky"], s["episodes"], s["risky_gt_fail_mean"], s["robust_gt_fail_mean"], s["auroc"]]
+        lab_rows = [[m, s["method"], s["risky"], s["episodes"], s["risky_gt_fail_mean"], s["robust_gt_fail_mean"],
+                     s["label_accuracy"], s["auroc"]]
                     for m, s in summary["labels"].items() if s["episodes"] is not None]
         if lab_rows:
             doc.h("Labels against the ground truth")
             doc.p("Mean Monte Carlo failure probability (from the simulator's sidecar) of the demos each row labels "
-                  "risky and robust, and the AUROC of the steered score against 'failure probability > "
-                  "weighting.oracle_p_fail'.")
-            doc.table(["row", "risky", "demos", "risky: mean p_fail", "robust: mean p_fail", "AUROC"], lab_rows)
+                  "risky and robust; label accuracy and the AUROC of the steered score against the ground-truth "
+                  "label 'failure probability > weighting.oracle_p_fail' (the oracle row's labels are that label).")
+            doc.table(["row", "labels from", "risky", "demos", "risky: mean p_fail", "robust: mean p_fail",
+                       "label accuracy", "steered-score AUROC"], lab_rows)
         weighted = next((m for m in ("robust", *rows) if m in rows and rows[m]["label_dir"]), None)
         if weighted and (R / rows[weighted]["label_dir"] / "labels.parquet").exists():
             labels = pd.read_parquet(R / rows[weighted]["label_dir"] / "labels.parquet")

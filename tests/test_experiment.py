@@ -173,3 +173,18 @@ def test_bad_experiment_input_exits_2_with_one_line(tmp_path, args, words):
     line = proc.stderr.strip().splitlines()
     assert len(line) == 1 and all(w in line[0] for w in words), proc.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_detection_experiment_reports_tpr_tnr_and_typicality(tmp_path):
+    run_dir = tmp_path / "det"
+    proc = run_cli("run", "experiment=detection", f"run_dir={run_dir}", "profile=smoke", "detect.pairs=4",
+                   "detect.batch_size=4", "detect.methods=[nominal,stressdream]", "detect.ood_steps=20", check=True)
+    det = json.loads((run_dir / "detect" / "metrics.json").read_text())
+    summary = json.loads((run_dir / "report" / "summary.json").read_text())
+    assert set(summary["detection"]) == {"nominal", "stressdream"}
+    for m in ("nominal", "stressdream"):
+        assert summary["detection"][m]["tpr"] == det["methods"][m]["tpr"]
+        assert summary["detection"][m]["norm_logprob"] == det["methods"][m]["norm_logprob"]
+    md = (run_dir / "report" / "report.md").read_text()
+    assert "Failure detection" in md and "Typicality" in md and (run_dir / "report" / "detection.png").is_file()
+    assert summary["methods"] == {} and "report.html" in proc.stdout

@@ -73,10 +73,13 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
     if dist.enabled:
         raise UserError(f"experiment={exp.name} runs its jobs one after another in one process; run it without "
                         "`accelerate launch` (fine-tuning runs on the main process)")
+    base = Runner(cfg, run_dir)
+    if cfg.stage == "report":  # the experiment's report alone, from the files its jobs wrote
+        base.run("report")
+        return []
     if cfg.stage is not None:
         raise UserError(f"experiment={exp.name} runs its own stages; drop stage={cfg.stage} (or drop experiment= "
                         "to run one stage)")
-    base = Runner(cfg, run_dir)
     if exp.name == "detection":
         base.run("detect", force=cfg.force)
         base.run("report")

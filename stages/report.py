@@ -61,12 +61,13 @@ def collect_rows(run_dir: Path, order: list[str], confidence: float) -> dict:
                     modes[mode] = modes.get(mode, 0) + int(c)
             if n == 0:
                 continue
+            label_dir = _label_dir(run_dir, root / m, seed_dirs)
             lo, hi = wilson_interval(k, n, confidence)
             rows[m] = {"success_rate": k / n, "ci_low": lo, "ci_high": hi, "n": n, "successes": k,
                        "seeds": [int(s) for s in per_seed], "per_seed": per_seed, "failure_modes": modes,
-                       "labels": _read_json(root / m / "label" / "metrics.json"),
-                       "label_summary": _read_json(root / m / "label" / "summary.json"),
-                       "label_dir": str((root / m / "label").relative_to(run_dir))}
+                       "labels": _read_json(label_dir / "metrics.json") if label_dir else None,
+                       "label_summary": _read_json(label_dir / "summary.json") if label_dir else None,
+                       "label_dir": str(label_dir.relative_to(run_dir)) if label_dir else None}
     elif _complete(run_dir / "evaluate"):
         met = _read_json(run_dir / "evaluate" / "metrics.json")
         name = met.get("weighting", "policy")
@@ -77,6 +78,18 @@ def collect_rows(run_dir: Path, order: list[str], confidence: float) -> dict:
                       "labels": _read_json(run_dir / "label" / "metrics.json"),
                       "label_summary": _read_json(run_dir / "label" / "summary.json"), "label_dir": "label"}
     return rows
+
+
+def _label_dir(run_dir: Path, row_dir: Path, seed_dirs: list[Path]) -> Path | None:
+    """The label stage a row's fine-tuning read: its own, or the base run's when the row's
+    labelling is the base run's (found through the finetune manifest's input run id)."""
+    for sd in seed_dirs:
+        man = _read_json(sd / "finetune" / "manifest.json") or {}
+        want = man.get("inputs", {}).get("stage:label")
+        for cand in (row_dir / "label", run_dir / "label"):
+            if want and (_read_json(cand / "manifest.json") or {}).get("run_id") == want:
+                return cand
+    return None
 
 
 def compare(rows: dict, a: str = "robust", b: str = "nominal") -> dict | None:
@@ -296,19 +309,24 @@ def run(cfg, ctx) -> dict:
         for m, r in rows.items():
             lab = r["labels"] or {}
             ls = r["label_summary"] or {}
+            uniform = ls.get("risky_weight") == ls.get("robust_weight")
             table.append([m, r["success_rate"], f"{r['ci_low']:.3f}-{r['ci_high']:.3f}", r["n"],
                           ", ".join(f"{s}: {v:.3f}" for s, v in r["per_seed"].items()),
                           ", ".join(f"{k} {v}" for k, v in r["failure_modes"].items()),
-                          f"{ls.get('risky', 'n/a')}/{ls.get('episodes', 'n/a')}", lab.get("label_accuracy")])
+                          "uniform weights" if uniform else f"{ls.get('risky', 'n/a')}/{ls.get('episodes', 'n/a')}"
+                          + f" at {ls.get('risky_weight', 'n/a')}",
+                          None if uniform else lab.get("label_accuracy")])
             summary["methods"][m] = {k: r[k] for k in ("success_rate", "ci_low", "ci_high", "n", "successes", "seeds",
                                                        "per_seed", "failure_modes")}
             oracle = (ls.get("method") == "oracle")
+            if uniform:
+                continue
             summary["labels"][m] = {"risky": ls.get("risky"), "episodes": ls.get("episodes"),
                                     "method": ls.get("method"), "label_accuracy": lab.get("label_accuracy"),
                                     "auroc": None if oracle else lab.get("auroc"),
                                     "risky_gt_fail_mean": lab.get("risky_gt_fail_mean"),
                                     "robust_gt_fail_mean": lab.get("robust_gt_fail_mean")}
-        doc.table(["row", "success", "95% CI", "n", "per seed", "failures", "risky demos", "label accuracy"], table)
+        doc.table(["row", "success", "95% CI", "n", "per seed", "failures", "risky demos (weight)", "label accuracy"], table)
 
         c = compare(rows)
         summary["comparison"] = c

@@ -103,7 +103,14 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
     jobs = sweep(rows, list(exp.seeds))
     from pipeline.rundir import atomic_write_json
 
-    dirs, status = [], {}
+    import json
+
+    jobs_file = run_dir.path / EXPERIMENTS_DIR / exp.name / "jobs.json"
+    try:  # earlier sweeps of other rows stay listed
+        status = json.loads(jobs_file.read_text())
+    except (OSError, ValueError):
+        status = {}
+    dirs = []
     for i, job in enumerate(jobs):
         method, seed = job[0].split("=", 1)[1], int(job[1].split("=", 1)[1])
         ov = job_overrides(overrides, job, exp.methods[method], exp.name, method, seed, groups)
@@ -122,9 +129,9 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
             continue
         status[f"{method}/seed{seed}"] = {"row": method, "seed": seed, "status": "done"}
         dirs.append(sdir.path)
-    atomic_write_json(run_dir.path / EXPERIMENTS_DIR / exp.name / "jobs.json", status)
+    atomic_write_json(jobs_file, status)
     base.run("report")
-    failed = [k for k, v in status.items() if v["status"] == "failed"]
+    failed = [k for k, v in status.items() if v["status"] == "failed" and v["row"] in rows]
     if failed:
         print(f"[{exp.name}] {len(failed)} of {len(status)} jobs failed ({', '.join(failed)}); the report lists why")
     return dirs

@@ -11,7 +11,7 @@ Everything is computed from the run directory's files (rerunning gives the same 
 - strips of recorded | nominal | steered imaginations of the riskiest and the most robust
   demos (frames of ``steer/videos``).
 
-``summary.json``: ``{"experiment", "methods": {row: {"success_rate", "ci_low", "ci_high", "n",
+``summary.json``: ``{"experiment", "rows" (the table's order), "methods": {row: {"success_rate", "ci_low", "ci_high", "n",
 "seeds", "successes", "per_seed", "failure_modes"}}, "comparison", "detection", "labels"}``.
 """
 
@@ -290,8 +290,8 @@ def run(cfg, ctx) -> dict:
     doc = Doc(f"StressDream pipeline report: {exp} ({R.name})")
     doc.p(f"Run directory {R}. Every number below is read from the run's files by `pipeline run stage=report "
           f"run_dir={R}`; rerunning it gives the same report.")
-    summary: dict = {"experiment": exp, "methods": {}, "comparison": None, "detection": None, "labels": {},
-                     "failed": {}}
+    summary: dict = {"experiment": exp, "rows": list(rows), "methods": {}, "comparison": None, "detection": None,
+                     "labels": {}, "failed": {}}
     from pipeline.experiments import EXPERIMENTS_DIR
 
     jobs = _read_json(R / EXPERIMENTS_DIR / "policy_improvement" / "jobs.json") if exp == "policy_improvement" else None

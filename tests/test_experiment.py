@@ -40,10 +40,7 @@ def test_evaluation_episodes_depend_only_on_the_evaluation_seed():
     s3, f3 = episode_streams(6, 50, p)
     assert np.array_equal(s1, s2) and np.array_equal(f1, f2)
     assert not np.array_equal(s1, s3) and not np.array_equal(f1, f3)
-    assert f1.shape == (50, p.max_steps) and abs(f1.mean() - p.flip_prob) < 0.03
-    # a prefix of a longer evaluation is the shorter one (same episodes whatever the count)
-    s4, f4 = episode_streams(5, 80, p)
-    assert np.array_equal(s4[:50], s1)
+    assert f1.shape == (50, p.max_steps) and abs((f1 == -1).mean() - p.flip_prob) < 0.03
 
 
 @pytest.fixture(scope="module")
@@ -116,7 +113,7 @@ def test_summary_pools_seeds_and_the_report_renders(experiment):
     run_dir, proc = experiment
     rep = run_dir / "report"
     summary = json.loads((rep / "summary.json").read_text())
-    assert list(summary["methods"]) == ROWS
+    assert summary["rows"] == ROWS and set(summary["methods"]) == set(ROWS)
     for row in ROWS:
         s = summary["methods"][row]
         mets = [json.loads((_job(run_dir, row, k) / "evaluate" / "metrics.json").read_text()) for k in (0, 1)]

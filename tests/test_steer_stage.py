@@ -50,7 +50,9 @@ def test_steer_writes_one_row_per_episode_with_videos_and_plot(steered):
                 "wall_time_s", "task", "steered_fails"):
         assert col in df.columns
     assert all(len(s) == 10 for s in df["scores"])  # the Dubins preset: 10 iterations
-    assert (df["best_score"] >= df["nominal_score"] - 1e-5).all()
+    # the best iteration is at least the nominal one (float32: the nominal score comes from the
+    # no-graph sampler, the iterations' from the sampler that keeps the graph)
+    assert (df["best_score"] >= df["nominal_score"] - 1e-4 * np.maximum(1, df["nominal_score"].abs())).all()
     assert df["seed"].nunique() == len(df)
     lengths = dict(zip(ingest["episode_index"], ingest["length"]))
     for _, row in df.iterrows():

@@ -185,3 +185,25 @@ def test_detection_experiment_reports_tpr_tnr_and_typicality(tmp_path):
     md = (run_dir / "report" / "report.md").read_text()
     assert "Failure detection" in md and "Typicality" in md and (run_dir / "report" / "detection.png").is_file()
     assert summary["methods"] == {} and "report.html" in proc.stdout
+
+
+def test_command_line_knobs_apply_to_every_row_and_the_row_wins():
+    from pipeline.cli import _groups, compose
+    from pipeline.experiments import job_overrides, sweep
+
+    jobs = sweep(["nominal", "robust"], [0, 2])
+    assert jobs == [["experiment.method=nominal", "policy.seed=0"], ["experiment.method=nominal", "policy.seed=2"],
+                    ["experiment.method=robust", "policy.seed=0"], ["experiment.method=robust", "policy.seed=2"]]
+    base = compose(["experiment=policy_improvement"])
+    user = ["experiment=policy_improvement", "weighting.risky_weight=0.3", "weighting.loss=false", "weighting=robust",
+            "weighting.threshold=2.5", "stage=finetune"]
+    cfgs = {}
+    for job in jobs:
+        row = job[0].split("=")[1]
+        cfgs[(row, job[1])] = compose(job_overrides(user, job, base.experiment.methods[row], "policy_improvement", row,
+                                                    int(job[1].split("=")[1]), set(_groups())))
+    r = cfgs[("robust", "policy.seed=2")]
+    assert (r.weighting.risky_weight, r.weighting.loss, r.weighting.threshold, r.policy.seed) == (0.3, False, 2.5, 2)
+    assert r.log.group == "policy_improvement" and r.log.name == "robust/seed2" and r.stage is None
+    n = cfgs[("nominal", "policy.seed=0")]  # the row's own settings win over the command line's
+    assert n.weighting.name == "uniform" and n.weighting.risky_weight == 1.0 and n.policy.seed == 0

@@ -442,6 +442,11 @@ class FlowMatchingPolicyConfig(PolicyConfig):
         seed: training seed (initialisation, sampler, flow noise); null: the top-level
             ``seed``. Experiments sweep this one, so that the stages upstream of
             fine-tuning (world model, critic, steering) are shared by every seed.
+        grad_accumulation: micro-batches per optimiser step; each step still draws
+            ``batch_size`` samples and normalises by the whole batch (so 2 micro-batches of
+            B/2 give the step of one batch of B), with a fraction of the activation memory.
+        precision: ``fp32`` or ``bf16`` (autocast of the forward pass; weights and optimiser
+            stay fp32).
     """
 
     chunk: int = 16
@@ -455,9 +460,14 @@ class FlowMatchingPolicyConfig(PolicyConfig):
     loss_normalization: str = "weight_sum"
     checkpoint_every: int = 250
     seed: Optional[int] = None
+    grad_accumulation: int = 1
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         _check(1 <= self.execute <= self.chunk, f"policy.execute must be in [1, policy.chunk], got {self.execute}")
+        _one_of("policy.precision", self.precision, ("fp32", "bf16"))
+        _check(1 <= self.grad_accumulation <= self.batch_size,
+               f"policy.grad_accumulation must be in [1, policy.batch_size], got {self.grad_accumulation}")
         _one_of("policy.loss_normalization", self.loss_normalization, ("weight_sum", "batch_size"))
         _check(self.steps >= 0 and self.batch_size >= 1 and self.checkpoint_every >= 1,
                "policy.steps must be >= 0, policy.batch_size and policy.checkpoint_every >= 1")

@@ -110,21 +110,29 @@ def run(cfg, ctx) -> dict:
                 g["lr"] = _lr(step, pc.steps, pc.lr)
             idx = sampler.batch(step).numpy()
             sampler.batches_done = step + 1
-            batch = pre({
-                image_key: images[idx].float() / 255.0,
-                "observation.state": state[idx],
-                "action": action[rows[idx]],
-                "action_is_pad": torch.from_numpy(pad[idx]),
-            })
-            noise = torch.randn(batch["action"].shape, generator=gen)
+            # the whole batch's noise and times first: micro-batching does not change the draws
+            noise = torch.randn((len(idx), H, action.shape[1]), generator=gen)
             tau = torch.rand(len(idx), generator=gen)
-            per, _ = policy(batch, reduction="none", noise=noise, time=tau)
             wb = torch.from_numpy(weight[idx]).float()
             lw = wb if w.loss else torch.ones_like(wb)
             denom = lw.sum().clamp_min(1e-12) if pc.loss_normalization == "weight_sum" else float(len(idx))
-            loss = (per * lw).sum() / denom
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            per_parts, loss = [], 0.0
+            for part in np.array_split(np.arange(len(idx)), pc.grad_accumulation):
+                mi = idx[part]
+                batch = pre({
+                    image_key: images[mi].float() / 255.0,
+                    "observation.state": state[mi],
+                    "action": action[rows[mi]],
+                    "action_is_pad": torch.from_numpy(pad[mi]),
+                })
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=pc.precision == "bf16"):
+                    per_m, _ = policy(batch, reduction="none", noise=noise[part], time=tau[part])
+                part_loss = (per_m.float() * lw[part]).sum() / denom
+                part_loss.backward()
+                per_parts.append(per_m.detach().float())
+                loss = loss + part_loss.detach()
+            per = torch.cat(per_parts)
             torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
             opt.step()
             step += 1
@@ -150,6 +158,7 @@ def run(cfg, ctx) -> dict:
     last = log.groupby("name")["value"].last().to_dict() if len(log) else {}
     metrics = {"steps": int(pc.steps), "seed": seed, "resumed_from": resumed, "weighting": w.name, "loss_weighted": bool(w.loss),
                "sampling_weighted": bool(w.sampling), "loss_normalization": pc.loss_normalization,
+               "grad_accumulation": int(pc.grad_accumulation), "precision": pc.precision,
                "frames": int(N), "final": last, "wall_time_s": round(time.perf_counter() - t0, 2)}
     atomic_write_json(ctx.out / "metrics.json", metrics)
     tracker.summary({f"final/{k}": v for k, v in last.items()})

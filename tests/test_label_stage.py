@@ -168,3 +168,27 @@ def test_a_killed_finetune_resumes_to_the_uninterrupted_weights(labelled, tmp_pa
     assert wa.keys() == wb.keys()
     for k in wa:
         assert torch.equal(wa[k], wb[k]), k
+
+
+def test_gradient_accumulation_gives_the_full_batch_step_and_bf16_trains(labelled, tmp_path):
+    import shutil
+
+    from safetensors.torch import load_file
+
+    runs = {}
+    for name, extra in (("full", []), ("accum", ["policy.grad_accumulation=4"]), ("bf16", ["policy.precision=bf16"])):
+        d = tmp_path / name
+        shutil.copytree(labelled[0], d)
+        shutil.rmtree(d / "finetune", ignore_errors=True)
+        run_cli("run", "stage=finetune", f"run_dir={d}", "policy.steps=8", *extra, *SMOKE, check=True)
+        runs[name] = load_file(d / "finetune" / "policy" / "model.safetensors")
+        m = json.loads((d / "finetune" / "metrics.json").read_text())
+        assert np.isfinite(m["final"]["loss"])
+    # 4 micro-batches of 4 normalised by the whole batch's weight sum: the same 8 steps as batches of 16
+    for k in runs["full"]:
+        torch.testing.assert_close(runs["accum"][k], runs["full"][k], rtol=1e-4, atol=1e-5)
+    # bf16 autocast trains a different (nearby) model
+    diff = max(float((runs["bf16"][k] - runs["full"][k]).abs().max()) for k in runs["full"])
+    assert 0 < diff < 0.1
+    assert run_cli("run", "stage=finetune", f"run_dir={tmp_path / 'full'}", "policy.precision=fp16",
+                   *SMOKE).returncode == 2

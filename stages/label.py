@@ -96,6 +96,12 @@ def run(cfg, ctx) -> dict:
         if "kind" in m.columns:
             metrics["risky_fraction_by_kind"] = {k: float(v) for k, v in m.groupby("kind")["risky"].mean().items()}
     atomic_write_json(ctx.out / "metrics.json", metrics)
+    from pipeline.training.tracking import Tracker
+
+    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"weighting": w, "threshold": threshold})
+    tracker.table("labels", labels)
+    tracker.summary({k: v for k, v in {**summary, **metrics}.items() if isinstance(v, (int, float, str, bool))})
+    tracker.finish()
     msg = f"[label] {n_risky} of {len(labels)} episodes risky (threshold {threshold:g}; weights {w.risky_weight:g} / " \
           f"{w.robust_weight:g})"
     if "auroc" in metrics:

@@ -192,3 +192,20 @@ def test_gradient_accumulation_gives_the_full_batch_step_and_bf16_trains(labelle
     assert 0 < diff < 0.1
     assert run_cli("run", "stage=finetune", f"run_dir={tmp_path / 'full'}", "policy.precision=fp16",
                    *SMOKE).returncode == 2
+
+
+def test_labels_table_goes_to_wandb(labelled, tmp_path):
+    import shutil
+
+    d = tmp_path / "w"
+    shutil.copytree(labelled[0], d)
+    shutil.rmtree(d / "label")
+    run_cli("run", "stage=label", f"run_dir={d}", "profile=smoke", "log.wandb=offline", check=True)
+    runs = list((d / "wandb").glob("offline-run-*/*.wandb"))
+    data = b"".join(r.read_bytes() for r in runs)
+    assert b"labels" in data and b"table-file" in data  # a wandb Table of the labels
+    tables = list((d / "wandb").glob("offline-run-*/files/media/table/labels_*.table.json"))
+    assert tables, "the labels table file"
+    t = json.loads(tables[0].read_text())
+    labels = pd.read_parquet(d / "label" / "labels.parquet")
+    assert t["columns"] == list(labels.columns) and len(t["data"]) == len(labels)

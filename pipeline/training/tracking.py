@@ -47,6 +47,13 @@ class Tracker:
         if self.run is not None:
             self.run.log(metrics, step=step)
 
+    def table(self, name: str, frame) -> None:
+        """Log a pandas DataFrame as a wandb Table (e.g. the labels, one row per episode)."""
+        if self.run is not None:
+            import wandb
+
+            self.run.log({name: wandb.Table(dataframe=frame.reset_index(drop=True))})
+
     def summary(self, metrics: dict[str, Any]) -> None:
         if self.run is not None:
             for k, v in metrics.items():

@@ -68,6 +68,7 @@ class Rollouts:
     steps: np.ndarray  # (n,) steps taken
     min_margin: np.ndarray  # (n,) smallest safety margin px^2 + py^2 - r^2 along the way
     final_x: np.ndarray  # (n,)
+    starts: np.ndarray  # (n, 3) start states
     frames: np.ndarray  # (videos, T, H, W, 3) uint8 of the first episodes (finished ones frozen)
 
     @property
@@ -108,4 +109,4 @@ def rollout(policy, pre, post, p: DubinsParams, image_key: str, image_size: int,
             progress.update(1)
     frames = np.stack(recorded, axis=1) if videos else np.zeros((0, 0, image_size, image_size, 3), np.uint8)
     return Rollouts(outcome=env.outcome.copy(), steps=env.steps.copy(), min_margin=min_margin,
-                    final_x=env.states[:, 0].copy(), frames=frames)
+                    final_x=env.states[:, 0].copy(), starts=starts, frames=frames)

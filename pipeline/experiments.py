@@ -20,6 +20,7 @@ stopped: finished jobs are reused, the interrupted stage resumes from its checkp
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from pipeline.errors import UserError
@@ -27,8 +28,13 @@ from pipeline.errors import UserError
 EXPERIMENTS_DIR = "experiments"
 
 
+def experiment_dir(run_dir: Path, experiment: str) -> Path:
+    """``<run_dir>/experiments/<experiment>``: the rows' folders and ``jobs.json``."""
+    return Path(run_dir) / EXPERIMENTS_DIR / experiment
+
+
 def job_dir(run_dir: Path, experiment: str, method: str, seed: int | None = None) -> Path:
-    d = Path(run_dir) / EXPERIMENTS_DIR / experiment / method
+    d = experiment_dir(run_dir, experiment) / method
     return d if seed is None else d / f"seed{seed}"
 
 
@@ -67,7 +73,7 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
     """Run ``cfg.experiment``; returns the jobs' run directories."""
     from pipeline.cli import _groups, compose
     from pipeline.dag import Runner
-    from pipeline.rundir import RunDir
+    from pipeline.rundir import RunDir, atomic_write_json
 
     exp = cfg.experiment
     if dist.enabled:
@@ -101,11 +107,7 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
     if not rows:
         raise UserError("experiment.rows is empty: give at least one row, e.g. 'experiment.rows=[nominal,robust]'")
     jobs = sweep(rows, list(exp.seeds))
-    from pipeline.rundir import atomic_write_json
-
-    import json
-
-    jobs_file = run_dir.path / EXPERIMENTS_DIR / exp.name / "jobs.json"
+    jobs_file = experiment_dir(run_dir.path, exp.name) / "jobs.json"
     try:  # earlier sweeps of other rows stay listed
         status = json.loads(jobs_file.read_text())
     except (OSError, ValueError):

@@ -23,7 +23,7 @@ def run(cfg, ctx) -> dict:
     from tqdm.auto import tqdm
 
     from pipeline.errors import UserError
-    from pipeline.evaluation import episode_streams, load_policy, rollout, wilson_interval
+    from pipeline.evaluation import load_policy, rollout, wilson_interval
     from pipeline.rundir import atomic_write_json, write_parquet
     from pipeline.sim.datasets import IMAGE_KEY
     from pipeline.sim.dubins import OUTCOME_NAMES
@@ -40,7 +40,7 @@ def run(cfg, ctx) -> dict:
     with tqdm(total=p.max_steps, desc=f"evaluate ({ev.episodes} rollouts)", leave=False) as bar:
         r = rollout(policy, pre, post, p, IMAGE_KEY, cfg.sim.image_size, ev.episodes, ev.seed, videos=ev.videos,
                     progress=bar)
-    starts, _ = episode_streams(ev.seed, ev.episodes, p)
+    starts = r.starts
     k, n = int(r.success.sum()), int(ev.episodes)
     lo, hi = wilson_interval(k, n, ev.confidence)
     df = pd.DataFrame({

@@ -39,10 +39,10 @@ def _complete(stage_dir: Path) -> bool:
 def collect_rows(run_dir: Path, order: list[str], confidence: float) -> dict:
     """Success per row pooled over its seeds (only complete evaluate stages count)."""
     from pipeline.evaluation import wilson_interval
-    from pipeline.experiments import EXPERIMENTS_DIR
+    from pipeline.experiments import experiment_dir
 
     rows: dict[str, dict] = {}
-    root = run_dir / EXPERIMENTS_DIR / "policy_improvement"
+    root = experiment_dir(run_dir, "policy_improvement")
     if root.is_dir():
         names = [m for m in order if (root / m).is_dir()]
         names += sorted(p.name for p in root.iterdir() if p.is_dir() and p.name not in names)
@@ -292,9 +292,9 @@ def run(cfg, ctx) -> dict:
           f"run_dir={R}`; rerunning it gives the same report.")
     summary: dict = {"experiment": exp, "rows": list(rows), "methods": {}, "comparison": None, "detection": None,
                      "labels": {}, "failed": {}}
-    from pipeline.experiments import EXPERIMENTS_DIR
+    from pipeline.experiments import experiment_dir
 
-    jobs = _read_json(R / EXPERIMENTS_DIR / "policy_improvement" / "jobs.json") if exp == "policy_improvement" else None
+    jobs = _read_json(experiment_dir(R, exp) / "jobs.json") if exp == "policy_improvement" else None
     for v in (jobs or {}).values():
         if v.get("status") == "failed":
             summary["failed"].setdefault(v["row"], v["error"])

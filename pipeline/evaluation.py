@@ -50,9 +50,10 @@ def episode_streams(seed: int, episodes: int, p: DubinsParams) -> tuple[np.ndarr
 
 def load_policy(path: Path, device: str = "cpu"):
     """``(policy, preprocessor, postprocessor)`` of a LeRobot-format checkpoint folder."""
-    import pipeline.policies  # noqa: F401  (registers tiny_flow)
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    import pipeline.policies  # noqa: F401  (registers tiny_flow)
 
     cfg = PreTrainedConfig.from_pretrained(str(path))
     cfg.device = device

@@ -54,7 +54,7 @@ def run(cfg, ctx) -> dict:
         (ctx.out / "videos").mkdir()
         for i, clip in enumerate(r.frames):
             name = f"videos/rollout_{i:03d}_{df['outcome'][i]}.mp4"
-            write_mp4(ctx.out / name, clip.repeat(4, axis=1).repeat(4, axis=2), fps=int(round(1 / p.dt)))
+            write_mp4(ctx.out / name, clip.repeat(4, axis=1).repeat(4, axis=2), fps=round(1 / p.dt))
             videos.append(name)
     breakdown = r.breakdown()
     metrics = {

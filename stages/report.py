@@ -254,9 +254,9 @@ class Doc:
     def html(self) -> str:
         e = html.escape
         out = ["<!doctype html><html><head><meta charset='utf-8'>", f"<title>{e(self.title)}</title>",
-               "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
-               "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;"
-               "text-align:right}th{background:#f3f3f3}img{max-width:100%;margin:0.5em 0}</style></head><body>",
+               ("<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
+                "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;"
+                "text-align:right}th{background:#f3f3f3}img{max-width:100%;margin:0.5em 0}</style></head><body>"),
                f"<h1>{e(self.title)}</h1>"]
         for kind, v in self.blocks:
             if kind == "h":

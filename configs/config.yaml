@@ -15,4 +15,5 @@ defaults:
 stage: null
 run_dir: outputs/default
 force: false
+resume: false
 seed: 0

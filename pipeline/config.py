@@ -425,20 +425,21 @@ class DetectConfig:
 
 @dataclass
 class PolicyConfig:
-    name: str = MISSING
-
-
-@dataclass
-class FlowMatchingPolicyConfig(PolicyConfig):
-    """The embedded flow-matching action-chunk policy (LeRobot type ``tiny_flow``).
+    """What every fine-tuned policy shares (the training loop, pipeline/training/finetune.py).
 
     Args:
         chunk / execute: actions predicted per call / executed open loop before re-planning.
-        steps, batch_size, lr: fine-tuning (Adam, cosine decay).
+        steps, batch_size, lr: fine-tuning (Adam, warm-up then cosine decay). ``batch_size``
+            is the global batch: with N processes each takes ``batch_size / N`` of it, so a
+            run's batches, and its result, do not depend on the process count.
         loss_normalization: ``weight_sum`` (sum of w_i l_i / sum of w_i, LeRobot's: weights act
             only within a batch) or ``batch_size`` (sum of w_i l_i / B: a batch of risky
             samples counts less).
-        checkpoint_every: steps between resumable checkpoints.
+        checkpoint_every: steps between checkpoints in LeRobot's layout
+            (``checkpoints/<step>/pretrained_model`` + ``training_state``); a killed run resumes
+            from the last one, and ``resume=true`` continues a finished run (e.g. with more
+            ``policy.steps``).
+        keep_checkpoints: how many of the latest checkpoints to keep (null: all).
         seed: training seed (initialisation, sampler, flow noise); null: the top-level
             ``seed``. Experiments sweep this one, so that the stages upstream of
             fine-tuning (world model, critic, steering) are shared by every seed.
@@ -449,16 +450,15 @@ class FlowMatchingPolicyConfig(PolicyConfig):
             stay fp32).
     """
 
+    name: str = MISSING
     chunk: int = 16
     execute: int = 8
-    image_size: int = 32
-    width: int = 256
-    blocks: int = 3
     steps: int = 1500
     batch_size: int = 64
     lr: float = 1e-3
     loss_normalization: str = "weight_sum"
     checkpoint_every: int = 250
+    keep_checkpoints: Optional[int] = 3
     seed: Optional[int] = None
     grad_accumulation: int = 1
     precision: str = "fp32"
@@ -471,6 +471,48 @@ class FlowMatchingPolicyConfig(PolicyConfig):
         _one_of("policy.loss_normalization", self.loss_normalization, ("weight_sum", "batch_size"))
         _check(self.steps >= 0 and self.batch_size >= 1 and self.checkpoint_every >= 1,
                "policy.steps must be >= 0, policy.batch_size and policy.checkpoint_every >= 1")
+        _check(self.keep_checkpoints is None or self.keep_checkpoints >= 1,
+               f"policy.keep_checkpoints must be >= 1 or null (all), got {self.keep_checkpoints}")
+
+
+@dataclass
+class FlowMatchingPolicyConfig(PolicyConfig):
+    """The embedded flow-matching action-chunk policy (LeRobot type ``tiny_flow``): image +
+    state, a residual MLP of ``width`` x ``blocks`` on ``image_size`` frames."""
+
+    image_size: int = 32
+    width: int = 256
+    blocks: int = 3
+
+
+@dataclass
+class LeRobotPolicyConfig(PolicyConfig):
+    """A LeRobot VLA policy fine-tuned with the weights: ``policy=pi05``, ``pi0`` or ``smolvla``.
+
+    Args:
+        type: the LeRobot policy type (``pi05``, ``pi0``, ``smolvla``).
+        pretrained_path: a hub id or local folder of a LeRobot checkpoint to start from
+            (``lerobot/pi05_base``); null: LeRobot's default initialisation of the type.
+        lerobot: fields of LeRobot's config class of the type, set as given
+            (``+policy.lerobot.freeze_vision_encoder=true``, ``policy.lerobot.vlm_model_name=PATH``).
+        tokenizer: the tokenizer of pi0 / pi05 (LeRobot's processor names
+            ``google/paligemma-3b-pt-224``): a local folder on an offline cluster.
+        sizes: transformer sizes that replace the hard-coded Gemma / SigLIP ones of pi0 / pi05
+            (keys ``vlm``, ``expert``: width, depth, mlp_dim, num_heads, num_kv_heads, head_dim;
+            ``vision``: hidden_size, num_hidden_layers, num_attention_heads, intermediate_size,
+            patch_size). Only for tiny models (tests, CPU smoke runs); a released checkpoint
+            has the standard sizes.
+    """
+
+    type: str = "pi05"
+    pretrained_path: Optional[str] = None
+    lerobot: dict = field(default_factory=dict)
+    tokenizer: Optional[str] = None
+    sizes: Optional[dict] = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _one_of("policy.type", self.type, ("pi05", "pi0", "smolvla"))
 
 
 @dataclass
@@ -595,6 +637,9 @@ class Config:
         stage: the stage to run (null: the whole DAG).
         run_dir: the run directory; one folder per stage inside it.
         force: rerun the selected stage even if its inputs and config are unchanged.
+        resume: ``stage=finetune`` continues from the last checkpoint of the finished run in
+            ``<run_dir>/finetune/checkpoints`` even though its config changed (e.g. more
+            ``policy.steps``). A killed stage resumes by itself, without this flag.
         seed: global seed; every stage derives its own streams from it.
         profile_name: set by the ``profile`` group (smoke / default / paper).
     """
@@ -602,6 +647,7 @@ class Config:
     stage: Optional[str] = None
     run_dir: str = "outputs/default"
     force: bool = False
+    resume: bool = False
     seed: int = 0
     profile_name: str = "default"
     sim: SimConfig = field(default_factory=SimConfig)
@@ -626,7 +672,7 @@ GROUP_SCHEMAS: dict[str, dict[str, type]] = {
     "world_model": {"tiny_latent_diffusion": TinyLatentDiffusionConfig, "ctrl_world": CtrlWorldConfig},
     "critic": {"safety_margin": SafetyMarginCriticConfig, "qwen_vl": QwenVLCriticConfig},
     "steering": {"steering": SteeringConfig},
-    "policy": {"flow_matching": FlowMatchingPolicyConfig},
+    "policy": {"flow_matching": FlowMatchingPolicyConfig, "lerobot": LeRobotPolicyConfig},
     "weighting": {"weighting": WeightingConfig},
 }
 

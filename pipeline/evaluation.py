@@ -50,17 +50,10 @@ def episode_streams(seed: int, episodes: int, p: DubinsParams) -> tuple[np.ndarr
 
 def load_policy(path: Path, device: str = "cpu"):
     """``(policy, preprocessor, postprocessor)`` of a LeRobot-format checkpoint folder."""
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-
     import pipeline.policies  # noqa: F401  (registers tiny_flow)
+    from pipeline.policies.lerobot_vla import load_checkpoint
 
-    cfg = PreTrainedConfig.from_pretrained(str(path))
-    cfg.device = device
-    policy = get_policy_class(cfg.type).from_pretrained(str(path), config=cfg).eval()
-    pre, post = make_pre_post_processors(cfg, pretrained_path=str(path),
-                                         preprocessor_overrides={"device_processor": {"device": device}})
-    return policy, pre, post
+    return load_checkpoint(path, device)
 
 
 @dataclass
@@ -82,12 +75,17 @@ class Rollouts:
 
 @torch.no_grad()
 def rollout(policy, pre, post, p: DubinsParams, image_key: str, image_size: int, episodes: int, seed: int,
-            videos: int = 0, progress=None) -> Rollouts:
-    """Roll the policy out on ``episodes`` vectorised cars of the goal-reaching task."""
+            videos: int = 0, progress=None, task: str | None = None) -> Rollouts:
+    """Roll the policy out on ``episodes`` vectorised cars of the goal-reaching task.
+
+    ``task`` (the language instruction) goes into every observation, for the VLAs."""
     starts, flips = episode_streams(seed, episodes, p)
     env = BatchDubins(p, goal=True, image_size=image_size, seed=seed)
     obs = env.reset(starts)
     gen = torch.Generator().manual_seed(int(seed))
+    # tiny_flow draws its sampling noise from ``gen``; LeRobot's VLAs from the global stream
+    noise_kw = {"generator": gen} if policy.config.type == "tiny_flow" else {}
+    torch.manual_seed(int(seed))
     policy.reset()
     execute = int(policy.config.n_action_steps)
     size = int(policy.config.input_features[image_key].shape[-1])  # frames as the policy was trained on them
@@ -99,9 +97,12 @@ def rollout(policy, pre, post, p: DubinsParams, image_key: str, image_size: int,
             break
         if t % execute == 0:
             img = downsample(obs["image"], size)
-            batch = pre({image_key: torch.from_numpy(img).permute(0, 3, 1, 2).float() / 255.0,
-                         "observation.state": torch.from_numpy(obs["state"]).float()})
-            chunk = post(policy.predict_action_chunk(batch, generator=gen)).cpu().numpy()
+            raw = {image_key: torch.from_numpy(img).permute(0, 3, 1, 2).float() / 255.0,
+                   "observation.state": torch.from_numpy(obs["state"]).float()}
+            if task is not None:
+                raw["task"] = [task] * len(img)
+            with torch.no_grad():
+                chunk = post(policy.predict_action_chunk(pre(raw), **noise_kw)).cpu().numpy()
         obs = env.step(chunk[:, t % execute, 0], flips[:, t])
         min_margin = np.where(env.done & (env.steps < t + 1), min_margin,
                               np.minimum(min_margin, safety_margin(env.states, p)))

@@ -22,6 +22,7 @@ def run(cfg, ctx) -> dict:
     import pandas as pd
     from tqdm.auto import tqdm
 
+    from pipeline.data.cards import load_card
     from pipeline.errors import UserError
     from pipeline.evaluation import load_policy, rollout, wilson_interval
     from pipeline.rundir import atomic_write_json, write_parquet
@@ -39,7 +40,7 @@ def run(cfg, ctx) -> dict:
     policy, pre, post = load_policy(ctx.inputs["finetune"] / "policy")
     with tqdm(total=p.max_steps, desc=f"evaluate ({ev.episodes} rollouts)", leave=False) as bar:
         r = rollout(policy, pre, post, p, IMAGE_KEY, cfg.sim.image_size, ev.episodes, ev.seed, videos=ev.videos,
-                    progress=bar)
+                    progress=bar, task=load_card(cfg.dataset.card).task)
     starts = r.starts
     k, n = int(r.success.sum()), int(ev.episodes)
     lo, hi = wilson_interval(k, n, ev.confidence)

@@ -148,15 +148,10 @@ def test_a_killed_finetune_resumes_to_the_uninterrupted_weights(labelled, tmp_pa
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline, seen = time.time() + 300, None
     while time.time() < deadline and p.poll() is None:
-        found = list(b.glob(".finetune.resume/*/train_state.pt"))
-        if found:
-            try:
-                st = torch.load(found[0], weights_only=False)
-            except Exception:  # being written
-                st = None
-            if st is not None and st["step"] >= 10:
-                seen = st["step"]
-                break
+        steps = [int(f.parent.parent.name) for f in b.glob(".finetune.resume/*/checkpoints/[0-9]*/training_state/training_step.json")]
+        if steps and max(steps) >= 10:
+            seen = max(steps)
+            break
         time.sleep(0.05)
     os.killpg(p.pid, signal.SIGKILL)
     p.wait()

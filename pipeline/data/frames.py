@@ -32,6 +32,7 @@ class Frames:
     starts: np.ndarray
     lengths: np.ndarray
     fps: int
+    task: np.ndarray | None = None  # (N,) the task string of each frame
 
     @property
     def num_episodes(self) -> int:
@@ -115,8 +116,12 @@ def load_frames(
     sel = np.arange(len(ep)) if rows is None else np.asarray(rows, dtype=np.int64)
     images = _images(hf, table, image_key, sel, size, chunk)
     ep, idx, state, action = ep[sel], idx[sel], state[sel], action[sel]
+    task = None
+    if "task_index" in table.column_names:
+        names = {int(i): t for t, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"])}
+        task = np.array([names.get(int(i), "") for i in _column(table, "task_index")[sel]], dtype=object)
     # episodes are contiguous runs of rows
     change = np.flatnonzero(np.diff(ep)) + 1
     starts = np.concatenate([[0], change]).astype(np.int64)
     lengths = np.diff(np.concatenate([starts, [len(ep)]])).astype(np.int64)
-    return Frames(images, state, action, ep, idx, starts, lengths, int(ds.fps))
+    return Frames(images, state, action, ep, idx, starts, lengths, int(ds.fps), task)

@@ -14,8 +14,9 @@ from typing import Any
 
 
 class Tracker:
-    def __init__(self, log_cfg, run_dir: Path, stage: str, config: dict[str, Any]):
-        """``config``: the run's settings for wandb; dataclass values (config sections) are expanded."""
+    def __init__(self, log_cfg, run_dir: Path, stage: str, config: dict[str, Any], tags: list[str] | None = None):
+        """``config``: the run's settings for wandb; dataclass values (config sections) are expanded.
+        ``tags`` are added to ``log.tags`` (fine-tuning tags its run with the weighting)."""
         from dataclasses import asdict, is_dataclass
 
         config = {k: asdict(v) if is_dataclass(v) else v for k, v in config.items()}
@@ -35,7 +36,7 @@ class Tracker:
             group=log_cfg.group or folder.name,
             job_type=stage,
             name=f"{log_cfg.name or folder.name}/{stage}",
-            tags=list(log_cfg.tags) or None,
+            tags=list(dict.fromkeys([*log_cfg.tags, *(tags or [])])) or None,
             dir=str(folder),
             mode=mode,
             config=config,

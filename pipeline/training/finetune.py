@@ -1,0 +1,252 @@
+"""The weighted fine-tuning loop, shared by every policy (``stage=finetune``).
+
+A :class:`Trainee` is what the loop needs from a policy family: the LeRobot policy, its
+pre/post-processors, the raw batch of a set of frame rows, and its per-sample loss. The
+loop owns everything the weights touch:
+
+- **sampling**: global batch ``s`` is positions ``[s B, (s + 1) B)`` of one seeded weighted
+  stream (:class:`pipeline.weighting.sampler.WeightedFrameSampler`); with N processes rank
+  ``r`` takes its ``r``-th share of ``B / N``, so the processes together see exactly the
+  one-process batches;
+- **loss**: per-sample loss times weight, over the global batch's weight sum (or ``B``),
+  so the gradients of the ranks add up (one all-reduce, SUM) to the one-process gradient;
+  the flow noise and times of the tiny policy are drawn for the whole global batch, so a
+  2-process run reproduces a 1-process run up to float summation order;
+- **checkpoints** every ``policy.checkpoint_every`` steps in LeRobot's layout,
+  ``checkpoints/<step:06d>/pretrained_model/`` (config.json, model.safetensors, processors)
+  and ``training_state/`` (optimiser, sampler position, RNG, training_step.json), written
+  to a temporary name and renamed, so a kill never leaves a checkpoint that looks whole.
+  Only rank 0 logs and saves.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+STATE_FILE = "state.pt"
+
+
+@dataclass
+class Trainee:
+    policy: Any  # a lerobot PreTrainedPolicy
+    pre: Any
+    post: Any
+    make_batch: Callable[[np.ndarray], dict]  # raw (unprocessed) batch of frame rows
+    noise_shape: tuple[int, int] | None = None  # (chunk, action_dim) when the loop draws the flow noise
+    extra: dict = field(default_factory=dict)  # files written next to every saved policy
+
+    def per_sample_loss(self, batch: dict, noise, tau) -> torch.Tensor:
+        if self.noise_shape is not None:
+            per, _ = self.policy(batch, reduction="none", noise=noise, time=tau)
+        else:
+            per, _ = self.policy.forward(batch, reduction="none")
+        return per
+
+    def save(self, folder: Path) -> None:
+        self.policy.save_pretrained(folder)
+        self.pre.save_pretrained(folder)
+        self.post.save_pretrained(folder)
+        for name, obj in self.extra.items():
+            (folder / name).write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+# --- checkpoints ------------------------------------------------------------------------------
+def checkpoints(root: Path) -> list[Path]:
+    """The complete checkpoints under ``root``, oldest first."""
+    if not root.is_dir():
+        return []
+    done = [p for p in root.iterdir() if p.is_dir() and p.name.isdigit()
+            and (p / "training_state" / "training_step.json").is_file()]
+    return sorted(done, key=lambda p: int(p.name))
+
+
+def save_checkpoint(root: Path, step: int, trainee: Trainee, state: dict, keep: int | None) -> Path:
+    import io
+
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / f"{step:06d}"
+    tmp = root / f".{step:06d}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    trainee.save(tmp / "pretrained_model")
+    ts = tmp / "training_state"
+    ts.mkdir(parents=True)
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    (ts / STATE_FILE).write_bytes(buf.getvalue())
+    (ts / "training_step.json").write_text(json.dumps({"step": step}) + "\n")  # written last: the mark of a whole one
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    link = root / "last"
+    tmp_link = root / f".last.tmp-{os.getpid()}"
+    tmp_link.unlink(missing_ok=True)
+    tmp_link.symlink_to(final.name)
+    os.replace(tmp_link, link)
+    if keep is not None:
+        for old in checkpoints(root)[:-keep]:
+            shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def load_checkpoint(folder: Path, trainee: Trainee) -> dict:
+    """Load a checkpoint's weights into ``trainee.policy``; its training state (``ValueError``
+    with the reason when it does not fit the policy)."""
+    from safetensors.torch import load_model
+
+    try:
+        missing, unexpected = load_model(trainee.policy, folder / "pretrained_model" / "model.safetensors",
+                                         strict=False)
+    except RuntimeError as e:  # shape mismatch
+        raise ValueError(f"the checkpoint {folder} does not fit this policy ({str(e).splitlines()[0][:160]})") from None
+    if missing or unexpected:
+        raise ValueError(f"the checkpoint {folder} does not fit this policy (missing {sorted(missing)[:3]}, "
+                         f"unexpected {sorted(unexpected)[:3]})")
+    return torch.load(folder / "training_state" / STATE_FILE, map_location="cpu", weights_only=False)
+
+
+# --- the loop ---------------------------------------------------------------------------------
+def chunk_rows(frames, H: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(rows, pad)``, both ``(N, H)``: frame i's action chunk is rows i .. i+H-1 of its
+    episode, the rows past the episode's end repeat its last action and are marked as padding."""
+    N = len(frames.index)
+    ends = np.zeros(N, dtype=np.int64)
+    for e in range(frames.num_episodes):
+        sl = frames.episode(e)
+        ends[sl] = sl.stop
+    rows = np.arange(N)[:, None] + np.arange(H)[None]
+    pad = rows >= ends[:, None]
+    return np.minimum(rows, ends[:, None] - 1), pad
+
+
+def _all_reduce_grads(params: list[torch.nn.Parameter]) -> None:
+    import torch.distributed as td
+    from torch._utils import _flatten_dense_tensors, _unflatten_dense_tensors
+
+    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+    flat = _flatten_dense_tensors(grads)
+    td.all_reduce(flat, op=td.ReduceOp.SUM)
+    for p, g in zip(params, _unflatten_dense_tensors(flat, grads)):
+        p.grad = g
+
+
+def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_root: Path, dist, tracker,
+          device: torch.device, resume_from: Path | None = None, desc: str = "finetune") -> dict:
+    """Fine-tune ``trainee.policy`` for ``pc.steps`` steps; ``{"history", "resumed_from"}``.
+
+    ``weight`` is one weight per frame row. Resumes from the latest checkpoint under
+    ``ckpt_root`` (or ``resume_from`` when given).
+    """
+    from tqdm.auto import tqdm
+
+    from pipeline.weighting.sampler import WeightedFrameSampler
+    from pipeline.world_models.train_tiny import _lr
+
+    td = None
+    if dist.enabled:
+        import torch.distributed as td
+
+    world, rank = dist.world_size, dist.rank
+    B = int(pc.batch_size)
+    if B % world:
+        raise ValueError(f"policy.batch_size={B} is not divisible by the {world} processes; "
+                         f"choose a multiple of {world}")
+    b = B // world
+    if b < pc.grad_accumulation:
+        raise ValueError(f"policy.grad_accumulation={pc.grad_accumulation} is more than each process's "
+                         f"{b} samples; lower it or raise policy.batch_size")
+    policy = trainee.policy.to(device)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    if dist.enabled:  # every rank starts from rank 0's weights
+        for p in policy.parameters():
+            td.broadcast(p.data, src=0)
+    opt = torch.optim.Adam(params, lr=pc.lr)
+    probs = weight if wcfg.sampling else np.ones(len(weight))
+    sampler = WeightedFrameSampler(probs, b, seed=seed, rank=rank, world_size=world)
+    glob = WeightedFrameSampler(probs, B, seed=seed)  # the same stream, whole global batches
+    gen = torch.Generator().manual_seed(seed + 1)
+    step, history, resumed = 0, [], None
+    found = checkpoints(ckpt_root)
+    src = found[-1] if found else resume_from
+    if src is not None:
+        st = load_checkpoint(src, trainee)
+        opt.load_state_dict(st["opt"])
+        sampler.batches_done = int(st["step"])
+        gen.set_state(st["gen"])
+        torch.set_rng_state(st["torch_rng"][rank % len(st["torch_rng"])])
+        step, history, resumed = int(st["step"]), st["history"], int(st["step"])
+        if dist.is_main:
+            print(f"[finetune] resuming from step {step} ({src})")
+    else:
+        torch.manual_seed(seed * 1009 + rank)  # the VLA's own flow noise: a stream per rank
+    robust_w = float(wcfg.robust_weight)
+    w_t = torch.from_numpy(np.asarray(weight, dtype=np.float64)).float()
+    amp = pc.precision == "bf16"
+    policy.train()
+    with tqdm(total=pc.steps, initial=step, desc=desc, leave=False, disable=not dist.is_main) as bar:
+        while step < pc.steps:
+            for g in opt.param_groups:
+                g["lr"] = _lr(step, pc.steps, pc.lr)
+            gidx = glob.batch(step)
+            idx = gidx[rank * b:(rank + 1) * b].numpy()
+            sampler.batches_done = step + 1
+            wg = w_t[gidx]
+            lw_g = wg if wcfg.loss else torch.ones_like(wg)
+            denom = lw_g.sum().clamp_min(1e-12) if pc.loss_normalization == "weight_sum" else float(B)
+            lw = lw_g[rank * b:(rank + 1) * b]
+            noise = tau = None
+            if trainee.noise_shape is not None:  # the global batch's noise, this rank's share
+                noise = torch.randn((B, *trainee.noise_shape), generator=gen)[rank * b:(rank + 1) * b]
+                tau = torch.rand(B, generator=gen)[rank * b:(rank + 1) * b]
+            opt.zero_grad(set_to_none=True)
+            sums = torch.zeros(2)  # sum of l_i, sum of w_i l_i / denom over this rank's samples
+            for part in np.array_split(np.arange(b), pc.grad_accumulation):
+                batch = trainee.pre(trainee.make_batch(idx[part]))
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+                    per = trainee.per_sample_loss(
+                        batch, None if noise is None else noise[part].to(device),
+                        None if tau is None else tau[part].to(device))
+                per = per.float()
+                part_loss = (per * lw[part].to(device)).sum() / denom
+                part_loss.backward()
+                sums += torch.stack([per.detach().sum().cpu(), part_loss.detach().cpu()])
+            if dist.enabled:
+                _all_reduce_grads(params)
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            opt.step()
+            step += 1
+            bar.update(1)
+            if step % 25 == 0 or step == pc.steps:
+                if dist.enabled:
+                    td.all_reduce(sums, op=td.ReduceOp.SUM)
+                ess = float(wg.sum() ** 2 / (wg**2).sum().clamp_min(1e-12)) / B
+                m = {"loss": float(sums[0]) / B, "weighted_loss": float(sums[1]),
+                     "mean_weight": float(wg.mean()), "effective_sample_size": ess,
+                     "risky_fraction": float((wg < robust_w).float().mean()), "lr": opt.param_groups[0]["lr"]}
+                history += [{"step": step, "name": k, "value": v} for k, v in m.items()]
+                if dist.is_main:
+                    tracker.log({f"finetune/{k}": v for k, v in m.items()}, step=step)
+                    bar.set_postfix(loss=f"{m['loss']:.3f}")
+            if step % pc.checkpoint_every == 0 or step == pc.steps:
+                rngs = [torch.get_rng_state()]
+                if dist.enabled:
+                    rngs = [None] * world
+                    td.all_gather_object(rngs, torch.get_rng_state())
+                if dist.is_main:
+                    policy.eval()
+                    save_checkpoint(ckpt_root, step, trainee,
+                                    {"step": step, "opt": opt.state_dict(), "sampler": sampler.state_dict(),
+                                     "gen": gen.get_state(), "torch_rng": rngs, "history": history},
+                                    pc.keep_checkpoints)
+                    policy.train()
+                dist.barrier()
+    policy.eval()
+    return {"history": history, "resumed_from": resumed, "steps": step}

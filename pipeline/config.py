@@ -494,21 +494,22 @@ class LeRobotPolicyConfig(PolicyConfig):
         pretrained_path: a hub id or local folder of a LeRobot checkpoint to start from
             (``lerobot/pi05_base``); null: LeRobot's default initialisation of the type.
         lerobot: fields of LeRobot's config class of the type, set as given
-            (``+policy.lerobot.freeze_vision_encoder=true``, ``policy.lerobot.vlm_model_name=PATH``).
+            (one ``+`` override per field: ``+policy.lerobot.freeze_vision_encoder=true``,
+            ``+policy.lerobot.vlm_model_name=PATH``).
         tokenizer: the tokenizer of pi0 / pi05 (LeRobot's processor names
             ``google/paligemma-3b-pt-224``): a local folder on an offline cluster.
-        sizes: transformer sizes that replace the hard-coded Gemma / SigLIP ones of pi0 / pi05
+        sizes: (``+policy.sizes.vlm={width: 32, ...}``) transformer sizes that replace the hard-coded Gemma / SigLIP ones of pi0 / pi05
             (keys ``vlm``, ``expert``: width, depth, mlp_dim, num_heads, num_kv_heads, head_dim;
             ``vision``: hidden_size, num_hidden_layers, num_attention_heads, intermediate_size,
-            patch_size). Only for tiny models (tests, CPU smoke runs); a released checkpoint
-            has the standard sizes.
+            patch_size); empty: the standard sizes. Only for tiny models (tests, CPU smoke runs):
+            a released checkpoint has the standard sizes.
     """
 
     type: str = "pi05"
     pretrained_path: Optional[str] = None
     lerobot: dict = field(default_factory=dict)
     tokenizer: Optional[str] = None
-    sizes: Optional[dict] = None
+    sizes: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -109,3 +109,12 @@ def smoke_run(tmp_path_factory) -> Path:
     run_dir = tmp_path_factory.mktemp("smoke") / "run"
     run_cli("run", "stage=simulate", "profile=smoke", f"run_dir={run_dir}", check=True)
     return run_dir
+
+
+@pytest.fixture(scope="session")
+def labelled(tmp_path_factory):
+    """``pipeline run stage=label profile=smoke`` from an empty run directory (runs everything
+    upstream): ``(run_dir, completed process)``. Tests copy it before changing anything."""
+    run_dir = tmp_path_factory.mktemp("label") / "run"
+    proc = run_cli("run", "stage=label", f"run_dir={run_dir}", "profile=smoke", "log.wandb=disabled", check=True)
+    return run_dir, proc

@@ -15,13 +15,6 @@ from pipeline.weighting import EpisodeWeighter, load_weights
 SMOKE = ["profile=smoke", "log.wandb=disabled"]
 
 
-@pytest.fixture(scope="module")
-def labelled(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("label") / "run"  # empty: label runs everything upstream
-    proc = run_cli("run", "stage=label", f"run_dir={run_dir}", *SMOKE, check=True)
-    return run_dir, proc
-
-
 def test_label_from_an_empty_run_dir_is_consistent_with_steer(labelled):
     run_dir, proc = labelled
     labels = pd.read_parquet(run_dir / "label" / "labels.parquet")

@@ -107,7 +107,7 @@ def make_config(pc, device: str):
                              f"{pc.type}; choose policy={cfg.type}")
         cfg.pretrained_path = pc.pretrained_path
     else:
-        cfg = make_policy_config(pc.type)
+        cfg = make_policy_config(pc.type, device=device)  # a device given: no auto-selection warnings
     fields = {"chunk_size": int(pc.chunk), "n_action_steps": int(pc.execute), "device": device,
               "optimizer_lr": float(pc.lr)}
     fields.update(dict(pc.lerobot or {}))

@@ -1,0 +1,105 @@
+"""``stage=finetune``: LeRobot-layout checkpoints, ``resume=true``, several processes under accelerate."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from conftest import run_cli
+
+SMOKE = ["profile=smoke", "log.wandb=disabled"]
+
+
+def _copy(labelled, d):
+    shutil.copytree(labelled[0], d)
+    shutil.rmtree(d / "finetune", ignore_errors=True)
+    return d
+
+
+def _weights(run_dir):
+    return load_file(run_dir / "finetune" / "policy" / "model.safetensors")
+
+
+def test_checkpoints_in_lerobot_layout_and_resume_true_continues(labelled, tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class
+
+    import pipeline.policies  # noqa: F401
+
+    d = _copy(labelled, tmp_path / "run")
+    run_cli("run", "stage=finetune", f"run_dir={d}", "policy.steps=10", "policy.checkpoint_every=4",
+            "policy.keep_checkpoints=null", *SMOKE, check=True)
+    ck = d / "finetune" / "checkpoints"
+    assert sorted(p.name for p in ck.iterdir()) == ["000004", "000008", "000010", "last"]
+    assert (ck / "last").resolve() == (ck / "000010").resolve()
+    for step in ("000004", "000010"):
+        pm = ck / step / "pretrained_model"
+        assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"} <= {
+            p.name for p in pm.iterdir()}
+        assert json.loads((ck / step / "training_state" / "training_step.json").read_text()) == {"step": int(step)}
+        cfg = PreTrainedConfig.from_pretrained(str(pm))
+        get_policy_class(cfg.type).from_pretrained(str(pm), config=cfg)  # lerobot's own loader
+    # the last checkpoint is the final policy
+    last = load_file(ck / "000010" / "pretrained_model" / "model.safetensors")
+    final = _weights(d)
+    assert all(torch.equal(last[k], final[k]) for k in final)
+
+    # more steps + resume=true: continues from step 10 instead of starting over
+    proc = run_cli("run", "stage=finetune", f"run_dir={d}", "policy.steps=16", "policy.checkpoint_every=4",
+                   "policy.keep_checkpoints=2", "resume=true", *SMOKE, check=True)
+    assert "resuming from step 10" in proc.stdout
+    m = json.loads((d / "finetune" / "metrics.json").read_text())
+    assert m["resumed_from"] == 10 and m["steps"] == 16
+    assert sorted(p.name for p in ck.iterdir()) == ["000012", "000016", "last"]  # keep_checkpoints=2
+    log = pd.read_parquet(d / "finetune" / "train_log.parquet")
+    assert log["step"].max() == 16 and 10 in set(log["step"])  # the history of the first 10 steps is kept
+    assert any(not torch.equal(_weights(d)[k], final[k]) for k in final)
+    # without resume=true the changed config starts from scratch
+    proc = run_cli("run", "stage=finetune", f"run_dir={d}", "policy.steps=12", *SMOKE, check=True)
+    assert "resuming" not in proc.stdout
+
+
+def test_resume_true_without_a_checkpoint_exits_2(labelled, tmp_path):
+    d = _copy(labelled, tmp_path / "run")
+    proc = run_cli("run", "stage=finetune", f"run_dir={d}", "resume=true", *SMOKE)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "resume=true" in lines[0] and "holds no checkpoint" in lines[0]
+    assert not (d / "finetune").exists()
+
+
+def _launch(n, run_dir, *overrides, port):
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", str(n),
+           "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port",
+           str(port), "-m", "pipeline", "run", "stage=finetune", f"run_dir={run_dir}", *overrides, *SMOKE]
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+
+
+def test_two_processes_give_the_one_process_run(labelled, tmp_path):
+    one, two = _copy(labelled, tmp_path / "one"), _copy(labelled, tmp_path / "two")
+    args = ["policy.steps=12", "policy.batch_size=16", "policy.checkpoint_every=6"]
+    run_cli("run", "stage=finetune", f"run_dir={one}", *args, *SMOKE, check=True)
+    proc = _launch(2, two, *args, port=29541)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("[finetune] flow_matching: 12 steps on 2 process(es)") == 1  # rank 0 reports
+    m1 = json.loads((one / "finetune" / "metrics.json").read_text())
+    m2 = json.loads((two / "finetune" / "metrics.json").read_text())
+    assert m2["processes"] == 2 and m1["processes"] == 1
+    # the same global batches, noise and gradient: the same model up to float summation order
+    w1, w2 = _weights(one), _weights(two)
+    for k in w1:
+        torch.testing.assert_close(w2[k], w1[k], rtol=1e-4, atol=1e-5)
+    for key in ("loss", "weighted_loss", "mean_weight", "risky_fraction"):
+        assert m2["final"][key] == pytest.approx(m1["final"][key], rel=1e-4, abs=1e-6), key
+    # a global batch the processes cannot share evenly is refused before training
+    bad = _launch(2, _copy(labelled, tmp_path / "bad"), "policy.batch_size=15", port=29542)
+    assert bad.returncode != 0 and "not divisible by the 2 processes" in bad.stderr

@@ -1,16 +1,19 @@
 """Benchmark: step time of weighted vs uniform fine-tuning of the same tiny_flow policy.
 
-    python bench/finetune_step.py [--steps 200] [--batch 64]
+    python bench/finetune_step.py [--blocks 12] [--steps 50] [--batch 64]
 
-One process, the two variants interleaved in blocks of 10 steps so that machine noise
-hits both alike; prints the median step times and their ratio (target <= 1.03). Weighted:
-the weighted frame sampler + per-sample loss times weight normalised by the weight sum;
-uniform: the same sampler with equal weights and the plain mean loss.
+Times the real training loop (pipeline/training/finetune.py ``train``: sampler, batch
+assembly, LeRobot preprocessor, forward, weighted loss, backward, Adam) on synthetic frames,
+weighted (``weighting=robust``: half the frames 0.1, in loss and sampling) and uniform
+(``weighting=uniform``) runs of ``--steps`` steps alternated ``--blocks`` times in one process
+so that machine noise hits both alike; prints the median step times and their ratio
+(target <= 1.03) and one JSON line.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import time
 
@@ -18,64 +21,65 @@ import numpy as np
 import torch
 
 
+class _NoTracker:
+    def log(self, *a, **k):
+        pass
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--blocks", type=int, default=12)
+    ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--frames", type=int, default=4000)
     args = ap.parse_args()
 
     from lerobot.configs.types import FeatureType, PolicyFeature
 
+    from pipeline.config import FlowMatchingPolicyConfig, WeightingConfig
+    from pipeline.distributed import Dist
     from pipeline.policies import TinyFlowConfig, TinyFlowPolicy
-    from pipeline.weighting.sampler import WeightedFrameSampler
+    from pipeline.policies.tiny_flow import make_tiny_flow_pre_post_processors
+    from pipeline.training.finetune import Trainee, train
 
     N, H = args.frames, 16
     g = torch.Generator().manual_seed(0)
-    images = torch.rand(N, 3, 32, 32, generator=g)
-    state = torch.randn(N, 3, generator=g)
-    action = torch.randn(N, H, 1, generator=g)
+    images = torch.randint(0, 256, (N, 3, 32, 32), generator=g, dtype=torch.uint8)
+    state, action = torch.randn(N, 3, generator=g), torch.randn(N, 1, generator=g)
+    rows = np.minimum(np.arange(N)[:, None] + np.arange(H)[None], N - 1)
     weights = np.where(np.arange(N) % 2 == 0, 1.0, 0.1)
     cfg = TinyFlowConfig(input_features={"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
                                          "observation.state": PolicyFeature(FeatureType.STATE, (3,))},
-                         output_features={"action": PolicyFeature(FeatureType.ACTION, (1,))}, device="cpu")
-    torch.manual_seed(0)
-    policy = TinyFlowPolicy(cfg)
-    opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
-    samplers = {"uniform": WeightedFrameSampler(np.ones(N), args.batch, seed=0),
-                "weighted": WeightedFrameSampler(weights, args.batch, seed=0)}
-    times: dict[str, list[float]] = {"uniform": [], "weighted": []}
-    step = {"uniform": 0, "weighted": 0}
+                         output_features={"action": PolicyFeature(FeatureType.ACTION, (1,))}, chunk_size=H,
+                         device="cpu")
+    stats = {"observation.state": {"mean": state.mean(0), "std": state.std(0)},
+             "action": {"mean": action.mean(0), "std": action.std(0)}}
+    pre, post = make_tiny_flow_pre_post_processors(cfg, stats)
 
-    def one(kind: str) -> None:
-        t = time.perf_counter()
-        idx = samplers[kind].batch(step[kind]).numpy()
-        step[kind] += 1
-        batch = {"observation.image": images[idx], "observation.state": state[idx], "action": action[idx]}
-        per, _ = policy(batch, reduction="none")
-        if kind == "weighted":
-            w = torch.from_numpy(weights[idx]).float()
-            loss = (per * w).sum() / w.sum()
-        else:
-            loss = per.mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        times[kind].append(time.perf_counter() - t)
+    def make(mi):
+        return {"observation.image": images[mi].float() / 255.0, "observation.state": state[mi],
+                "action": action[rows[mi]], "action_is_pad": torch.zeros(len(mi), H, dtype=torch.bool)}
 
-    for _ in range(5):  # warm-up
-        one("uniform")
-        one("weighted")
-    times = {"uniform": [], "weighted": []}
-    for b in range(args.steps // 10):
-        order = ("uniform", "weighted") if b % 2 == 0 else ("weighted", "uniform")
+    pc = FlowMatchingPolicyConfig(name="flow_matching", steps=args.steps, batch_size=args.batch)
+    kinds = {"uniform": WeightingConfig(name="uniform", loss=False, sampling=False),
+             "weighted": WeightingConfig(name="robust")}
+    per_step: dict[str, list[float]] = {k: [] for k in kinds}
+    for b in range(args.blocks + 1):
+        order = list(kinds) if b % 2 == 0 else list(reversed(kinds))
         for kind in order:
-            for _ in range(10):
-                one(kind)
-    u, w = statistics.median(times["uniform"]), statistics.median(times["weighted"])
-    print(f"uniform  step {u * 1000:.2f} ms (median of {len(times['uniform'])})")
-    print(f"weighted step {w * 1000:.2f} ms (median of {len(times['weighted'])})")
+            torch.manual_seed(0)
+            trainee = Trainee(TinyFlowPolicy(cfg), pre, post, make, noise_shape=(H, 1))
+            t = time.perf_counter()
+            train(trainee, weights, pc, kinds[kind], seed=0, ckpt_root=None, dist=Dist(), tracker=_NoTracker(),
+                  device=torch.device("cpu"), progress=False)
+            if b:  # block 0 warms up
+                per_step[kind].append((time.perf_counter() - t) / args.steps)
+    u, w = statistics.median(per_step["uniform"]), statistics.median(per_step["weighted"])
+    print(f"uniform  step {u * 1000:.2f} ms (median of {len(per_step['uniform'])} blocks of {args.steps})")
+    print(f"weighted step {w * 1000:.2f} ms")
     print(f"ratio weighted / uniform = {w / u:.3f} (target <= 1.03)")
+    print(json.dumps({"name": "weighting_overhead", "ratio": round(w / u, 4), "target": 1.03, "ok": w / u <= 1.03,
+                      "uniform_ms": round(u * 1000, 3), "weighted_ms": round(w * 1000, 3)}))
 
 
 if __name__ == "__main__":

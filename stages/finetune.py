@@ -118,7 +118,7 @@ def run(cfg, ctx) -> dict:
                "weighting": w.name, "loss_weighted": bool(w.loss), "sampling_weighted": bool(w.sampling),
                "loss_normalization": pc.loss_normalization, "batch_size": int(pc.batch_size),
                "processes": dist.world_size, "grad_accumulation": int(pc.grad_accumulation),
-               "precision": pc.precision, "device": str(dev), "frames": int(len(weight)), "final": last,
+               "precision": pc.precision, "device": str(dev), "frames": len(weight), "final": last,
                "wall_time_s": round(time.perf_counter() - t0, 2)}
     atomic_write_json(ctx.out / "metrics.json", metrics)
     tracker.summary({f"final/{k}": v for k, v in last.items()})

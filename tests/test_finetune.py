@@ -11,9 +11,8 @@ import sys
 import pandas as pd
 import pytest
 import torch
-from safetensors.torch import load_file
-
 from conftest import run_cli
+from safetensors.torch import load_file
 
 SMOKE = ["profile=smoke", "log.wandb=disabled"]
 

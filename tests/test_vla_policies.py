@@ -12,9 +12,8 @@ import sys
 
 import pytest
 import torch
-from safetensors.torch import load_file
-
 from conftest import run_cli
+from safetensors.torch import load_file
 from vla_assets import overrides, write_assets
 
 SMOKE = ["profile=smoke", "log.wandb=disabled"]

@@ -138,12 +138,13 @@ def _all_reduce_grads(params: list[torch.nn.Parameter]) -> None:
         p.grad = g
 
 
-def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_root: Path, dist, tracker,
-          device: torch.device, resume_from: Path | None = None, desc: str = "finetune") -> dict:
+def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_root: Path | None, dist, tracker,
+          device: torch.device, resume_from: Path | None = None, desc: str = "finetune",
+          progress: bool = True) -> dict:
     """Fine-tune ``trainee.policy`` for ``pc.steps`` steps; ``{"history", "resumed_from"}``.
 
     ``weight`` is one weight per frame row. Resumes from the latest checkpoint under
-    ``ckpt_root`` (or ``resume_from`` when given).
+    ``ckpt_root`` (or ``resume_from`` when given); ``ckpt_root=None``: no checkpoints (benchmarks).
     """
     from tqdm.auto import tqdm
 
@@ -174,7 +175,7 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
     glob = WeightedFrameSampler(probs, B, seed=seed)  # the same stream, whole global batches
     gen = torch.Generator().manual_seed(seed + 1)
     step, history, resumed = 0, [], None
-    found = checkpoints(ckpt_root)
+    found = checkpoints(ckpt_root) if ckpt_root is not None else []
     src = found[-1] if found else resume_from
     if src is not None:
         st = load_checkpoint(src, trainee)
@@ -191,7 +192,7 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
     w_t = torch.from_numpy(np.asarray(weight, dtype=np.float64)).float()
     amp = pc.precision == "bf16"
     policy.train()
-    with tqdm(total=pc.steps, initial=step, desc=desc, leave=False, disable=not dist.is_main) as bar:
+    with tqdm(total=pc.steps, initial=step, desc=desc, leave=False, disable=not (progress and dist.is_main)) as bar:
         while step < pc.steps:
             for g in opt.param_groups:
                 g["lr"] = _lr(step, pc.steps, pc.lr)
@@ -235,7 +236,7 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
                 if dist.is_main:
                     tracker.log({f"finetune/{k}": v for k, v in m.items()}, step=step)
                     bar.set_postfix(loss=f"{m['loss']:.3f}")
-            if step % pc.checkpoint_every == 0 or step == pc.steps:
+            if ckpt_root is not None and (step % pc.checkpoint_every == 0 or step == pc.steps):
                 rngs = [torch.get_rng_state()]
                 if dist.enabled:
                     rngs = [None] * world

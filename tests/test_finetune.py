@@ -34,6 +34,13 @@ def test_checkpoints_in_lerobot_layout_and_resume_true_continues(labelled, tmp_p
     import pipeline.policies  # noqa: F401
 
     d = _copy(labelled, tmp_path / "run")
+    # nothing to continue yet: exit 2, one line, nothing written
+    proc = run_cli("run", "stage=finetune", f"run_dir={d}", "resume=true", *SMOKE)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "resume=true" in lines[0] and "holds no checkpoint" in lines[0]
+    assert not (d / "finetune").exists()
+
     run_cli("run", "stage=finetune", f"run_dir={d}", "policy.steps=10", "policy.checkpoint_every=4",
             "policy.keep_checkpoints=null", *SMOKE, check=True)
     ck = d / "finetune" / "checkpoints"
@@ -66,15 +73,6 @@ def test_checkpoints_in_lerobot_layout_and_resume_true_continues(labelled, tmp_p
     assert "resuming" not in proc.stdout
 
 
-def test_resume_true_without_a_checkpoint_exits_2(labelled, tmp_path):
-    d = _copy(labelled, tmp_path / "run")
-    proc = run_cli("run", "stage=finetune", f"run_dir={d}", "resume=true", *SMOKE)
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "resume=true" in lines[0] and "holds no checkpoint" in lines[0]
-    assert not (d / "finetune").exists()
-
-
 def _launch(n, run_dir, *overrides, port):
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", str(n),
@@ -99,6 +97,18 @@ def test_two_processes_give_the_one_process_run(labelled, tmp_path):
         torch.testing.assert_close(w2[k], w1[k], rtol=1e-4, atol=1e-5)
     for key in ("loss", "weighted_loss", "mean_weight", "risky_fraction"):
         assert m2["final"][key] == pytest.approx(m1["final"][key], rel=1e-4, abs=1e-6), key
-    # a global batch the processes cannot share evenly is refused before training
-    bad = _launch(2, _copy(labelled, tmp_path / "bad"), "policy.batch_size=15", port=29542)
-    assert bad.returncode != 0 and "not divisible by the 2 processes" in bad.stderr
+
+
+def test_a_global_batch_the_processes_cannot_share_is_refused():
+    from pipeline.config import FlowMatchingPolicyConfig, WeightingConfig
+    from pipeline.distributed import Dist
+    from pipeline.training.finetune import train
+
+    pc = FlowMatchingPolicyConfig(name="flow_matching", batch_size=15)
+    with pytest.raises(ValueError, match="not divisible by the 2 processes"):
+        train(None, None, pc, WeightingConfig(name="robust"), 0, ckpt_root=None, dist=Dist(0, 2), tracker=None,
+              device=torch.device("cpu"))
+    pc = FlowMatchingPolicyConfig(name="flow_matching", batch_size=4, grad_accumulation=4)
+    with pytest.raises(ValueError, match="more than each process's 2 samples"):
+        train(None, None, pc, WeightingConfig(name="robust"), 0, ckpt_root=None, dist=Dist(0, 2), tracker=None,
+              device=torch.device("cpu"))

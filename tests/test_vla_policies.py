@@ -5,10 +5,7 @@ write (no hub)."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -31,20 +28,8 @@ def _run(labelled, d, *args, check=True):
     return run_cli("run", "stage=finetune", f"run_dir={d}", *args, *SMOKE, check=check)
 
 
-_LOAD = """
-import sys, torch
-import pipeline.policies
-from pipeline.evaluation import load_policy
-policy, pre, post = load_policy(sys.argv[1])
-batch = {"observation.image": torch.rand(2, 3, 64, 64), "observation.state": torch.zeros(2, 3), "task": ["go", "go"]}
-with torch.no_grad():
-    a = post(policy.predict_action_chunk(pre(batch)))
-print("ok", policy.config.type, tuple(a.shape), bool(torch.isfinite(a).all()))
-"""
-
-
 @pytest.mark.parametrize("policy_type", ["pi05", "pi0", "smolvla"])
-def test_vla_finetunes_with_the_weights_and_reloads_in_a_fresh_process(labelled, assets, tmp_path, policy_type):
+def test_vla_finetunes_with_the_weights_and_reloads(labelled, assets, tmp_path, policy_type):
     d = tmp_path / "run"
     proc = _run(labelled, d, *overrides(policy_type, assets))
     assert f"[finetune] {policy_type}: 3 steps" in proc.stdout
@@ -54,52 +39,91 @@ def test_vla_finetunes_with_the_weights_and_reloads_in_a_fresh_process(labelled,
     policy_dir = d / "finetune" / "policy"
     assert json.loads((policy_dir / "config.json").read_text())["type"] == policy_type
     assert (d / "finetune" / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors").is_file()
-    out = subprocess.run([sys.executable, "-c", _LOAD, str(policy_dir)], capture_output=True, text=True, timeout=300,
-                         env={**os.environ, "HF_HUB_OFFLINE": "1"})
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert f"ok {policy_type} (2, 8, 1) True" in out.stdout
+    # LeRobot's loaders (with the saved model_sizes.json), as stage=evaluate loads it
+    from pipeline.evaluation import load_policy
+
+    policy, pre, post = load_policy(policy_dir)
+    batch = {"observation.image": torch.rand(2, 3, 64, 64), "observation.state": torch.zeros(2, 3), "task": ["go"] * 2}
+    with torch.no_grad():
+        a = post(policy.predict_action_chunk(pre(batch)))
+    assert policy.config.type == policy_type and tuple(a.shape) == (2, 8, 1) and torch.isfinite(a).all()
+    saved = load_file(policy_dir / "model.safetensors")
+    state = policy.state_dict()
+    assert all(torch.equal(saved[k], state[k]) for k in saved if k in state)
+    if policy_type == "smolvla":  # closed loop in the simulator
+        run_cli("run", "stage=evaluate", f"run_dir={d}", *overrides(policy_type, assets), "evaluate.episodes=4",
+                "evaluate.videos=1", *SMOKE, check=True)
+        m = json.loads((d / "evaluate" / "metrics.json").read_text())
+        assert m["n"] == 4 and 0 <= m["success_rate"] <= 1
+
+
+class _NoTracker:
+    def log(self, *a, **k):
+        pass
 
 
 def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp_path):
-    import pandas as pd
+    """In-process, with the stage's own builder and loop: different weights train a different
+    pi05, weights scaled by a constant do not (weight-sum normalisation), and a checkpoint
+    given as policy.pretrained_path is where the next run starts."""
+    import numpy as np
 
-    base = overrides("pi05", assets)
-    # a threshold between the demos' steered scores: some risky (0.1), some robust (1.0)
-    scores = pd.read_parquet(labelled[0] / "label" / "labels.parquet")["steered_score"].sort_values().to_numpy()
-    mid = f"weighting.threshold={(scores[len(scores) // 2 - 1] + scores[len(scores) // 2]) / 2}"
-    robust, uniform = tmp_path / "robust", tmp_path / "uniform"
-    _run(labelled, robust, *base, mid)
-    assert pd.read_parquet(robust / "label" / "labels.parquet")["risky"].sum() == len(scores) // 2
-    _run(labelled, uniform, *base, "weighting=uniform")
-    wr, wu = load_file(robust / "finetune" / "policy" / "model.safetensors"), load_file(
-        uniform / "finetune" / "policy" / "model.safetensors")
-    assert any(not torch.equal(wr[k], wu[k]) for k in wr)  # same seed, only the weights differ
-    # continue from the fine-tuned checkpoint as policy.pretrained_path (the released-checkpoint path)
-    again = tmp_path / "again"
-    proc = _run(labelled, again, *base, mid, f"policy.pretrained_path={robust / 'finetune' / 'policy'}", "policy.steps=1")
-    assert "[finetune] pi05: 1 steps" in proc.stdout
-    start = load_file(again / "finetune" / "checkpoints" / "000001" / "pretrained_model" / "model.safetensors")
-    near = max(float((start[k].float() - wr[k].float()).abs().max()) for k in wr)
-    assert near < 5e-3  # one small step from the pretrained weights, not a fresh initialisation
+    from pipeline.cli import compose
+    from pipeline.data.cards import load_card
+    from pipeline.distributed import Dist
+    from pipeline.policies import trainees
+    from pipeline.training.finetune import train
+
+    cfg = compose([*overrides("pi05", assets), *SMOKE, f"run_dir={tmp_path}"])
+    card = load_card(cfg.dataset.card)
+    root = json.loads((labelled[0] / "ingest" / "dataset.json").read_text())["root"]
+
+    def trained(weight):
+        trainee, index = trainees.lerobot_vla(cfg.policy, card, root, 0, "cpu")
+        w = weight(index)
+        train(trainee, w, cfg.policy, cfg.weighting, 0, ckpt_root=None, dist=Dist(), tracker=_NoTracker(),
+              device=torch.device("cpu"), progress=False)
+        return trainee, {k: v.detach().clone() for k, v in trainee.policy.state_dict().items()}
+
+    ones, s_ones = trained(lambda index: np.ones(len(index)))
+    _, s_scaled = trained(lambda index: np.full(len(index), 0.1))
+    _, s_mixed = trained(lambda index: np.where(np.arange(len(index)) % 3 == 0, 0.1, 1.0))
+    for k in s_ones:
+        torch.testing.assert_close(s_scaled[k], s_ones[k], rtol=1e-5, atol=1e-6)
+    assert any(not torch.allclose(s_mixed[k], s_ones[k]) for k in s_ones)
+
+    folder = tmp_path / "pretrained"
+    ones.save(folder)
+    cfg.policy.pretrained_path = str(folder)
+    again, _ = trainees.lerobot_vla(cfg.policy, card, root, 1, "cpu")  # another seed: the weights come from the folder
+    state = again.policy.state_dict()
+    assert all(torch.equal(state[k], s_ones[k]) for k in s_ones)
 
 
-def test_closed_loop_evaluation_of_a_vla(labelled, assets, tmp_path):
-    d = tmp_path / "run"
-    _run(labelled, d, *overrides("smolvla", assets))
-    proc = run_cli("run", "stage=evaluate", f"run_dir={d}", *overrides("smolvla", assets), "evaluate.episodes=4",
-                   "evaluate.videos=1", *SMOKE, check=True)
-    m = json.loads((d / "evaluate" / "metrics.json").read_text())
-    assert m["n"] == 4 and 0 <= m["success_rate"] <= 1, proc.stdout
-
-
-@pytest.mark.parametrize("bad, words", [
-    ("+policy.lerobot.nonsense=1", "policy.lerobot.nonsense is not a field"),
-    ("+policy.sizes.vision.extra_key=3", "policy.sizes.vision must set exactly"),
-    ("policy.type=octo", "policy.type must be one of"),
-])
-def test_bad_vla_settings_exit_2_with_one_line(labelled, assets, tmp_path, bad, words):
-    proc = _run(labelled, tmp_path / "run", *overrides("pi0", assets), bad, check=False)
+def test_bad_vla_settings_exit_2_with_one_line(labelled, assets, tmp_path):
+    proc = _run(labelled, tmp_path / "run", *overrides("pi0", assets), "+policy.lerobot.nonsense=1", check=False)
     assert proc.returncode == 2, proc.stderr[-1500:]
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and words in lines[0], lines
+    assert lines == ["error: policy=pi0: policy.lerobot.nonsense is not a field of LeRobot's pi0 config"]
     assert not (tmp_path / "run" / "finetune").exists()
+
+
+def test_sizes_and_types_are_checked_before_building():
+    from vla_assets import PI_SIZES
+
+    from pipeline.config import LeRobotPolicyConfig
+    from pipeline.policies.lerobot_vla import model_sizes
+
+    bad_vision = {**PI_SIZES, "vision": {**PI_SIZES["vision"], "extra_key": 3}}
+    with pytest.raises(ValueError, match="policy.sizes.vision must set exactly"), model_sizes("pi0", bad_vision):
+        pass
+    with pytest.raises(ValueError, match="unknown keys"), model_sizes("pi05", {**PI_SIZES, "text": {}}):
+        pass
+    with pytest.raises(ValueError, match="policy.type must be one of"):
+        LeRobotPolicyConfig(name="octo", type="octo")
+    # the patch is undone afterwards: the standard sizes again
+    from lerobot.policies.pi0 import modeling_pi0
+
+    with model_sizes("pi0", PI_SIZES):
+        assert modeling_pi0.get_gemma_config("gemma_2b").width == 32
+    assert modeling_pi0.get_gemma_config("gemma_2b").width == 2048

@@ -16,4 +16,5 @@ stage: null
 run_dir: outputs/default
 force: false
 resume: false
+device: auto
 seed: 0

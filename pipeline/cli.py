@@ -10,6 +10,7 @@ Bad input exits 2 with one line that names the problem and the fix.
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import os
 import sys
@@ -125,10 +126,14 @@ def cmd_run(overrides: list[str]) -> int:
     from contextlib import nullcontext
 
     from pipeline.dag import PIPELINE_ORDER, STAGES, Runner
-    from pipeline.distributed import from_env
+    from pipeline.distributed import from_env, request_device
     from pipeline.rundir import RunDir
 
     cfg = compose(overrides)
+    try:
+        request_device(cfg.device)
+    except ValueError as e:
+        raise UserError(str(e)) from None
     dist = from_env()  # several processes under `accelerate launch`: rank 0 owns the run directory
     run_dir = RunDir(cfg.run_dir)
     existed = run_dir.path.exists()
@@ -214,6 +219,17 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted; finished stages are kept, the interrupted one reruns next time", file=sys.stderr)
         return 130
+    except OSError as e:
+        if e.errno not in _DISK_FULL:
+            raise
+        where = f" writing {e.filename}" if e.filename else ""
+        print(f"error: no space left on the device{where}; free some space (or choose another run_dir=PATH) and "
+              "rerun: finished stages are kept and the interrupted one resumes from its last checkpoint",
+              file=sys.stderr)
+        return 2
+
+
+_DISK_FULL = {errno.ENOSPC, errno.EDQUOT}
 
 
 def entrypoint() -> None:

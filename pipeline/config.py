@@ -641,6 +641,8 @@ class Config:
         resume: ``stage=finetune`` continues from the last checkpoint of the finished run in
             ``<run_dir>/finetune/checkpoints`` even though its config changed (e.g. more
             ``policy.steps``). A killed stage resumes by itself, without this flag.
+        device: ``auto`` (a GPU when one is visible: ``cuda:LOCAL_RANK``), ``cpu``, ``cuda`` or
+            ``cuda:N``; asking for a GPU where there is none exits 2 before any work.
         seed: global seed; every stage derives its own streams from it.
         profile_name: set by the ``profile`` group (smoke / default / paper).
     """
@@ -649,6 +651,7 @@ class Config:
     run_dir: str = "outputs/default"
     force: bool = False
     resume: bool = False
+    device: str = "auto"
     seed: int = 0
     profile_name: str = "default"
     sim: SimConfig = field(default_factory=SimConfig)

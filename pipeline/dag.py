@@ -312,8 +312,12 @@ class Runner:
             "started_at": started.isoformat(),
             "wall_time_s": round(time.perf_counter() - t0, 3),
         }
-        atomic_write_json(tmp / MANIFEST, manifest)
-        final = self.run_dir.commit(name, tmp)
+        try:  # a full disk here leaves no half stage: the resume folder keeps the checkpoints
+            atomic_write_json(tmp / MANIFEST, manifest)
+            final = self.run_dir.commit(name, tmp)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         shutil.rmtree(work_root, ignore_errors=True)
         self.echo(f"[{name}] done in {manifest['wall_time_s']:.1f}s -> {final}")
         self._done[name] = manifest

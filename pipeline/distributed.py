@@ -81,10 +81,36 @@ def from_env(timeout_s: float = 6 * 3600) -> Dist:
     return _DIST
 
 
-def device():
-    """This process's compute device: ``cuda:LOCAL_RANK`` when GPUs are visible, else the CPU."""
+_REQUESTED = "auto"
+
+
+def request_device(name: str) -> None:
+    """The top-level ``device`` setting: ``auto`` (a GPU when one is visible), ``cpu``, ``cuda``
+    or ``cuda:N``. Raises ``ValueError`` when a GPU is asked for and none is visible."""
+    global _REQUESTED
     import torch
 
+    name = str(name)
+    if not (name in ("auto", "cpu", "cuda") or (name.startswith("cuda:") and name[5:].isdigit())):
+        raise ValueError(f"device={name} is not a device; use auto, cpu, cuda or cuda:N")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ValueError(f"device={name} but no CUDA GPU is visible to torch here; use device=auto or device=cpu")
+        if ":" in name and int(name[5:]) >= torch.cuda.device_count():
+            raise ValueError(f"device={name} but only {torch.cuda.device_count()} GPU(s) are visible; "
+                             f"use cuda:0 .. cuda:{torch.cuda.device_count() - 1}")
+    _REQUESTED = name
+
+
+def device():
+    """This process's compute device: ``cuda:LOCAL_RANK`` when GPUs are visible (or asked for
+    with ``device=cuda``), a fixed ``cuda:N``, or the CPU (``device=cpu``, or no GPU)."""
+    import torch
+
+    if _REQUESTED == "cpu":
+        return torch.device("cpu")
+    if _REQUESTED.startswith("cuda:"):
+        return torch.device(_REQUESTED)
     if torch.cuda.is_available():
         return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count())
     return torch.device("cpu")

@@ -10,7 +10,8 @@ scores. Writes:
   iteration), nominal_fails / steered_fails (score above the critic's threshold), the
   typicality of the returned noise (norm_logprob: minimum over windows of the chi-square
   log-density of ||eps||^2; norm, isotropy, spectral: mean |C_norm|, |C_iso|, |C_spec|),
-  wall_time_s, video;
+  skipped_iterations (steps skipped because the critic gradient or the noise held a NaN/inf:
+  the noise stays, the run goes on), wall_time_s, video;
 - ``videos/episode_XXXXXX.mp4``: recorded | nominal | worst case, side by side;
 - ``summary.json`` and ``scores.png`` (score per iteration, nominal vs steered histogram).
 
@@ -93,8 +94,8 @@ def run(cfg, ctx) -> dict:
     df["wall_time_s"] = df["chunk_wall_time_s"] / df.groupby("chunk")["chunk"].transform("size")
     df = df.drop(columns=["chunk_wall_time_s"]).sort_values("episode_index").reset_index(drop=True)
     cols = ["episode_index", "task", "length", "method", "seed", "windows", "nominal_score", "best_score", "scores",
-            "nominal_fails", "steered_fails", "norm_logprob", "norm", "isotropy", "spectral", "wall_time_s", "video",
-            "chunk"]
+            "nominal_fails", "steered_fails", "norm_logprob", "norm", "isotropy", "spectral", "skipped_iterations",
+            "wall_time_s", "video", "chunk"]
     df = df[cols]
     write_parquet(df, ctx.out / "episodes.parquet")
     if df["video"].notna().any():
@@ -110,6 +111,7 @@ def run(cfg, ctx) -> dict:
         "mean_nominal_score": float(df["nominal_score"].mean()),
         "mean_best_score": float(df["best_score"].mean()),
         "mean_norm_logprob": float(df["norm_logprob"].mean()),
+        "skipped_iterations": int(df["skipped_iterations"].sum()),  # NaN/inf gradient or noise: step skipped
         "generations_per_window": int(settings.generations),
         "processes": int(dist.world_size),
         "wall_time_s": round(time.perf_counter() - t0, 2),

@@ -15,6 +15,7 @@ from pathlib import Path
 import pandas as pd
 from tqdm.auto import tqdm
 
+from pipeline.errors import UserError
 from pipeline.rundir import write_parquet
 
 
@@ -24,7 +25,13 @@ def chunked(items: Sequence, size: int) -> list[list]:
 
 def run_chunks(chunks: list[list], fn: Callable[[int, list], pd.DataFrame], folder: Path, dist, desc: str,
                unit: str = "episode") -> None:
-    """Compute this rank's missing chunks into ``folder/chunk_XXXXX.parquet``; all ranks then wait."""
+    """Compute this rank's missing chunks into ``folder/chunk_XXXXX.parquet``; all ranks then wait.
+
+    More processes than items is refused (``UserError``) before anything is written."""
+    items = sum(len(c) for c in chunks)
+    if dist.world_size > items:
+        raise UserError(f"{dist.world_size} processes for {items} {unit}(s): some would have nothing to do; "
+                        f"launch at most {items} (--num_processes {items})")
     folder.mkdir(parents=True, exist_ok=True)
     mine = [c for c in range(len(chunks)) if c % dist.world_size == dist.rank]
     todo = [c for c in mine if not (folder / f"chunk_{c:05d}.parquet").exists()]

@@ -58,6 +58,7 @@ def result_rows(res: SteerResult, threshold: float) -> list[dict]:
             "nominal_fails": bool(res.nominal_score[i] > threshold),
             "steered_fails": bool(res.best_score[i] > threshold),
             **{k: float(v[i]) for k, v in res.typicality.items()},
+            "skipped_iterations": int(res.skipped[i]) if res.skipped is not None else 0,
         })
     return rows
 

@@ -141,6 +141,7 @@ class SteerResult:
     seeds: list[int] = field(default_factory=list)
     windows: torch.Tensor | None = None  # (B,) windows each episode uses
     lengths: torch.Tensor | None = None  # (B,) imagined frames of each episode
+    skipped: torch.Tensor | None = None  # (B,) iterations skipped for a NaN/inf gradient, noise or score
 
 
 def initial_noise(seed: int, K: int, shape: tuple[int, ...], sample: int = 0) -> torch.Tensor:
@@ -170,6 +171,7 @@ class Steerer:
         self.pla = Plausibility(self.noise_shape, l1, l2, l3, settings.iso_block, settings.iso_permutations,
                                 settings.spec_bins, settings.spectral, settings.temporal_flatness, seed=settings.seed)
         self.D = int(math.prod(self.noise_shape))
+        self.skipped: torch.Tensor | None = None
 
     # --- generation ---------------------------------------------------------------------
     def _score(self, latents: torch.Tensor, lengths: torch.Tensor, offset: int = 0) -> torch.Tensor:
@@ -229,19 +231,46 @@ class Steerer:
         far = (n - r).abs() > self.s.shell_tolerance
         return torch.where(far, f * (r / n.clamp_min(1e-12)), f).view_as(eps)
 
-    def _update(self, eps: torch.Tensor, g_sem: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
-        """``eps, g_sem (B, K, *shape)`` -> the next noise (Algorithm 1 lines 6-14)."""
+    def _update(self, eps: torch.Tensor, g_sem: torch.Tensor, active: torch.Tensor,
+                fallback: torch.Tensor | None = None) -> torch.Tensor:
+        """``eps, g_sem (B, K, *shape)`` -> the next noise (Algorithm 1 lines 6-14).
+
+        An episode whose noise, semantic or regulariser gradient holds a NaN/inf skips the
+        step (counted in ``self.skipped``): its noise stays (or, when the noise itself is not
+        finite, returns to ``fallback``, its best noise so far)."""
         s = self.s
+        B = eps.shape[0]
+        eps_ok = torch.isfinite(eps.flatten(1)).all(1)
+        safe = torch.where(eps_ok.view(-1, *[1] * (eps.dim() - 1)), eps, torch.zeros_like(eps))
         with torch.enable_grad():
-            e = eps.detach().requires_grad_(True)
+            e = safe.detach().requires_grad_(True)
             flat_w = e.reshape(-1, *self.noise_shape)
             reg = self.pla(flat_w).sum()
             g_reg = torch.autograd.grad(reg, e)[0] if reg.requires_grad else torch.zeros_like(e)
+        ok = eps_ok & torch.isfinite(g_sem.flatten(1)).all(1) & torch.isfinite(g_reg.flatten(1)).all(1)
+        if not bool(ok.all()):
+            self._count_skips(~ok & active.bool(), B)
+            g_sem = torch.nan_to_num(g_sem, nan=0.0, posinf=0.0, neginf=0.0)
+            g_reg = torch.nan_to_num(g_reg, nan=0.0, posinf=0.0, neginf=0.0)
         g = self._clip_norm(g_sem, s.clip_semantic) + self._clip_norm(g_reg, s.clip_regularizer)
         g = g.clamp(-s.clamp, s.clamp)
         g = self._clip_norm(g, s.clip)
-        g = g * active.view(-1, *[1] * (g.dim() - 1)).to(g.dtype)
-        return self._renorm(eps + s.step_size * g).detach()
+        g = g * (active.bool() & ok).view(-1, *[1] * (g.dim() - 1)).to(g.dtype)
+        new = self._renorm(safe + s.step_size * g).detach()
+        if not bool(eps_ok.all()):
+            back = fallback if fallback is not None else torch.zeros_like(eps)
+            new = torch.where(eps_ok.view(-1, *[1] * (eps.dim() - 1)), new, back.to(new.dtype))
+        return new
+
+    def _count_skips(self, rows: torch.Tensor, B: int) -> None:
+        if self.skipped is None or len(self.skipped) != B:
+            self.skipped = torch.zeros(B, dtype=torch.long, device=rows.device)
+        self.skipped += rows.long()
+
+    @staticmethod
+    def _finite_score(sc: torch.Tensor) -> torch.Tensor:
+        """A NaN score never counts as the best (it is -inf for the comparison)."""
+        return torch.where(torch.isfinite(sc), sc, torch.full_like(sc, -float("inf")))
 
     # --- methods ------------------------------------------------------------------------
     def __call__(self, batch: Batch) -> SteerResult:
@@ -257,6 +286,7 @@ class Steerer:
         acts = torch.gather(pad_actions(batch.actions, K * H), 1,
                             t[..., None].expand(-1, -1, batch.actions.shape[2]))
         k_used = (lengths + H - 1) // H
+        self.skipped = torch.zeros(len(batch.seeds), dtype=torch.long, device=dev)
         eps0 = torch.stack([initial_noise(sd, K, self.noise_shape) for sd in batch.seeds]).to(dev)
         first = batch.first_latents
         with torch.no_grad():
@@ -277,6 +307,7 @@ class Steerer:
         res.windows = k_used
         res.lengths = lengths
         res.typicality = self.typicality(res.noise, k_used)
+        res.skipped = self.skipped.clone()
         return res
 
     def typicality(self, noise: torch.Tensor, k_used: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -331,10 +362,10 @@ class Steerer:
                     g_sem = s.beta * torch.stack(torch.autograd.grad(obj, leaves), 1)
             sc = sc.detach()
             scores.append(sc)
-            better = sc * s.direction > best
+            better = self._finite_score(sc * s.direction) > best
             best = torch.where(better, sc * s.direction, best)
             best_lat[better], best_eps[better] = lat.detach()[better], eps[better]
-            eps = self._update(eps, g_sem.detach(), active)
+            eps = self._update(eps, g_sem.detach(), active, fallback=best_eps)
         return SteerResult(best_lat[:, :T], best_eps, nominal[:, :T], nominal_score, best * s.direction,
                            torch.stack(scores, 1))
 
@@ -366,11 +397,13 @@ class Steerer:
                 per_iter[:, i] = torch.where(active, torch.maximum(per_iter[:, i], sc * s.direction), per_iter[:, i])
                 if best_lat is None:
                     best_lat, best_eps = lat.clone(), eps.clone()
-                better = sc * s.direction > best
+                better = self._finite_score(sc * s.direction) > best
                 best = torch.where(better, sc * s.direction, best)
                 best_lat[better], best_eps[better] = lat[better], eps[better]
                 if i < s.iterations - 1:
-                    eps = self._update(eps, g_sem.detach(), active)
+                    fallback = torch.where(torch.isfinite(best_eps.flatten(1)).all(1).view(-1, 1, *[1] * (eps.dim() - 2)),
+                                           best_eps, eps0[:, k:k + 1])
+                    eps = self._update(eps, g_sem.detach(), active, fallback=fallback)
             out_lat.append(best_lat)
             out_eps.append(best_eps)
             history = m.next_history(history, best_lat)
@@ -398,6 +431,10 @@ class Steerer:
                     x0g = x0.clone().requires_grad_(True)
                     sc = self._score(m.to_latents(x0g, ctx), lengths, offset=k * H)
                     g = torch.autograd.grad((sc * s.direction).sum(), x0g)[0]
+                ok = torch.isfinite(g.flatten(1)).all(1)
+                if not bool(ok.all()):  # skip this step's guidance for those episodes
+                    self._count_skips(~ok & (active.flatten() > 0), g.shape[0])
+                    g = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0) * ok.view(-1, *[1] * (g.dim() - 1))
                 g = self._clip_norm(g.clamp(-s.clamp, s.clamp), s.clip) * active
                 x0 = x0 + s.guidance_scale * g
                 x = x + (b - a) * (x - x0) / a

@@ -44,6 +44,7 @@ def test_dubins_card():
     assert card.action_dim == 1 and card.state_dim == 3 and card.fps == 20
 
 
+@pytest.mark.reliability
 @pytest.mark.parametrize(
     "edit, words",
     [
@@ -69,6 +70,7 @@ def test_bad_cards(edit, words, tmp_path):
     assert words in str(e.value) and "\n" not in str(e.value)
 
 
+@pytest.mark.reliability
 def test_unknown_card_name_suggests():
     with pytest.raises(UserError, match="did you mean 'block_stack'"):
         load_card("block_stak")

@@ -35,6 +35,7 @@ def test_stages_lists_every_stage(capsys, tmp_path):
     assert not (tmp_path / "r").exists(), "`pipeline stages` must not create the run directory"
 
 
+@pytest.mark.reliability
 @pytest.mark.parametrize(
     "override, words",
     [
@@ -64,6 +65,7 @@ def test_bad_config_exits_2_with_one_line(override, words, capsys, tmp_path):
     assert not run_dir.exists()
 
 
+@pytest.mark.reliability
 def test_bad_config_from_a_fresh_process_has_no_traceback(tmp_path):
     proc = run_cli("run", "world_model=ctrl_wrld", f"run_dir={tmp_path / 'r'}")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
@@ -150,6 +152,7 @@ def test_whole_dag_runs_every_stage_and_ends_with_the_report(tmp_path):
     assert list(summary["methods"]) == ["robust"] and summary["methods"]["robust"]["n"] == 200
 
 
+@pytest.mark.reliability
 def test_killed_stage_leaves_nothing_that_looks_complete(tmp_path):
     run_dir = tmp_path / "r"
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -183,6 +186,7 @@ def test_damaged_output_is_not_reused(smoke_run, tmp_path):
     assert "[simulate] running" in proc.stdout
 
 
+@pytest.mark.reliability
 def test_second_run_on_same_run_dir_refuses(tmp_path):
     run_dir = RunDir(tmp_path / "r")
     with run_dir.lock():

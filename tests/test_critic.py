@@ -48,6 +48,7 @@ def test_true_margin_is_the_papers_safety_margin():
     assert torch.allclose(true_margin(s, 0.25), torch.tensor([-0.0625, 0.0, 2.0 - 0.0625]))
 
 
+@pytest.mark.reliability
 def test_checkpoint_roundtrip_and_refusal(tmp_path):
     c = _critic()
     torch.save(c.checkpoint(), tmp_path / "critic.pt")

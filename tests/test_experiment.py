@@ -158,6 +158,7 @@ def test_rerunning_the_experiment_reuses_every_job(experiment):
     assert "[report] running" in proc.stdout
 
 
+@pytest.mark.reliability
 @pytest.mark.parametrize("args,words", [
     (["experiment=policy_improvment"], ["unknown experiment", "policy_improvement"]),
     (["experiment=policy_improvement", "stage=finetune"], ["drop stage=finetune"]),

@@ -27,6 +27,7 @@ def _weights(run_dir):
     return load_file(run_dir / "finetune" / "policy" / "model.safetensors")
 
 
+@pytest.mark.reliability
 def test_checkpoints_in_lerobot_layout_and_resume_true_continues(labelled, tmp_path):
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class
@@ -81,6 +82,7 @@ def _launch(n, run_dir, *overrides, port):
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.reliability
 def test_two_processes_give_the_one_process_run(labelled, tmp_path):
     one, two = _copy(labelled, tmp_path / "one"), _copy(labelled, tmp_path / "two")
     args = ["policy.steps=12", "policy.batch_size=16", "policy.checkpoint_every=6"]
@@ -99,6 +101,7 @@ def test_two_processes_give_the_one_process_run(labelled, tmp_path):
         assert m2["final"][key] == pytest.approx(m1["final"][key], rel=1e-4, abs=1e-6), key
 
 
+@pytest.mark.reliability
 def test_a_global_batch_the_processes_cannot_share_is_refused():
     from pipeline.config import FlowMatchingPolicyConfig, WeightingConfig
     from pipeline.distributed import Dist

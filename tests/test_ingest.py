@@ -136,6 +136,7 @@ CASES = {
 }
 
 
+@pytest.mark.reliability
 @pytest.mark.parametrize("name", list(CASES))
 def test_bad_input_exits_2_with_one_line(name, foreign_dataset, tmp_path):
     make, words = CASES[name]
@@ -154,6 +155,7 @@ def test_bad_input_exits_2_with_one_line(name, foreign_dataset, tmp_path):
         assert tree_checksum(root) == before, "the source dataset must not be modified"
 
 
+@pytest.mark.reliability
 def test_nan_in_actions(tmp_path):
     root = write_foreign_dataset(tmp_path / "nan_ds", nan_at=(1, 3))
     card = _card(tmp_path, FOREIGN_CARD)

@@ -62,6 +62,7 @@ def test_episode_weighter_is_a_lerobot_sample_weighter(labelled):
         w.compute_batch_weights({"index": torch.tensor([10**9])})
 
 
+@pytest.mark.reliability
 @pytest.mark.parametrize("override,words", [
     ("weighting.risky_weight=-1", "weighting.risky_weight must be >= 0"),
     ("weighting.robust_weight=nan", "must be a finite number"),
@@ -75,6 +76,7 @@ def test_invalid_weights_exit_2_with_one_line(labelled, override, words):
     assert len(err) == 1 and words in err[0], proc.stderr
 
 
+@pytest.mark.reliability
 def test_all_zero_weights_exit_2_and_write_nothing(labelled, tmp_path):
     import shutil
 
@@ -119,6 +121,7 @@ print("ok", cfg.chunk_size, cfg.n_action_steps)
     assert proc.returncode == 0 and "ok 16 8" in proc.stdout, proc.stderr[-2000:]
 
 
+@pytest.mark.reliability
 def test_a_killed_finetune_resumes_to_the_uninterrupted_weights(labelled, tmp_path):
     import os
     import shutil

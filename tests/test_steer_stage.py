@@ -66,6 +66,7 @@ def test_steer_writes_one_row_per_episode_with_videos_and_plot(steered):
     assert not list(run_dir.glob(".steer.resume*"))  # resume folder removed on success
 
 
+@pytest.mark.reliability
 def test_a_killed_steer_resumes_to_the_uninterrupted_result(trained_run, steered, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(trained_run, run_dir)
@@ -87,6 +88,7 @@ def test_a_killed_steer_resumes_to_the_uninterrupted_result(trained_run, steered
     np.testing.assert_array_equal(np.stack(resumed["scores"]), np.stack(full["scores"]))
 
 
+@pytest.mark.reliability
 def test_two_processes_split_the_episodes_and_merge(trained_run, steered, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(trained_run, run_dir)
@@ -132,6 +134,7 @@ def test_detect_reports_every_method_against_the_monte_carlo_labels(trained_run,
     assert (out / "detect.png").stat().st_size > 1000 and (out / "detect.csv").exists()
 
 
+@pytest.mark.reliability
 def test_detect_refuses_an_unknown_method(trained_run):
     proc = run_cli("run", "stage=detect", f"run_dir={trained_run}", "detect.methods=[magic]", *SMALL)
     assert proc.returncode == 2

@@ -173,6 +173,7 @@ def test_every_method_runs_and_reports_typicality():
         assert torch.isfinite(res.typicality["norm_logprob"]).all()
 
 
+@pytest.mark.reliability
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="method"):
         SteerSettings(method="magic")

@@ -85,6 +85,7 @@ def test_trained_stages_are_reused(trained):
     assert "[train_critic] reused" in proc.stdout
 
 
+@pytest.mark.reliability
 def test_same_seed_same_model_and_a_killed_run_resumes_to_it(smoke_run, tmp_path):
     """SIGKILL mid-training, rerun: it resumes from the checkpoint and ends with the same weights
     (and so the same generations) as an uninterrupted run with the same seed."""
@@ -126,6 +127,7 @@ def test_same_seed_same_model_and_a_killed_run_resumes_to_it(smoke_run, tmp_path
     assert ma["coverage_ratio"] == mb["coverage_ratio"]
 
 
+@pytest.mark.reliability
 def test_train_world_model_refuses_ctrl_world_and_bad_sizes(smoke_run, tmp_path):
     run_dir = tmp_path / "r"
     shutil.copytree(smoke_run, run_dir)

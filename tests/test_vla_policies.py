@@ -100,6 +100,7 @@ def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp
     assert all(torch.equal(state[k], s_ones[k]) for k in s_ones)
 
 
+@pytest.mark.reliability
 def test_bad_vla_settings_exit_2_with_one_line(labelled, assets, tmp_path):
     proc = _run(labelled, tmp_path / "run", *overrides("pi0", assets), "+policy.lerobot.nonsense=1", check=False)
     assert proc.returncode == 2, proc.stderr[-1500:]

@@ -60,6 +60,7 @@ def test_ranks_share_one_global_stream_disjointly():
         assert r0.batch(s).tolist() + r1.batch(s).tolist() == g[s]
 
 
+@pytest.mark.reliability
 def test_bad_weights_are_refused():
     with pytest.raises(ValueError, match="not all 0"):
         WeightedFrameSampler(np.zeros(5), 4)

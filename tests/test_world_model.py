@@ -161,6 +161,7 @@ def test_checkpoint_reloads_in_a_fresh_process_with_the_same_outputs(tmp_path):
     assert torch.allclose(got, want, atol=1e-6)
 
 
+@pytest.mark.reliability
 def test_load_world_model_refuses_other_files(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="not a readable checkpoint"):

@@ -118,3 +118,26 @@ def labelled(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("label") / "run"
     proc = run_cli("run", "stage=label", f"run_dir={run_dir}", "profile=smoke", "log.wandb=disabled", check=True)
     return run_dir, proc
+
+
+def kill_chain(args: list[str], points: list, timeout: float = 300) -> list[str]:
+    """Run ``pipeline <args>`` and SIGKILL it as soon as ``points[0]()`` is true; again for
+    each point in turn (each run resumes the last one's work). Returns what each kill
+    interrupted (the point's name); asserts every run was killed, not finished."""
+    import signal
+    import time
+
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    hits = []
+    for point in points:
+        p = subprocess.Popen([*PIPELINE, *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             start_new_session=True)
+        deadline = time.time() + timeout
+        while time.time() < deadline and p.poll() is None and not point():
+            time.sleep(0.02)
+        finished = p.poll() is not None
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+        assert not finished, f"the run finished before kill point {point.__name__}"
+        hits.append(point.__name__)
+    return hits

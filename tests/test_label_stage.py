@@ -122,36 +122,32 @@ print("ok", cfg.chunk_size, cfg.n_action_steps)
 
 
 @pytest.mark.reliability
-def test_a_killed_finetune_resumes_to_the_uninterrupted_weights(labelled, tmp_path):
-    import os
+def test_finetune_killed_five_times_ends_with_the_uninterrupted_weights(labelled, tmp_path):
     import shutil
-    import signal
-    import subprocess
-    import time
 
     from safetensors.torch import load_file
 
-    from conftest import PIPELINE
+    from conftest import kill_chain
 
-    longer = ["policy.steps=80", "policy.checkpoint_every=5"]
+    longer = ["policy.steps=60", "policy.checkpoint_every=5", "policy.keep_checkpoints=null"]
     a, b = tmp_path / "a", tmp_path / "b"
     for d in (a, b):
         shutil.copytree(labelled[0], d)
         shutil.rmtree(d / "finetune", ignore_errors=True)
     run_cli("run", "stage=finetune", f"run_dir={a}", *longer, *SMOKE, check=True)
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    p = subprocess.Popen([*PIPELINE, "run", "stage=finetune", f"run_dir={b}", *longer, *SMOKE], env=env,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline, seen = time.time() + 300, None
-    while time.time() < deadline and p.poll() is None:
-        steps = [int(f.parent.parent.name) for f in b.glob(".finetune.resume/*/checkpoints/[0-9]*/training_state/training_step.json")]
-        if steps and max(steps) >= 10:
-            seen = max(steps)
-            break
-        time.sleep(0.05)
-    os.killpg(p.pid, signal.SIGKILL)
-    p.wait()
-    assert seen is not None and not (b / "finetune").exists(), "the kill should land mid-training"
+
+    def steps():
+        return [int(f.parent.parent.name) for f in
+                b.glob(".finetune.resume/*/checkpoints/[0-9]*/training_state/training_step.json")]
+
+    def at(n):
+        def point():
+            return max(steps(), default=0) >= n
+        point.__name__ = f"checkpoint_{n}"
+        return point
+
+    kill_chain(["run", "stage=finetune", f"run_dir={b}", *longer, *SMOKE], [at(5), at(15), at(25), at(35), at(45)])
+    assert max(steps()) < 60 and not (b / "finetune").exists(), "every kill should land mid-training"
     proc = run_cli("run", "stage=finetune", f"run_dir={b}", *longer, *SMOKE, check=True)
     assert "resuming from step" in proc.stdout
     wa = load_file(a / "finetune" / "policy" / "model.safetensors")
@@ -159,30 +155,45 @@ def test_a_killed_finetune_resumes_to_the_uninterrupted_weights(labelled, tmp_pa
     assert wa.keys() == wb.keys()
     for k in wa:
         assert torch.equal(wa[k], wb[k]), k
+    # the same batches at the same steps: the logged losses agree exactly
+    la, lb = (pd.read_parquet(d / "finetune" / "train_log.parquet") for d in (a, b))
+    pd.testing.assert_frame_equal(la, lb)
 
 
 def test_gradient_accumulation_gives_the_full_batch_step_and_bf16_trains(labelled, tmp_path):
-    import shutil
+    """In-process, with the stage's own builder and loop (pipeline/policies/trainees.py, train())."""
+    from pipeline.cli import compose
+    from pipeline.data.cards import load_card
+    from pipeline.distributed import Dist
+    from pipeline.errors import UserError
+    from pipeline.policies import trainees
+    from pipeline.training.finetune import train
+    from pipeline.weighting import load_weights
 
-    from safetensors.torch import load_file
+    root = json.loads((labelled[0] / "ingest" / "dataset.json").read_text())["root"]
+    table = load_weights(labelled[0] / "label")
+    by_index = dict(zip(table["index"], table["weight"]))
+
+    class NoTracker:
+        def log(self, *a, **k):
+            pass
 
     runs = {}
     for name, extra in (("full", []), ("accum", ["policy.grad_accumulation=4"]), ("bf16", ["policy.precision=bf16"])):
-        d = tmp_path / name
-        shutil.copytree(labelled[0], d)
-        shutil.rmtree(d / "finetune", ignore_errors=True)
-        run_cli("run", "stage=finetune", f"run_dir={d}", "policy.steps=8", *extra, *SMOKE, check=True)
-        runs[name] = load_file(d / "finetune" / "policy" / "model.safetensors")
-        m = json.loads((d / "finetune" / "metrics.json").read_text())
-        assert np.isfinite(m["final"]["loss"])
+        cfg = compose([*SMOKE, "policy.steps=8", f"run_dir={tmp_path}", *extra])
+        trainee, index = trainees.tiny_flow(cfg.policy, load_card(cfg.dataset.card), root, 0, "cpu")
+        out = train(trainee, np.array([by_index[int(i)] for i in index]), cfg.policy, cfg.weighting, 0,
+                    ckpt_root=None, dist=Dist(), tracker=NoTracker(), device=torch.device("cpu"), progress=False)
+        assert out["steps"] == 8 and all(np.isfinite(r["value"]) for r in out["history"])
+        runs[name] = {k: v.detach().clone() for k, v in trainee.policy.state_dict().items()}
     # 4 micro-batches of 4 normalised by the whole batch's weight sum: the same 8 steps as batches of 16
     for k in runs["full"]:
         torch.testing.assert_close(runs["accum"][k], runs["full"][k], rtol=1e-4, atol=1e-5)
     # bf16 autocast trains a different (nearby) model
-    diff = max(float((runs["bf16"][k] - runs["full"][k]).abs().max()) for k in runs["full"])
+    diff = max(float((runs["bf16"][k].float() - runs["full"][k].float()).abs().max()) for k in runs["full"])
     assert 0 < diff < 0.1
-    assert run_cli("run", "stage=finetune", f"run_dir={tmp_path / 'full'}", "policy.precision=fp16",
-                   *SMOKE).returncode == 2
+    with pytest.raises(UserError, match="policy.precision must be one of"):
+        compose([*SMOKE, "policy.precision=fp16"])
 
 
 def test_labels_table_goes_to_wandb(labelled, tmp_path):

@@ -90,6 +90,9 @@ def test_a_full_disk_exits_2_with_one_line_and_a_rerun_completes(smoke_run, tmp_
 
     run_dir = tmp_path / "run"
     shutil.copytree(smoke_run, run_dir)
+    for later in run_dir.iterdir():  # other tests may have run later stages in the shared fixture
+        if later.is_dir() and later.name not in ("simulate",):
+            shutil.rmtree(later)
     source = tree_checksum(run_dir / "simulate" / "demos")
     real = rundir.atomic_write_bytes
 

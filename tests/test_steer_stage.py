@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -14,8 +13,7 @@ import av
 import numpy as np
 import pandas as pd
 import pytest
-
-from conftest import PIPELINE, run_cli
+from conftest import kill_chain, run_cli
 
 SMALL = ["profile=smoke", "log.wandb=disabled", "steering.batch_size=1"]
 
@@ -67,21 +65,37 @@ def test_steer_writes_one_row_per_episode_with_videos_and_plot(steered):
 
 
 @pytest.mark.reliability
-def test_a_killed_steer_resumes_to_the_uninterrupted_result(trained_run, steered, tmp_path):
+def test_label_killed_five_times_through_steer_ends_with_the_uninterrupted_labels(trained_run, steered, tmp_path):
+    """SIGKILL `stage=label` (which runs steer first) while it loads, after each of steer's
+    chunks, and after the last chunk before steer commits; the final labels, weights and
+    steer results are those of an uninterrupted run."""
+    reference = tmp_path / "reference"
+    shutil.copytree(steered[0], reference)
+    run_cli("run", "stage=label", f"run_dir={reference}", *SMALL, check=True)
     run_dir = tmp_path / "run"
     shutil.copytree(trained_run, run_dir)
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    p = subprocess.Popen([*PIPELINE, "run", "stage=steer", f"run_dir={run_dir}", *SMALL], env=env,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 300
-    while time.time() < deadline and not list(run_dir.glob(".steer.resume/*/chunks/chunk_00000.parquet")):
-        time.sleep(0.05)
-    os.killpg(p.pid, signal.SIGKILL)
-    p.wait()
-    done = list(run_dir.glob(".steer.resume/*/chunks/chunk_*.parquet"))
-    assert 1 <= len(done) < 4, "the kill should land between chunks"
-    assert not (run_dir / "steer").exists()
-    run_cli("run", "stage=steer", f"run_dir={run_dir}", *SMALL, check=True)
+
+    def chunks():
+        return len(list(run_dir.glob(".steer.resume/*/chunks/chunk_*.parquet")))
+
+    def loading():
+        return (run_dir / ".lock").exists() and time.sleep(1.0) is None
+
+    def after(n):
+        def point():
+            return chunks() >= n
+        point.__name__ = f"after_chunk_{n}"
+        return point
+
+    hits = kill_chain(["run", "stage=label", f"run_dir={run_dir}", *SMALL], [loading, after(1), after(2), after(3),
+                                                                             after(4)])
+    assert len(hits) == 5
+    assert not (run_dir / "steer").exists() and not (run_dir / "label").exists()  # nothing looks complete
+    assert chunks() == 4
+    run_cli("run", "stage=label", f"run_dir={run_dir}", *SMALL, check=True)
+    for name in ("labels.parquet", "weights.parquet"):
+        pd.testing.assert_frame_equal(pd.read_parquet(run_dir / "label" / name),
+                                      pd.read_parquet(reference / "label" / name))
     resumed, full = _episodes(run_dir), _episodes(steered[0])
     cols = ["episode_index", "seed", "nominal_score", "best_score", "norm_logprob", "isotropy", "spectral"]
     pd.testing.assert_frame_equal(resumed[cols], full[cols])

@@ -28,7 +28,7 @@ def _run(labelled, d, *args, check=True):
     return run_cli("run", "stage=finetune", f"run_dir={d}", *args, *SMOKE, check=check)
 
 
-@pytest.mark.parametrize("policy_type", ["pi05", "pi0", "smolvla"])
+@pytest.mark.parametrize("policy_type", ["pi05", "smolvla"])
 def test_vla_finetunes_with_the_weights_and_reloads(labelled, assets, tmp_path, policy_type):
     d = tmp_path / "run"
     proc = _run(labelled, d, *overrides(policy_type, assets))
@@ -64,8 +64,8 @@ class _NoTracker:
 
 def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp_path):
     """In-process, with the stage's own builder and loop: different weights train a different
-    pi05, weights scaled by a constant do not (weight-sum normalisation), and a checkpoint
-    given as policy.pretrained_path is where the next run starts."""
+    pi05, weights scaled by a constant do not (weight-sum normalisation), pi0 trains and
+    reloads, and a checkpoint given as policy.pretrained_path is where the next run starts."""
     import numpy as np
 
     from pipeline.cli import compose
@@ -91,6 +91,24 @@ def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp
     for k in s_ones:
         torch.testing.assert_close(s_scaled[k], s_ones[k], rtol=1e-5, atol=1e-6)
     assert any(not torch.allclose(s_mixed[k], s_ones[k]) for k in s_ones)
+
+    # pi0 (the same builder with LeRobot's pi0 classes): trains, saves, reloads with lerobot's loaders
+    from pipeline.evaluation import load_policy
+
+    cfg0 = compose([*overrides("pi0", assets), *SMOKE, f"run_dir={tmp_path}"])
+    pi0, index = trainees.lerobot_vla(cfg0.policy, card, root, 0, "cpu")
+    out = train(pi0, np.ones(len(index)), cfg0.policy, cfg0.weighting, 0, ckpt_root=None, dist=Dist(),
+                tracker=_NoTracker(), device=torch.device("cpu"), progress=False)
+    assert out["steps"] == 3 and all(np.isfinite(r["value"]) for r in out["history"])
+    pi0.save(tmp_path / "pi0")
+    policy, pre, post = load_policy(tmp_path / "pi0")
+    assert policy.config.type == "pi0" and (tmp_path / "pi0" / "model_sizes.json").is_file()
+    saved = pi0.policy.state_dict()
+    assert all(torch.equal(v, saved[k]) for k, v in policy.state_dict().items())
+    with torch.no_grad():
+        a = post(policy.predict_action_chunk(pre({"observation.image": torch.rand(2, 3, 64, 64),
+                                                  "observation.state": torch.zeros(2, 3), "task": ["go"] * 2})))
+    assert tuple(a.shape) == (2, 8, 1) and torch.isfinite(a).all()
 
     folder = tmp_path / "pretrained"
     ones.save(folder)

@@ -21,6 +21,7 @@ loop owns everything the weights touch:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -138,6 +139,19 @@ def _all_reduce_grads(params: list[torch.nn.Parameter]) -> None:
         p.grad = g
 
 
+@contextlib.contextmanager
+def flush_denormals(device: torch.device):
+    """On the CPU, treat denormal floats as 0 while training: the small updates of
+    down-weighted samples otherwise produce denormals, and CPU arithmetic on them is slow
+    (bench/finetune_step.py: weighted / uniform step time 1.07 without, 1.00 with)."""
+    on = device.type == "cpu" and torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if on:
+            torch.set_flush_denormal(False)
+
+
 def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_root: Path | None, dist, tracker,
           device: torch.device, resume_from: Path | None = None, desc: str = "finetune",
           progress: bool = True) -> dict:
@@ -192,7 +206,8 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
     w_t = torch.from_numpy(np.asarray(weight, dtype=np.float64)).float()
     amp = pc.precision == "bf16"
     policy.train()
-    with tqdm(total=pc.steps, initial=step, desc=desc, leave=False, disable=not (progress and dist.is_main)) as bar:
+    with flush_denormals(device), tqdm(total=pc.steps, initial=step, desc=desc, leave=False,
+                                       disable=not (progress and dist.is_main)) as bar:
         while step < pc.steps:
             for g in opt.param_groups:
                 g["lr"] = _lr(step, pc.steps, pc.lr)

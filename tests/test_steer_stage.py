@@ -35,6 +35,21 @@ def steered(trained_run, tmp_path_factory):
     return run_dir, proc
 
 
+@pytest.fixture(scope="module")
+def reference_labels(steered, tmp_path_factory):
+    """``stage=label`` in one process on the steered run: the labels every variant must give."""
+    run_dir = tmp_path_factory.mktemp("labelled_ref") / "run"
+    shutil.copytree(steered[0], run_dir)
+    run_cli("run", "stage=label", f"run_dir={run_dir}", *SMALL, check=True)
+    return run_dir
+
+
+def _same_labels(run_dir, reference):
+    for name in ("labels.parquet", "weights.parquet"):
+        pd.testing.assert_frame_equal(pd.read_parquet(run_dir / "label" / name),
+                                      pd.read_parquet(reference / "label" / name))
+
+
 def _episodes(run_dir):
     return pd.read_parquet(run_dir / "steer" / "episodes.parquet")
 
@@ -65,13 +80,11 @@ def test_steer_writes_one_row_per_episode_with_videos_and_plot(steered):
 
 
 @pytest.mark.reliability
-def test_label_killed_five_times_through_steer_ends_with_the_uninterrupted_labels(trained_run, steered, tmp_path):
+def test_label_killed_five_times_through_steer_ends_with_the_uninterrupted_labels(trained_run, steered,
+                                                                                 reference_labels, tmp_path):
     """SIGKILL `stage=label` (which runs steer first) while it loads, after each of steer's
     chunks, and after the last chunk before steer commits; the final labels, weights and
     steer results are those of an uninterrupted run."""
-    reference = tmp_path / "reference"
-    shutil.copytree(steered[0], reference)
-    run_cli("run", "stage=label", f"run_dir={reference}", *SMALL, check=True)
     run_dir = tmp_path / "run"
     shutil.copytree(trained_run, run_dir)
 
@@ -93,9 +106,7 @@ def test_label_killed_five_times_through_steer_ends_with_the_uninterrupted_label
     assert not (run_dir / "steer").exists() and not (run_dir / "label").exists()  # nothing looks complete
     assert chunks() == 4
     run_cli("run", "stage=label", f"run_dir={run_dir}", *SMALL, check=True)
-    for name in ("labels.parquet", "weights.parquet"):
-        pd.testing.assert_frame_equal(pd.read_parquet(run_dir / "label" / name),
-                                      pd.read_parquet(reference / "label" / name))
+    _same_labels(run_dir, reference_labels)
     resumed, full = _episodes(run_dir), _episodes(steered[0])
     cols = ["episode_index", "seed", "nominal_score", "best_score", "norm_logprob", "isotropy", "spectral"]
     pd.testing.assert_frame_equal(resumed[cols], full[cols])
@@ -103,13 +114,13 @@ def test_label_killed_five_times_through_steer_ends_with_the_uninterrupted_label
 
 
 @pytest.mark.reliability
-def test_two_processes_split_the_episodes_and_merge(trained_run, steered, tmp_path):
+def test_two_processes_split_the_episodes_and_merge(trained_run, steered, reference_labels, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(trained_run, run_dir)
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
            "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", "29533",
-           "-m", "pipeline", "run", "stage=steer", f"run_dir={run_dir}", *SMALL]
+           "-m", "pipeline", "run", "stage=label", f"run_dir={run_dir}", *SMALL]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     df = _episodes(run_dir)
@@ -120,6 +131,14 @@ def test_two_processes_split_the_episodes_and_merge(trained_run, steered, tmp_pa
     np.testing.assert_allclose(df["best_score"], full["best_score"], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(df["nominal_score"], full["nominal_score"], rtol=1e-4, atol=1e-4)
     assert proc.stdout.count("[steer] done") == 1  # rank 0 reports and commits
+    # label (rank 0, from the merged steer results) gives the one-process labels and weights
+    ref = pd.read_parquet(reference_labels / "label" / "labels.parquet")
+    got = pd.read_parquet(run_dir / "label" / "labels.parquet")
+    pd.testing.assert_frame_equal(got.drop(columns=["nominal_score", "steered_score"]),
+                                  ref.drop(columns=["nominal_score", "steered_score"]))
+    np.testing.assert_allclose(got["steered_score"], ref["steered_score"], rtol=1e-4, atol=1e-4)
+    pd.testing.assert_frame_equal(pd.read_parquet(run_dir / "label" / "weights.parquet"),
+                                  pd.read_parquet(reference_labels / "label" / "weights.parquet"))
 
 
 def test_detect_reports_every_method_against_the_monte_carlo_labels(trained_run, tmp_path):

@@ -21,10 +21,6 @@ import numpy as np
 import torch
 
 
-class _NoTracker:
-    def log(self, *a, **k):
-        pass
-
 
 def main() -> None:
     ap = argparse.ArgumentParser()
@@ -70,7 +66,7 @@ def main() -> None:
             torch.manual_seed(0)
             trainee = Trainee(TinyFlowPolicy(cfg), pre, post, make, noise_shape=(H, 1))
             t = time.perf_counter()
-            train(trainee, weights, pc, kinds[kind], seed=0, ckpt_root=None, dist=Dist(), tracker=_NoTracker(),
+            train(trainee, weights, pc, kinds[kind], seed=0, ckpt_root=None, dist=Dist(),
                   device=torch.device("cpu"), progress=False)
             if b:  # block 0 warms up
                 per_step[kind].append((time.perf_counter() - t) / args.steps)

@@ -98,8 +98,9 @@ def run(cfg, ctx) -> dict:
     resume_from = _resume_source(ctx, ckpt_root) if cfg.resume else None
     tags = [f"weighting={w.name}", f"loss_weights={'on' if w.loss else 'off'}",
             f"sampling_weights={'on' if w.sampling else 'off'}"]
-    tracker = Tracker(cfg.log if dist.is_main else _Off(), ctx.run_dir.path, ctx.name,
-                      {"policy": pc, "weighting": w, "seed": seed, "processes": dist.world_size}, tags=tags)
+    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name,
+                      {"policy": pc, "weighting": w, "seed": seed, "processes": dist.world_size},
+                      tags=tags) if dist.is_main else None  # only rank 0 logs
     try:
         out = train(trainee, weight, pc, w, seed, ckpt_root=ckpt_root, dist=dist, tracker=tracker, device=dev,
                     resume_from=resume_from, desc=f"finetune {pc.name} ({w.name})")
@@ -127,9 +128,3 @@ def run(cfg, ctx) -> dict:
           f"{'on' if w.loss else 'off'}, sampling weights {'on' if w.sampling else 'off'}), "
           f"final loss {last.get('loss', float('nan')):.4f}")
     return {"steps": int(pc.steps), "final_loss": last.get("loss"), "wall_time_s": metrics["wall_time_s"]}
-
-
-class _Off:
-    """The log config of the ranks that do not log."""
-
-    wandb = "disabled"

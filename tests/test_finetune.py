@@ -109,9 +109,9 @@ def test_a_global_batch_the_processes_cannot_share_is_refused():
 
     pc = FlowMatchingPolicyConfig(name="flow_matching", batch_size=15)
     with pytest.raises(ValueError, match="not divisible by the 2 processes"):
-        train(None, None, pc, WeightingConfig(name="robust"), 0, ckpt_root=None, dist=Dist(0, 2), tracker=None,
+        train(None, None, pc, WeightingConfig(name="robust"), 0, ckpt_root=None, dist=Dist(0, 2),
               device=torch.device("cpu"))
     pc = FlowMatchingPolicyConfig(name="flow_matching", batch_size=4, grad_accumulation=4)
     with pytest.raises(ValueError, match="more than each process's 2 samples"):
-        train(None, None, pc, WeightingConfig(name="robust"), 0, ckpt_root=None, dist=Dist(0, 2), tracker=None,
+        train(None, None, pc, WeightingConfig(name="robust"), 0, ckpt_root=None, dist=Dist(0, 2),
               device=torch.device("cpu"))

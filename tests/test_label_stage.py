@@ -174,16 +174,12 @@ def test_gradient_accumulation_gives_the_full_batch_step_and_bf16_trains(labelle
     table = load_weights(labelled[0] / "label")
     by_index = dict(zip(table["index"], table["weight"]))
 
-    class NoTracker:
-        def log(self, *a, **k):
-            pass
-
     runs = {}
     for name, extra in (("full", []), ("accum", ["policy.grad_accumulation=4"]), ("bf16", ["policy.precision=bf16"])):
         cfg = compose([*SMOKE, "policy.steps=8", f"run_dir={tmp_path}", *extra])
         trainee, index = trainees.tiny_flow(cfg.policy, load_card(cfg.dataset.card), root, 0, "cpu")
         out = train(trainee, np.array([by_index[int(i)] for i in index]), cfg.policy, cfg.weighting, 0,
-                    ckpt_root=None, dist=Dist(), tracker=NoTracker(), device=torch.device("cpu"), progress=False)
+                    ckpt_root=None, dist=Dist(), device=torch.device("cpu"), progress=False)
         assert out["steps"] == 8 and all(np.isfinite(r["value"]) for r in out["history"])
         runs[name] = {k: v.detach().clone() for k, v in trainee.policy.state_dict().items()}
     # 4 micro-batches of 4 normalised by the whole batch's weight sum: the same 8 steps as batches of 16

@@ -57,10 +57,6 @@ def test_vla_finetunes_with_the_weights_and_reloads(labelled, assets, tmp_path, 
         assert m["n"] == 4 and 0 <= m["success_rate"] <= 1
 
 
-class _NoTracker:
-    def log(self, *a, **k):
-        pass
-
 
 def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp_path):
     """In-process, with the stage's own builder and loop: different weights train a different
@@ -81,7 +77,7 @@ def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp
     def trained(weight):
         trainee, index = trainees.lerobot_vla(cfg.policy, card, root, 0, "cpu")
         w = weight(index)
-        train(trainee, w, cfg.policy, cfg.weighting, 0, ckpt_root=None, dist=Dist(), tracker=_NoTracker(),
+        train(trainee, w, cfg.policy, cfg.weighting, 0, ckpt_root=None, dist=Dist(),
               device=torch.device("cpu"), progress=False)
         return trainee, {k: v.detach().clone() for k, v in trainee.policy.state_dict().items()}
 
@@ -98,7 +94,7 @@ def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp
     cfg0 = compose([*overrides("pi0", assets), *SMOKE, f"run_dir={tmp_path}"])
     pi0, index = trainees.lerobot_vla(cfg0.policy, card, root, 0, "cpu")
     out = train(pi0, np.ones(len(index)), cfg0.policy, cfg0.weighting, 0, ckpt_root=None, dist=Dist(),
-                tracker=_NoTracker(), device=torch.device("cpu"), progress=False)
+                device=torch.device("cpu"), progress=False)
     assert out["steps"] == 3 and all(np.isfinite(r["value"]) for r in out["history"])
     pi0.save(tmp_path / "pi0")
     policy, pre, post = load_policy(tmp_path / "pi0")

@@ -152,13 +152,14 @@ def flush_denormals(device: torch.device):
             torch.set_flush_denormal(False)
 
 
-def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_root: Path | None, dist, tracker,
+def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_root: Path | None, dist, tracker=None,
           device: torch.device, resume_from: Path | None = None, desc: str = "finetune",
           progress: bool = True) -> dict:
     """Fine-tune ``trainee.policy`` for ``pc.steps`` steps; ``{"history", "resumed_from"}``.
 
     ``weight`` is one weight per frame row. Resumes from the latest checkpoint under
-    ``ckpt_root`` (or ``resume_from`` when given); ``ckpt_root=None``: no checkpoints (benchmarks).
+    ``ckpt_root`` (or ``resume_from`` when given); ``ckpt_root=None``: no checkpoints,
+    ``tracker=None``: no wandb logging (benchmarks, tests).
     """
     from tqdm.auto import tqdm
 
@@ -185,8 +186,8 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
             td.broadcast(p.data, src=0)
     opt = torch.optim.Adam(params, lr=pc.lr)
     probs = weight if wcfg.sampling else np.ones(len(weight))
-    sampler = WeightedFrameSampler(probs, b, seed=seed, rank=rank, world_size=world)
-    glob = WeightedFrameSampler(probs, B, seed=seed)  # the same stream, whole global batches
+    # the one weighted stream, whole global batches; each rank slices its share below
+    glob = WeightedFrameSampler(probs, B, seed=seed)
     gen = torch.Generator().manual_seed(seed + 1)
     step, history, resumed = 0, [], None
     found = checkpoints(ckpt_root) if ckpt_root is not None else []
@@ -194,7 +195,7 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
     if src is not None:
         st = load_checkpoint(src, trainee)
         opt.load_state_dict(st["opt"])
-        sampler.batches_done = int(st["step"])
+        glob.batches_done = int(st["step"])
         gen.set_state(st["gen"])
         torch.set_rng_state(st["torch_rng"][rank % len(st["torch_rng"])])
         step, history, resumed = int(st["step"]), st["history"], int(st["step"])
@@ -213,7 +214,7 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
                 g["lr"] = _lr(step, pc.steps, pc.lr)
             gidx = glob.batch(step)
             idx = gidx[rank * b:(rank + 1) * b].numpy()
-            sampler.batches_done = step + 1
+            glob.batches_done = step + 1
             wg = w_t[gidx]
             lw_g = wg if wcfg.loss else torch.ones_like(wg)
             denom = lw_g.sum().clamp_min(1e-12) if pc.loss_normalization == "weight_sum" else float(B)
@@ -248,7 +249,7 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
                      "mean_weight": float(wg.mean()), "effective_sample_size": ess,
                      "risky_fraction": float((wg < robust_w).float().mean()), "lr": opt.param_groups[0]["lr"]}
                 history += [{"step": step, "name": k, "value": v} for k, v in m.items()]
-                if dist.is_main:
+                if dist.is_main and tracker is not None:
                     tracker.log({f"finetune/{k}": v for k, v in m.items()}, step=step)
                     bar.set_postfix(loss=f"{m['loss']:.3f}")
             if ckpt_root is not None and (step % pc.checkpoint_every == 0 or step == pc.steps):
@@ -259,7 +260,7 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
                 if dist.is_main:
                     policy.eval()
                     save_checkpoint(ckpt_root, step, trainee,
-                                    {"step": step, "opt": opt.state_dict(), "sampler": sampler.state_dict(),
+                                    {"step": step, "opt": opt.state_dict(), "sampler": glob.state_dict(),
                                      "gen": gen.get_state(), "torch_rng": rngs, "history": history},
                                     pc.keep_checkpoints)
                     policy.train()

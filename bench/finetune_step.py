@@ -22,14 +22,8 @@ import torch
 
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--blocks", type=int, default=12)
-    ap.add_argument("--steps", type=int, default=50)
-    ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--frames", type=int, default=4000)
-    args = ap.parse_args()
-
+def measure(blocks: int = 12, steps: int = 50, batch: int = 64, frames: int = 4000) -> dict:
+    """The ``weighting_overhead`` result: median step times and their ratio."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from pipeline.config import FlowMatchingPolicyConfig, WeightingConfig
@@ -38,7 +32,7 @@ def main() -> None:
     from pipeline.policies.tiny_flow import make_tiny_flow_pre_post_processors
     from pipeline.training.finetune import Trainee, train
 
-    N, H = args.frames, 16
+    N, H = frames, 16
     g = torch.Generator().manual_seed(0)
     images = torch.randint(0, 256, (N, 3, 32, 32), generator=g, dtype=torch.uint8)
     state, action = torch.randn(N, 3, generator=g), torch.randn(N, 1, generator=g)
@@ -56,11 +50,11 @@ def main() -> None:
         return {"observation.image": images[mi].float() / 255.0, "observation.state": state[mi],
                 "action": action[rows[mi]], "action_is_pad": torch.zeros(len(mi), H, dtype=torch.bool)}
 
-    pc = FlowMatchingPolicyConfig(name="flow_matching", steps=args.steps, batch_size=args.batch)
+    pc = FlowMatchingPolicyConfig(name="flow_matching", steps=steps, batch_size=batch)
     kinds = {"uniform": WeightingConfig(name="uniform", loss=False, sampling=False),
              "weighted": WeightingConfig(name="robust")}
     per_step: dict[str, list[float]] = {k: [] for k in kinds}
-    for b in range(args.blocks + 1):
+    for b in range(blocks + 1):
         order = list(kinds) if b % 2 == 0 else list(reversed(kinds))
         for kind in order:
             torch.manual_seed(0)
@@ -69,13 +63,25 @@ def main() -> None:
             train(trainee, weights, pc, kinds[kind], seed=0, ckpt_root=None, dist=Dist(),
                   device=torch.device("cpu"), progress=False)
             if b:  # block 0 warms up
-                per_step[kind].append((time.perf_counter() - t) / args.steps)
+                per_step[kind].append((time.perf_counter() - t) / steps)
     u, w = statistics.median(per_step["uniform"]), statistics.median(per_step["weighted"])
-    print(f"uniform  step {u * 1000:.2f} ms (median of {len(per_step['uniform'])} blocks of {args.steps})")
-    print(f"weighted step {w * 1000:.2f} ms")
-    print(f"ratio weighted / uniform = {w / u:.3f} (target <= 1.03)")
-    print(json.dumps({"name": "weighting_overhead", "ratio": round(w / u, 4), "target": 1.03, "ok": w / u <= 1.03,
-                      "uniform_ms": round(u * 1000, 3), "weighted_ms": round(w * 1000, 3)}))
+    return {"name": "weighting_overhead", "ratio": round(w / u, 4), "target": 1.03, "ok": w / u <= 1.03,
+            "uniform_ms": round(u * 1000, 3), "weighted_ms": round(w * 1000, 3), "blocks": blocks, "steps": steps,
+            "batch": batch}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--blocks", type=int, default=12)
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--frames", type=int, default=4000)
+    args = ap.parse_args()
+    r = measure(args.blocks, args.steps, args.batch, args.frames)
+    print(f"uniform  step {r['uniform_ms']:.2f} ms (median of {args.blocks} blocks of {args.steps})")
+    print(f"weighted step {r['weighted_ms']:.2f} ms")
+    print(f"ratio weighted / uniform = {r['ratio']:.3f} (target <= 1.03)")
+    print(json.dumps(r))
 
 
 if __name__ == "__main__":

@@ -67,7 +67,7 @@ def test_affine_permutations_are_permutations_and_the_closed_form_gradient_is_au
     D, k = 600, 12
     iso = Isotropy(D, k, permutations=9, seed=4, family="affine", chunk=2)
     for c in range(iso._chunks()):
-        idx = iso._perms(c, "cpu")
+        idx = iso.indices(c, "cpu")
         assert idx.shape[1] == D // k * k
         assert all(len(set(row.tolist())) == idx.shape[1] for row in idx)  # no index twice
     eps = _gauss(2, (D,)).double().requires_grad_(True)
@@ -77,7 +77,7 @@ def test_affine_permutations_are_permutations_and_the_closed_form_gradient_is_au
     def by_autograd(e):  # the definition, differentiated by autograd
         vals = []
         for c in range(iso._chunks()):
-            idx = iso._perms(c, "cpu")
+            idx = iso.indices(c, "cpu")
             X = e[:, idx].view(2, idx.shape[0], D // k, k)
             S = torch.einsum("bpmi,bpmj->bpij", X, X) / (D // k)
             vals.append(((S - torch.eye(k, dtype=e.dtype)) ** 2).sum((-1, -2)).sum(1))

@@ -51,8 +51,9 @@ class Isotropy:
     The permutations are drawn once from ``seed`` (the objective is the same function at
     every iteration). Two families:
 
-    - ``uniform``: uniformly random permutations, stored as int32 (when they take at most
-      ``max_bytes``; otherwise each chunk is redrawn from its own seed on every call);
+    - ``uniform``: uniformly random permutations, stored (as int64 when that takes at most
+      ``max_bytes``, else as int32, cast chunk by chunk; when even int32 does not fit, each
+      chunk is redrawn from its own seed on every call);
     - ``affine``: ``i -> base[(a_p i + b_p) mod D]`` with one uniformly random ``base``
       permutation and random ``a_p`` coprime to ``D``, ``b_p``: every block is still a
       uniformly random k-subset, and the indices cost O(D) to rebuild on the device, so
@@ -77,6 +78,7 @@ class Isotropy:
         # about 64 MB of gathered float32 values per chunk
         self.chunk = int(chunk or max(1, min(self.P, (16 * 2**20) // max(1, self.D))))
         fits = self.P * self.D * 4 <= max_bytes
+        self.index_dtype = torch.int64 if self.P * self.D * 8 <= max_bytes else torch.int32  # int64: no per-call cast
         self.family = ("uniform" if fits else "affine") if family == "auto" else family
         self.stored: torch.Tensor | None = None
         if self.family == "uniform" and fits:
@@ -99,22 +101,30 @@ class Isotropy:
         n = min(self.chunk, self.P - c * self.chunk)
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + c)
         idx = torch.argsort(torch.rand(n, self.D, generator=g), dim=1)[:, : self.m * self.k]
-        return idx.to(torch.int32)
+        return idx.to(self.index_dtype)
 
     def _perms(self, c: int, device) -> torch.Tensor:
-        """``(p, m k)`` int64 indices of chunk ``c``."""
-        if self.family == "affine":
+        """``(p, m k)`` int64 indices of chunk ``c`` (``affine``: into the base-permuted noise)."""
+        if self.family == "affine":  # positions in the base-permuted noise (see _value_and_grad)
             sl = slice(c * self.chunk, (c + 1) * self.chunk)
+            a, b = self.a[sl].to(device), self.b[sl].to(device)
+            if torch.device(device).type == "cpu" and self.D * self.D < 2**53:
+                # exact in float64, and much faster than int64 division on a CPU
+                i = torch.arange(self.m * self.k, device=device, dtype=torch.float64)
+                x = torch.addcmul(b.double()[:, None], a.double()[:, None], i[None])
+                return torch.remainder(x, self.D).long()
             i = torch.arange(self.m * self.k, device=device)
-            pos = (self.a[sl].to(device)[:, None] * i[None] + self.b[sl].to(device)[:, None]) % self.D
-            if self.base.device != torch.device(device):
-                self.base = self.base.to(device)
-            return self.base[pos]
+            return (a[:, None] * i[None] + b[:, None]) % self.D
         if self.stored is not None:
             if self.stored.device != torch.device(device):
                 self.stored = self.stored.to(device)  # moved once, kept there
             return self.stored[c * self.chunk:(c + 1) * self.chunk].long()
         return self._draw(c).to(device).long()
+
+    def indices(self, c: int, device) -> torch.Tensor:
+        """``(p, m k)`` indices into the noise of chunk ``c``'s permutations (the definition)."""
+        idx = self._perms(c, device)
+        return self.base.to(idx.device)[idx] if self.family == "affine" else idx
 
     def _value_and_grad(self, e: torch.Tensor, need_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``sum_p ||Sigma_p - I||_F^2`` per sample and its gradient, chunk by chunk.
@@ -127,6 +137,10 @@ class Isotropy:
         B = e.shape[0]
         eye = torch.eye(self.k, device=e.device, dtype=e.dtype)
         total = e.new_zeros(B)
+        if self.family == "affine":  # e[base[pos]] = (e[base])[pos]: one gather of the base per call
+            if self.base.device != e.device:
+                self.base = self.base.to(e.device)
+            e = e[:, self.base]
         grad = torch.zeros_like(e) if need_grad else None
         for c in range(self._chunks()):
             idx = self._perms(c, e.device)
@@ -134,9 +148,11 @@ class Isotropy:
             blocks = e[:, idx].view(B * p, self.m, self.k)
             diff = torch.bmm(blocks.transpose(1, 2), blocks) / self.m - eye
             total = total + (diff**2).sum(dim=(-1, -2)).view(B, p).sum(1)
-            if need_grad:
-                g = torch.bmm(blocks, diff) * (4.0 / self.m)
+            if need_grad:  # the scale on the small (k, k) factor, not on the blocks
+                g = torch.bmm(blocks, diff * (4.0 / self.m))
                 grad.index_add_(1, idx.reshape(-1), g.view(B, p * self.m * self.k))
+        if need_grad and self.family == "affine":  # back from the base order
+            grad = torch.empty_like(grad).index_copy_(1, self.base, grad)
         return total, grad
 
     def __call__(self, eps: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,118 @@
+"""Helpers shared by the benchmarks: interleaved timing, peak memory, the embedded models."""
+
+from __future__ import annotations
+
+import ctypes
+import gc
+import math
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def interleaved(fns: dict[str, Callable[[], object]], repeats: int, device=torch.device("cpu"),
+                warmup: int = 1) -> dict[str, float]:
+    """Median seconds of each function, the functions run in turn (order reversed every other
+    round) so that the machine's noise hits them alike."""
+    for _ in range(warmup):
+        for f in fns.values():
+            f()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for r in range(repeats):
+        order = list(fns) if r % 2 == 0 else list(reversed(fns))
+        for k in order:
+            sync(device)
+            t = time.perf_counter()
+            fns[k]()
+            sync(device)
+            times[k].append(time.perf_counter() - t)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def _status_kb(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise KeyError(field)
+
+
+def peak_memory_mb(fn: Callable[[], object], device=torch.device("cpu")) -> float:
+    """Peak memory ``fn`` adds, in MB: on a GPU torch's peak allocation above what was allocated
+    before; on the CPU the process's peak resident size (Linux VmHWM, reset through
+    /proc/self/clear_refs) above its resident size before (freed heap trimmed first)."""
+    gc.collect()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        before = torch.cuda.memory_allocated(device)
+        fn()
+        torch.cuda.synchronize(device)
+        return (torch.cuda.max_memory_allocated(device) - before) / 2**20
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except OSError:
+        pass
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    before = _status_kb("VmRSS")
+    fn()
+    return max(0.0, (_status_kb("VmHWM") - before) / 1024)
+
+
+def fit_exponent(xs, ys) -> float:
+    """Slope of log(y) against log(x) (least squares)."""
+    import numpy as np
+
+    return float(np.polyfit(np.log(np.asarray(xs, float)), np.log(np.asarray(ys, float)), 1)[0])
+
+
+def embedded_models(device, run_dir: str | None = None):
+    """The embedded world model and critic: those of a trained run, else freshly built ones of
+    the default sizes (the cost does not depend on the weights). Frozen, eval mode."""
+    if run_dir:
+        from pipeline.critics import load_critic
+        from pipeline.world_models import load_world_model
+
+        model = load_world_model(f"{run_dir}/train_world_model")
+        critic = load_critic(f"{run_dir}/train_critic")
+    else:
+        from pipeline.critics.safety_margin import MarginSpec, SafetyMarginCritic
+        from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
+
+        torch.manual_seed(0)
+        model, critic = TinyLatentDiffusion(TinySpec()), SafetyMarginCritic(MarginSpec())
+    for m in (model, critic):
+        m.to(device).eval()
+        for p in m.parameters():
+            p.requires_grad_(False)
+    return model, critic
+
+
+def episode_batch(model, B: int, T: int, device, seed: int = 0):
+    """``B`` episodes of ``T`` random actions from random first frames (a steering Batch)."""
+    from pipeline.steering.steerer import Batch
+
+    g = torch.Generator().manual_seed(seed)
+    S = model.spec.image_size
+    with torch.no_grad():
+        first = model.encode_frames(torch.rand(B, 3, S, S, generator=g).to(device))[:, None]
+    acts = (torch.rand(B, T, model.spec.action_dim, generator=g) * 2 - 1).to(device)
+    return Batch(first, acts, torch.full((B,), T, device=device), list(range(B)))
+
+
+def sub_batch(batch, i: int):
+    from pipeline.steering.steerer import Batch
+
+    return Batch(batch.first_latents[i:i + 1], batch.actions[i:i + 1], batch.lengths[i:i + 1], [batch.seeds[i]])
+
+
+def ceil_div(a: int, b: int) -> int:
+    return math.ceil(a / b)

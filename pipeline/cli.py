@@ -2,6 +2,8 @@
 
     pipeline run [stage=NAME] [hydra overrides ...]   run a stage (and missing upstream)
     pipeline stages [run_dir=PATH] [overrides ...]     list stages and their status
+    pipeline sweep experiment=policy_improvement run_dir=R [hydra/launcher=slurm] ...
+                                                       an experiment's jobs through a hydra launcher
     pipeline --help
 
 Bad input exits 2 with one line that names the problem and the fix.
@@ -28,6 +30,8 @@ examples:
   pipeline run stage=simulate profile=smoke run_dir=outputs/smoke
   pipeline run stage=ingest dataset=lerobot dataset.root=/data/my_ds dataset.card=my_card.md
   pipeline stages run_dir=outputs/smoke
+  pipeline sweep experiment=policy_improvement run_dir=R hydra/launcher=slurm hydra.launcher.partition=gpu
+                                                     # one SLURM job per (row, seed) once R is steered
 
 config groups (choose with GROUP=NAME): {groups}
 profiles: smoke (seconds), default (the embedded default), paper (the paper's sizes)
@@ -41,7 +45,7 @@ def _groups() -> dict[str, list[str]]:
     return {
         d.name: sorted(p.stem for p in d.glob("*.yaml"))
         for d in sorted(root.iterdir())
-        if d.is_dir() and not d.name.startswith((".", "_"))
+        if d.is_dir() and not d.name.startswith((".", "_")) and d.name != "hydra"
     }
 
 
@@ -80,7 +84,7 @@ def compose(overrides: list[str]):
     for o in parsed:
         key = o.key_or_group
         if o.is_sweep_override():
-            raise UserError(f"'{o.input_line}' is a sweep; sweeps run through experiment configs, not `pipeline run`")
+            raise UserError(f"'{o.input_line}' is a sweep; sweeps run through experiment configs or `pipeline sweep`, not `pipeline run`")
         value = o.value()
         if key in groups and not o.is_delete():
             if not isinstance(value, str) or value not in groups[key]:
@@ -199,11 +203,14 @@ def main(argv: list[str] | None = None) -> int:
         epilog=EPILOG.format(groups="; ".join(f"{g}: {', '.join(v)}" for g, v in _groups().items())),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    sub = parser.add_subparsers(dest="command", metavar="{run,stages}")
+    sub = parser.add_subparsers(dest="command", metavar="{run,stages,sweep}")
     p_run = sub.add_parser("run", help="run a stage (stage=NAME) or the whole DAG, with hydra overrides")
     p_run.add_argument("overrides", nargs="*", help="hydra overrides, e.g. stage=simulate profile=smoke run_dir=R")
     p_st = sub.add_parser("stages", help="list every stage, what it does and whether its output exists")
     p_st.add_argument("overrides", nargs="*", help="hydra overrides, e.g. run_dir=R")
+    p_sw = sub.add_parser("sweep", help="an experiment's (row, seed) jobs through a hydra launcher, e.g. "
+                          "hydra/launcher=slurm (pipeline/sweep.py)")
+    p_sw.add_argument("overrides", nargs="*", help="experiment=policy_improvement run_dir=R hydra/launcher=slurm ...")
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
@@ -212,6 +219,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "run":
             return cmd_run(args.overrides)
+        if args.command == "sweep":
+            from pipeline.sweep import cmd_sweep
+
+            return cmd_sweep(args.overrides)
         return cmd_stages(args.overrides)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -69,11 +69,40 @@ def job_overrides(user: list[str], job: list[str], row: list[str], name: str, me
     return out
 
 
-def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
-    """Run ``cfg.experiment``; returns the jobs' run directories."""
+def run_job(cfg, overrides: list[str], run_dir, method: str, seed: int, force_label: bool = False,
+            echo=print) -> dict:
+    """One job of ``experiment=policy_improvement``: row ``method`` with ``policy.seed=seed``:
+    ``label`` in the row's folder (shared by its seeds: held under the row's lock, so jobs of
+    one row may run at once, on a cluster), then ``finetune`` and ``evaluate`` in the job's
+    own. Its status (``done`` or ``failed`` with the reason)."""
     from pipeline.cli import _groups, compose
     from pipeline.dag import Runner
-    from pipeline.rundir import RunDir, atomic_write_json
+    from pipeline.rundir import RunDir
+
+    exp = cfg.experiment
+    if method not in exp.methods:
+        raise UserError(f"unknown experiment.method '{method}': choose from {sorted(exp.methods)}")
+    job = [f"experiment.method={method}", f"policy.seed={seed}"]
+    user = [o for o in overrides if _key(o) not in ("experiment.method", "policy.seed")]
+    jcfg = compose(job_overrides(user, job, exp.methods[method], exp.name, method, seed, set(_groups())))
+    mdir, sdir = RunDir(job_dir(run_dir.path, exp.name, method)), RunDir(job_dir(run_dir.path, exp.name, method, seed))
+    try:
+        with mdir.lock(wait=True):
+            Runner(jcfg, mdir, shared=(run_dir,), echo=echo).run("label", force=force_label)
+        with sdir.lock():
+            job_runner = Runner(jcfg, sdir, shared=(mdir, run_dir), echo=echo)
+            job_runner.run("finetune", force=cfg.force)
+            job_runner.run("evaluate", force=cfg.force)
+    except UserError as e:  # a row the data cannot support (e.g. filtering when every demo is risky)
+        print(f"[{exp.name}] job {method}/seed{seed} failed, the sweep goes on: {e}")
+        return {"row": method, "seed": seed, "status": "failed", "error": str(e)}
+    return {"row": method, "seed": seed, "status": "done"}
+
+
+def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
+    """Run ``cfg.experiment``; returns the jobs' run directories."""
+    from pipeline.dag import Runner
+    from pipeline.rundir import atomic_write_json
 
     exp = cfg.experiment
     if dist.enabled:
@@ -97,7 +126,6 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
     if not exp.seeds:
         raise UserError("experiment.seeds is empty: give at least one, e.g. 'experiment.seeds=[0,1,2]'")
     base.run("steer")
-    groups = set(_groups())
 
     def echo(msg: str) -> None:  # the shared stages' "reused" lines would drown the jobs' own
         if "reused" not in msg:
@@ -115,22 +143,11 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
     dirs = []
     for i, job in enumerate(jobs):
         method, seed = job[0].split("=", 1)[1], int(job[1].split("=", 1)[1])
-        ov = job_overrides(overrides, job, exp.methods[method], exp.name, method, seed, groups)
-        jcfg = compose(ov)
-        mdir, sdir = RunDir(job_dir(run_dir.path, exp.name, method)), RunDir(job_dir(run_dir.path, exp.name, method, seed))
         print(f"[{exp.name}] job {i + 1}/{len(jobs)}: {method}, policy.seed={seed} ({' '.join(exp.methods[method])})")
-        first_of_row = seed == exp.seeds[0]
-        try:
-            Runner(jcfg, mdir, shared=(run_dir,), echo=echo).run("label", force=cfg.force and first_of_row)
-            job_runner = Runner(jcfg, sdir, shared=(mdir, run_dir), echo=echo)
-            job_runner.run("finetune", force=cfg.force)
-            job_runner.run("evaluate", force=cfg.force)
-        except UserError as e:  # a row the data cannot support (e.g. filtering when every demo is risky)
-            print(f"[{exp.name}] job {method}/seed{seed} failed, the sweep goes on: {e}")
-            status[f"{method}/seed{seed}"] = {"row": method, "seed": seed, "status": "failed", "error": str(e)}
-            continue
-        status[f"{method}/seed{seed}"] = {"row": method, "seed": seed, "status": "done"}
-        dirs.append(sdir.path)
+        status[f"{method}/seed{seed}"] = run_job(cfg, overrides, run_dir, method, seed,
+                                                 force_label=cfg.force and seed == exp.seeds[0], echo=echo)
+        if status[f"{method}/seed{seed}"]["status"] == "done":
+            dirs.append(job_dir(run_dir.path, exp.name, method, seed))
     atomic_write_json(jobs_file, status)
     base.run("report")
     failed = [k for k, v in status.items() if v["status"] == "failed" and v["row"] in rows]

@@ -138,14 +138,16 @@ class RunDir:
         return final
 
     @contextmanager
-    def lock(self):
-        """Hold an exclusive lock on the run directory for the duration of a run."""
+    def lock(self, wait: bool = False):
+        """Hold an exclusive lock on the run directory for the duration of a run; ``wait``:
+        block until another holder lets go (a sweep's jobs sharing a row's labels) instead
+        of refusing."""
         self.path.mkdir(parents=True, exist_ok=True)
         lock_path = self.path / ".lock"
         f = open(lock_path, "a+")
         try:
             try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(f, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as e:
                 if e.errno in (errno.EAGAIN, errno.EACCES):
                     f.seek(0)

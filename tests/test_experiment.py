@@ -158,6 +158,26 @@ def test_rerunning_the_experiment_reuses_every_job(experiment):
     assert "[report] running" in proc.stdout
 
 
+def test_sweep_through_hydras_launcher_runs_the_same_jobs(experiment):
+    """``pipeline sweep`` (hydra's basic launcher here; SLURM on a cluster) runs each (row, seed)
+    job through the same job function: on the finished experiment every job reuses its stages."""
+    run_dir, _ = experiment
+    jobs = [(r, k) for r in ("robust", "nominal") for k in (0, 1)]
+    before = {j: json.loads((_job(run_dir, *j) / "finetune" / "manifest.json").read_text())["run_id"] for j in jobs}
+    proc = run_cli("sweep", "experiment=policy_improvement", f"run_dir={run_dir}", *SMOKE,
+                   "experiment.method=robust,nominal", "policy.seed=0,1", check=True)
+    assert "[finetune] running" not in proc.stdout and "[evaluate] running" not in proc.stdout
+    assert proc.stdout.count("[sweep] job ") == 4
+    for j in jobs:
+        assert json.loads((_job(run_dir, *j) / "finetune" / "manifest.json").read_text())["run_id"] == before[j]
+        assert json.loads((_job(run_dir, *j) / "job.json").read_text()) == {"row": j[0], "seed": j[1], "status": "done"}
+    status = json.loads((run_dir / "experiments" / "policy_improvement" / "jobs.json").read_text())
+    assert all(status[f"{r}/seed{k}"]["status"] == "done" for r, k in jobs) and len(status) == len(ROWS) * 2
+    sweeps = list((run_dir / "experiments" / "policy_improvement" / ".sweeps").iterdir())
+    assert len(sweeps) == 1 and sorted(p.name for p in sweeps[0].iterdir()) == ["0", "1", "2", "3", "multirun.yaml"]
+    assert "[report] running" in proc.stdout and (run_dir / "report" / "report.html").is_file()
+
+
 @pytest.mark.reliability
 @pytest.mark.parametrize("args,words", [
     (["experiment=policy_improvment"], ["unknown experiment", "policy_improvement"]),

@@ -4,10 +4,11 @@
 
 Writes a LeRobot dataset with the simulator (``stage=simulate``/``ingest``, smoke world-model
 data, 40 demonstrations), builds the fine-tuning trainee the way ``stage=finetune`` does
-(``policy=flow_matching``: the demonstrations read through lerobot), then times in one run,
-alternated: the loader's work for a global batch (the raw LeRobot-layout batch of the
-sampled rows and the policy's preprocessor) and whole training steps of ``train()`` (which
-include that work). Prints one JSON line.
+(``policy=flow_matching``) with each loader (``policy.loader=memory``; ``policy.loader=lerobot``
+in the training process and with the default ``policy.num_workers``), and runs the real
+training loop ``train()`` with each, alternated in one process. ``train()`` reports the time
+it waited for raw batches; the ratio is that wait per batch over the rest of the step.
+Prints one JSON line.
 """
 
 from __future__ import annotations
@@ -35,7 +36,6 @@ def measure(quick: bool = False, device: str = "cpu") -> dict:
     from pipeline.distributed import Dist
     from pipeline.policies import trainees
     from pipeline.training.finetune import train
-    from pipeline.weighting.sampler import WeightedFrameSampler
 
     root = Path(tempfile.mkdtemp(prefix="bench_loader_"))
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "offline", "PYTHONPATH": str(REPO)}
@@ -47,43 +47,40 @@ def measure(quick: bool = False, device: str = "cpu") -> dict:
             raise RuntimeError(r.stderr[-2000:])
         info = json.loads((root / "ingest" / "dataset.json").read_text())
         card = load_card("naughty_dubins")
-        pc = FlowMatchingPolicyConfig(name="flow_matching")  # the stage's defaults (batch 64)
         dev = torch.device(device)
-        t = time.perf_counter()
-        trainee, index = trainees.tiny_flow(pc, card, info["root"], 0, str(dev))
-        load_s = time.perf_counter() - t
-        weight = np.where(np.arange(len(index)) % 3 == 0, 0.1, 1.0)
         steps = 20 if quick else 60
-        blocks = 3 if quick else 6
-        sampler = WeightedFrameSampler(weight, pc.batch_size, seed=0)
-
-        def loader():
-            for s in range(steps):
-                batch = trainee.pre(trainee.make_batch(sampler.batch(s).numpy()))
-                if dev.type == "cuda":
-                    batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
-
-        def step():
-            run = FlowMatchingPolicyConfig(name="flow_matching", steps=steps, batch_size=pc.batch_size)
-            train(trainee, weight, run, WeightingConfig(name="robust"), seed=0, ckpt_root=None, dist=Dist(),
-                  device=dev, progress=False)
-
-        times = {"loader": [], "step": []}
+        blocks = 2 if quick else 4
+        default_workers = FlowMatchingPolicyConfig(name="flow_matching").num_workers
+        kinds = {"memory": dict(loader="memory"), "lerobot_in_process": dict(loader="lerobot", num_workers=0),
+                 "lerobot": dict(loader="lerobot", num_workers=default_workers)}
+        built, load_s = {}, {}
+        for name, kw in kinds.items():
+            pc = FlowMatchingPolicyConfig(name="flow_matching", steps=steps, **kw)  # the stage's defaults (batch 64)
+            t = time.perf_counter()
+            trainee, index = trainees.tiny_flow(pc, card, info["root"], 0, str(dev))
+            load_s[name] = time.perf_counter() - t
+            built[name] = (pc, trainee)
+        weight = np.where(np.arange(len(index)) % 3 == 0, 0.1, 1.0)
+        res: dict[str, dict[str, list[float]]] = {k: {"wait": [], "step": []} for k in kinds}
         for b in range(blocks + 1):
-            for name, fn in (("loader", loader), ("step", step)) if b % 2 == 0 else (("step", step), ("loader", loader)):
-                t = time.perf_counter()
-                fn()
+            for name in (list(kinds) if b % 2 == 0 else list(reversed(kinds))):
+                pc, trainee = built[name]
+                out = train(trainee, weight, pc, WeightingConfig(name="robust"), seed=0, ckpt_root=None, dist=Dist(),
+                            device=dev, progress=False)
                 if b:  # the first block warms up
-                    times[name].append((time.perf_counter() - t) / steps)
-        lo, st = statistics.median(times["loader"]), statistics.median(times["step"])
+                    res[name]["wait"].append(out["loader_s"] / steps)
+                    res[name]["step"].append((out["train_s"] - out["loader_s"]) / steps)
+        med = {k: {q: statistics.median(v) for q, v in r.items()} for k, r in res.items()}
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    ratio = lo / st
-    return {"name": "loader_vs_step", "ratio": round(ratio, 3), "target": 0.5, "ok": ratio < 0.5,
-            "loader_ms_per_batch": round(lo * 1000, 3), "step_ms": round(st * 1000, 3),
-            "load_dataset_s": round(load_s, 2), "frames": int(len(index)), "batch": int(pc.batch_size),
-            "loader": "in memory (read once through lerobot at the start; batches are gathered in the training process)",
-            "quantity": "loader time per global batch / whole training step (which includes it)"}
+    ratio = {k: m["wait"] / m["step"] for k, m in med.items()}
+    return {"name": "loader_vs_step", "ratio": round(ratio["lerobot"], 3), "target": 0.5, "ok": ratio["lerobot"] < 0.5,
+            "loader": f"policy.loader=lerobot, {default_workers} workers (the default)",
+            "ratios": {k: round(v, 3) for k, v in ratio.items()},
+            "wait_ms_per_batch": {k: round(m["wait"] * 1000, 3) for k, m in med.items()},
+            "step_ms_without_wait": {k: round(m["step"] * 1000, 3) for k, m in med.items()},
+            "build_s": {k: round(v, 2) for k, v in load_s.items()}, "frames": int(len(index)), "batch": 64,
+            "steps": steps, "quantity": "time the training loop waits for a batch / the rest of its step"}
 
 
 def main() -> None:

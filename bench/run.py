@@ -21,8 +21,9 @@ docs/performance.md records the numbers and what they mean.
 - ``label_scaleout``: ``stage=label`` episodes per minute with 2 processes
   (``accelerate launch``) over 1 (target >= 1.6).
 - ``weighting_overhead``: weighted / uniform fine-tune step time (target <= 1.03).
-- ``loader_vs_step``: LeRobot loading time per batch over the model step time in
-  fine-tuning (target < 0.5).
+- ``loader_vs_step``: the time the fine-tuning loop waits for a batch read through lerobot
+  (``policy.loader=lerobot``, the default ``policy.num_workers``) over the rest of its step
+  (target < 0.5); the in-memory loader and the in-process reading beside it.
 """
 
 from __future__ import annotations
@@ -128,14 +129,15 @@ def exact_vs_approx(args) -> dict:
     B, T = 4, (10 if args.quick else 25)
     batch = episode_batch(model, B, T, dev)
     steps_list = (5, 10, 25) if args.quick else (5, 10, 25, 50)
+    hi = 3 if args.quick else 5
     rows = []
     for steps in steps_list:
         st = {(grad, n): Steerer(model, critic, _settings(method="stressdream", iterations=n, gradient=grad,
                                                            sampling_steps=steps))
-              for grad in ("approx", "exact") for n in (1, 3)}
+              for grad in ("approx", "exact") for n in (1, hi)}
         t = interleaved({f"{g}_{n}": (lambda s=s: s(batch)) for (g, n), s in st.items()}, args.repeats, dev)
         mem = {g: peak_memory_mb(lambda s=st[(g, 1)]: s(batch), dev) for g in ("approx", "exact")}
-        it = {g: (t[f"{g}_3"] - t[f"{g}_1"]) / 2 for g in ("approx", "exact")}
+        it = {g: (t[f"{g}_{hi}"] - t[f"{g}_1"]) / (hi - 1) for g in ("approx", "exact")}
         rows.append({"steps": steps, "approx_ms": round(it["approx"] * 1000, 2), "exact_ms": round(it["exact"] * 1000, 2),
                      "time_ratio": round(it["exact"] / it["approx"], 3),
                      "approx_peak_mb": round(mem["approx"], 1), "exact_peak_mb": round(mem["exact"], 1)})
@@ -230,22 +232,41 @@ def label_scaleout(args) -> dict:
                   f"device={args.device}"]
         setup = _pipeline(["stage=train_critic", *common], 1, env)
         _pipeline(["stage=train_world_model", *common], 1, env)
-        wall, stage = {}, {}
-        for p in (1, 2):
-            for d in ("steer", "label"):
-                shutil.rmtree(root / d, ignore_errors=True)
-            wall[p] = _pipeline(["stage=label", *common], p, env)
-            stage[p] = json.loads((root / "steer" / "summary.json").read_text())["wall_time_s"]
-            assert json.loads((root / "label" / "summary.json").read_text())["episodes"] == n
+        import pandas as pd
+
+        runs: dict[str, dict[str, list[float]]] = {}
+        # 1 process (torch's default threads: every core), 2 processes (accelerate: one thread each),
+        # and 1 process on one thread (what each of the two gets); rounds alternate the order
+        configs = [("1", 1, {}), ("2", 2, {}), ("1_one_thread", 1, {"OMP_NUM_THREADS": "1"})]
+        for r in range(1 if args.quick else 2):
+            for key, p, extra in (configs if r % 2 == 0 else list(reversed(configs))):
+                for d in ("steer", "label"):
+                    shutil.rmtree(root / d, ignore_errors=True)
+                w = _pipeline(["stage=label", *common], p, {**env, **extra})
+                st = json.loads((root / "steer" / "summary.json").read_text())["wall_time_s"]
+                assert json.loads((root / "label" / "summary.json").read_text())["episodes"] == n
+                ep = pd.read_parquet(root / "steer" / "episodes.parquet")
+                busy = ep.groupby("chunk")["wall_time_s"].sum().groupby(lambda c: c % p).sum().max()
+                for q, v in (("wall", w), ("stage", st), ("busy", float(busy))):
+                    runs.setdefault(key, {}).setdefault(q, []).append(v)
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    ratio = stage[1] / stage[2]
+    mean = {k: {q: sum(v) / len(v) for q, v in d.items()} for k, d in runs.items()}
+    stage = {k: m["stage"] for k, m in mean.items()}
+    wall = {k: m["wall"] for k, m in mean.items()}
+    ratio = stage["1"] / stage["2"]
     return {"name": "label_scaleout", "ratio": round(ratio, 3), "target": 1.6, "ok": ratio >= 1.6, "episodes": n,
             "episodes_per_chunk": per_chunk,
-            "episodes_per_min": {str(p): round(60 * n / stage[p], 1) for p in (1, 2)},
-            "command_wall_s": {str(p): round(wall[p], 1) for p in (1, 2)},
-            "ratio_command_wall": round(wall[1] / wall[2], 3), "setup_s": round(setup, 1),
-            "cpus": os.cpu_count(), "quantity": "steer stage wall time 1 process / 2 processes"}
+            "episodes_per_min": {k: round(60 * n / v, 1) for k, v in stage.items()},
+            "command_wall_s": {k: round(v, 1) for k, v in wall.items()},
+            "ratio_command_wall": round(wall["1"] / wall["2"], 3),
+            "ratio_over_one_thread_process": round(stage["1_one_thread"] / stage["2"], 3),
+            "ratio_compute_only": round(mean["1"]["busy"] / mean["2"]["busy"], 3),
+            "busy_s": {k: round(m["busy"], 1) for k, m in mean.items()},
+            "stage_s": {k: [round(v, 1) for v in d["stage"]] for k, d in runs.items()},
+            "threads_speedup_one_process": round(stage["1_one_thread"] / stage["1"], 3),
+            "setup_s": round(setup, 1), "cpus": os.cpu_count(),
+            "quantity": "steer stage wall time 1 process / 2 processes (mean of the rounds)"}
 
 
 # --- weighting_overhead ----------------------------------------------------------------------
@@ -271,11 +292,11 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="reduced sizes (under 5 minutes on a 2-core CPU)")
     ap.add_argument("--only", default=None, help=f"comma-separated subset of {', '.join(BENCHMARKS)}")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--repeats", type=int, default=None, help="timed rounds per measurement (default 3, quick 2)")
+    ap.add_argument("--repeats", type=int, default=None, help="timed rounds per measurement (default 3)")
     ap.add_argument("--run-dir", default=None, help="use the trained embedded models of this run directory")
     ap.add_argument("--out", default=None, help="also append the JSON lines to this file")
     args = ap.parse_args()
-    args.repeats = args.repeats or (2 if args.quick else 3)
+    args.repeats = args.repeats or 3
     names = list(BENCHMARKS) if not args.only else [n.strip() for n in args.only.split(",")]
     unknown = [n for n in names if n not in BENCHMARKS]
     if unknown:

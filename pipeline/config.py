@@ -448,6 +448,11 @@ class PolicyConfig:
             B/2 give the step of one batch of B), with a fraction of the activation memory.
         precision: ``fp32`` or ``bf16`` (autocast of the forward pass; weights and optimiser
             stay fp32).
+        loader: ``memory`` (every frame read through lerobot once at the start, batches
+            gathered in memory: fastest while the dataset fits) or ``lerobot`` (each batch's
+            frames read through lerobot's ``LeRobotDataset`` items, images or videos, by
+            ``num_workers`` prefetching worker processes: large datasets). The same batches.
+        num_workers: DataLoader worker processes of ``loader=lerobot`` (0: in the training process).
     """
 
     name: str = MISSING
@@ -462,10 +467,14 @@ class PolicyConfig:
     seed: Optional[int] = None
     grad_accumulation: int = 1
     precision: str = "fp32"
+    loader: str = "memory"
+    num_workers: int = 2
 
     def __post_init__(self) -> None:
         _check(1 <= self.execute <= self.chunk, f"policy.execute must be in [1, policy.chunk], got {self.execute}")
         _one_of("policy.precision", self.precision, ("fp32", "bf16"))
+        _one_of("policy.loader", self.loader, ("memory", "lerobot"))
+        _check(self.num_workers >= 0, f"policy.num_workers must be >= 0, got {self.num_workers}")
         _check(1 <= self.grad_accumulation <= self.batch_size,
                f"policy.grad_accumulation must be in [1, policy.batch_size], got {self.grad_accumulation}")
         _one_of("policy.loss_normalization", self.loss_normalization, ("weight_sum", "batch_size"))

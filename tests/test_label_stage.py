@@ -174,14 +174,21 @@ def test_gradient_accumulation_gives_the_full_batch_step_and_bf16_trains(labelle
     table = load_weights(labelled[0] / "label")
     by_index = dict(zip(table["index"], table["weight"]))
 
-    runs = {}
-    for name, extra in (("full", []), ("accum", ["policy.grad_accumulation=4"]), ("bf16", ["policy.precision=bf16"])):
+    runs, outs = {}, {}
+    for name, extra in (("full", []), ("accum", ["policy.grad_accumulation=4"]), ("bf16", ["policy.precision=bf16"]),
+                        ("lerobot", ["policy.loader=lerobot", "policy.num_workers=1"])):
         cfg = compose([*SMOKE, "policy.steps=8", f"run_dir={tmp_path}", *extra])
         trainee, index = trainees.tiny_flow(cfg.policy, load_card(cfg.dataset.card), root, 0, "cpu")
         out = train(trainee, np.array([by_index[int(i)] for i in index]), cfg.policy, cfg.weighting, 0,
                     ckpt_root=None, dist=Dist(), device=torch.device("cpu"), progress=False)
         assert out["steps"] == 8 and all(np.isfinite(r["value"]) for r in out["history"])
         runs[name] = {k: v.detach().clone() for k, v in trainee.policy.state_dict().items()}
+        outs[name] = out
+    # frames read per batch through LeRobotDataset items by a worker process: the same batches, the same model
+    assert outs["lerobot"]["history"] == outs["full"]["history"]
+    for k in runs["full"]:
+        assert torch.equal(runs["lerobot"][k], runs["full"][k]), k
+    assert outs["lerobot"]["steps_run"] == 8 and 0 < outs["full"]["loader_s"] < outs["full"]["train_s"]
     # 4 micro-batches of 4 normalised by the whole batch's weight sum: the same 8 steps as batches of 16
     for k in runs["full"]:
         torch.testing.assert_close(runs["accum"][k], runs["full"][k], rtol=1e-4, atol=1e-5)

@@ -100,8 +100,10 @@ def load_frames(
     size: int | None = None,
     rows: np.ndarray | None = None,
     chunk: int = 4096,
+    images: bool = True,
 ) -> Frames:
-    """Load a LeRobot dataset (all frames, or the frame ``rows`` given) into :class:`Frames`."""
+    """Load a LeRobot dataset (all frames, or the frame ``rows`` given) into :class:`Frames`;
+    ``images=False``: only the numeric columns (``images`` is then ``(N, 0, 0, 3)``)."""
     logging.disable(logging.ERROR)
     try:
         ds = open_dataset(root)
@@ -114,7 +116,7 @@ def load_frames(
     state = _column(table, state_key).astype(np.float32).reshape(len(ep), -1)
     action = _column(table, action_key).astype(np.float32).reshape(len(ep), -1)
     sel = np.arange(len(ep)) if rows is None else np.asarray(rows, dtype=np.int64)
-    images = _images(hf, table, image_key, sel, size, chunk)
+    pixels = _images(hf, table, image_key, sel, size, chunk) if images else np.zeros((len(sel), 0, 0, 3), np.uint8)
     ep, idx, state, action = ep[sel], idx[sel], state[sel], action[sel]
     task = None
     if "task_index" in table.column_names:
@@ -124,4 +126,4 @@ def load_frames(
     change = np.flatnonzero(np.diff(ep)) + 1
     starts = np.concatenate([[0], change]).astype(np.int64)
     lengths = np.diff(np.concatenate([starts, [len(ep)]])).astype(np.int64)
-    return Frames(images, state, action, ep, idx, starts, lengths, int(ds.fps), task)
+    return Frames(pixels, state, action, ep, idx, starts, lengths, int(ds.fps), task)

@@ -25,6 +25,7 @@ import contextlib
 import json
 import os
 import shutil
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +45,8 @@ class Trainee:
     make_batch: Callable[[np.ndarray], dict]  # raw (unprocessed) batch of frame rows
     noise_shape: tuple[int, int] | None = None  # (chunk, action_dim) when the loop draws the flow noise
     extra: dict = field(default_factory=dict)  # files written next to every saved policy
+    rows: Any = None  # a pipeline.training.loader.LeRobotRows: batches read by DataLoader workers instead
+    workers: int = 0  # of make_batch (policy.loader=lerobot, policy.num_workers)
 
     def per_sample_loss(self, batch: dict, noise, tau) -> torch.Tensor:
         if self.noise_shape is not None:
@@ -206,6 +209,14 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
     robust_w = float(wcfg.robust_weight)
     w_t = torch.from_numpy(np.asarray(weight, dtype=np.float64)).float()
     amp = pc.precision == "bf16"
+    parts = np.array_split(np.arange(b), pc.grad_accumulation)
+    batches = None
+    if trainee.rows is not None:  # the same rows, read ahead by worker processes
+        from pipeline.training.loader import prefetch
+
+        lists = (glob.batch(s)[rank * b:(rank + 1) * b].numpy()[part] for s in range(step, pc.steps) for part in parts)
+        batches = prefetch(trainee.rows, lists, (pc.steps - step) * len(parts), trainee.workers)
+    loader_s, t_start, first_step = 0.0, time.perf_counter(), step
     policy.train()
     with flush_denormals(device), tqdm(total=pc.steps, initial=step, desc=desc, leave=False,
                                        disable=not (progress and dist.is_main)) as bar:
@@ -225,8 +236,11 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
                 tau = torch.rand(B, generator=gen)[rank * b:(rank + 1) * b]
             opt.zero_grad(set_to_none=True)
             sums = torch.zeros(2)  # sum of l_i, sum of w_i l_i / denom over this rank's samples
-            for part in np.array_split(np.arange(b), pc.grad_accumulation):
-                batch = trainee.pre(trainee.make_batch(idx[part]))
+            for part in parts:
+                t_load = time.perf_counter()
+                raw = next(batches) if batches is not None else trainee.make_batch(idx[part])
+                loader_s += time.perf_counter() - t_load
+                batch = trainee.pre(raw)
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
                     per = trainee.per_sample_loss(
                         batch, None if noise is None else noise[part].to(device),
@@ -266,4 +280,6 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
                     policy.train()
                 dist.barrier()
     policy.eval()
-    return {"history": history, "resumed_from": resumed, "steps": step}
+    # loader_s: time the loop waited for raw batches (reading, or workers not keeping up)
+    return {"history": history, "resumed_from": resumed, "steps": step, "loader_s": loader_s,
+            "train_s": time.perf_counter() - t_start, "steps_run": step - first_step}

@@ -1,0 +1,62 @@
+"""The benchmark harness (bench/run.py): its measuring helpers and one real benchmark line.
+
+The speed targets themselves are checked by running the benchmarks (docs/performance.md),
+not by timed tests.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from conftest import REPO
+
+sys.path.insert(0, str(REPO / "bench"))
+
+from common import fit_exponent, interleaved, peak_memory_mb  # noqa: E402
+
+
+def test_peak_memory_sees_a_transient_allocation_and_not_a_small_one():
+    def big():
+        x = torch.ones(64 * 2**20 // 4)  # 64 MB, freed before returning
+        return float(x[0])
+
+    assert 55 <= peak_memory_mb(big) <= 80
+    assert peak_memory_mb(lambda: torch.ones(16)) < 8
+
+
+def test_fit_exponent_recovers_a_power_law():
+    xs = [1e3, 1e4, 1e5, 1e6]
+    assert fit_exponent(xs, [3 * x**1.5 for x in xs]) == pytest.approx(1.5)
+    assert fit_exponent(xs, [7 * x for x in xs]) == pytest.approx(1.0)
+
+
+def test_interleaved_times_every_function_the_same_number_of_times():
+    calls = {"a": 0, "b": 0}
+
+    def f(k):
+        calls[k] += 1
+
+    t = interleaved({"a": lambda: f("a"), "b": lambda: f("b")}, repeats=3)
+    assert set(t) == {"a", "b"} and calls == {"a": 4, "b": 4}  # one warm-up round + 3
+
+
+def test_run_prints_one_json_line_per_benchmark(tmp_path):
+    out = tmp_path / "r.jsonl"
+    proc = subprocess.run([sys.executable, str(REPO / "bench" / "run.py"), "--quick", "--only", "steer_batching",
+                           "--repeats", "1", "--device", "cpu", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
+    assert [r["name"] for r in lines] == ["steer_batching"]
+    r = lines[0]
+    assert {"ratio", "target", "ok"} <= set(r) and r["ok"] == (r["ratio"] > r["target"])
+    assert r["together_s"] > 0 and r["one_at_a_time_s"] > 0 and r["quick"] is True
+    assert [json.loads(x) for x in out.read_text().splitlines()] == lines
+    bad = subprocess.run([sys.executable, str(REPO / "bench" / "run.py"), "--only", "nonsense"],
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert bad.returncode == 2 and "unknown benchmark" in bad.stderr

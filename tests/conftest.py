@@ -62,26 +62,37 @@ weights:
 """
 
 
-def write_foreign_dataset(root: Path, lengths=(12, 12, 12), nan_at: tuple[int, int] | None = None, seed: int = 0):
-    """A LeRobot v3.0 dataset written directly with lerobot, with camera names of its own."""
+def smooth_frame(e: int, t: int, cam: int, size: int = 32) -> np.ndarray:
+    """A smooth uint8 frame (a moving colour gradient), which a video codec keeps nearly intact."""
+    y, x = np.mgrid[0:size, 0:size] / size
+    ch = [np.sin(2 * np.pi * (x + 0.05 * t + 0.3 * c + 0.2 * e + 0.5 * cam)) + np.cos(2 * np.pi * y) for c in range(3)]
+    return np.clip(np.stack(ch, -1) * 60 + 128, 0, 255).astype(np.uint8)
+
+
+def write_foreign_dataset(root: Path, lengths=(12, 12, 12), nan_at: tuple[int, int] | None = None, seed: int = 0,
+                          video: bool = False):
+    """A LeRobot v3.0 dataset written directly with lerobot, with camera names of its own;
+    ``video``: the cameras encoded as mp4 (32x32 smooth frames, :func:`smooth_frame`)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    S = 32 if video else 16
+    cam = {"dtype": "video" if video else "image", "shape": (S, S, 3), "names": ["height", "width", "channel"]}
     features = {
-        "observation.images.front": {"dtype": "image", "shape": (16, 16, 3), "names": ["height", "width", "channel"]},
-        "observation.images.wrist": {"dtype": "image", "shape": (16, 16, 3), "names": ["height", "width", "channel"]},
+        "observation.images.front": cam,
+        "observation.images.wrist": dict(cam),
         "observation.state": {"dtype": "float32", "shape": (4,), "names": None},
         "action": {"dtype": "float32", "shape": (2,), "names": None},
     }
     rng = np.random.default_rng(seed)
-    ds = LeRobotDataset.create("test/two_cam_arm", fps=10, features=features, root=root, use_videos=False)
+    ds = LeRobotDataset.create("test/two_cam_arm", fps=10, features=features, root=root, use_videos=video)
     for e, T in enumerate(lengths):
         for t in range(T):
             action = rng.normal(size=2).astype(np.float32)
             if nan_at == (e, t):
                 action[0] = np.nan
             ds.add_frame({
-                "observation.images.front": rng.integers(0, 255, (16, 16, 3), dtype=np.uint8),
-                "observation.images.wrist": rng.integers(0, 255, (16, 16, 3), dtype=np.uint8),
+                "observation.images.front": smooth_frame(e, t, 0) if video else rng.integers(0, 255, (S, S, 3), dtype=np.uint8),
+                "observation.images.wrist": smooth_frame(e, t, 1) if video else rng.integers(0, 255, (S, S, 3), dtype=np.uint8),
                 "observation.state": rng.normal(size=4).astype(np.float32),
                 "action": action,
                 "task": "Push the cube to the line.",
@@ -94,6 +105,11 @@ def write_foreign_dataset(root: Path, lengths=(12, 12, 12), nan_at: tuple[int, i
 @pytest.fixture(scope="session")
 def foreign_dataset(tmp_path_factory) -> Path:
     return write_foreign_dataset(tmp_path_factory.mktemp("foreign") / "two_cam_arm")
+
+
+@pytest.fixture(scope="session")
+def video_dataset(tmp_path_factory) -> Path:
+    return write_foreign_dataset(tmp_path_factory.mktemp("video") / "two_cam_arm", video=True)
 
 
 @pytest.fixture(scope="session")

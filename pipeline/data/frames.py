@@ -64,10 +64,38 @@ def downsample(images: np.ndarray, size: int) -> np.ndarray:
     return out.permute(0, 2, 3, 1).numpy()
 
 
-def _images(hf, table, key: str, sel: np.ndarray, size: int | None, chunk: int) -> np.ndarray:
-    """Decode the image column: PNG bytes straight from the table, else through ``datasets``."""
+def _video_images(ds, table, key: str, sel: np.ndarray, size: int | None) -> np.ndarray:
+    """Decode a video camera's frames episode by episode with lerobot's own decoder (the
+    frames ``LeRobotDataset`` items give: the episode's ``from_timestamp`` plus each frame's
+    timestamp), uint8 ``(N, S, S, 3)``."""
+    from lerobot.datasets.video_utils import decode_video_frames
+
+    ep = _column(table, "episode_index").astype(np.int64)[sel]
+    ts = _column(table, "timestamp").astype(np.float64)[sel]
+    out = None
+    backend = getattr(ds, "_video_backend", None)
+    for e in np.unique(ep):
+        at = np.flatnonzero(ep == e)
+        meta = ds.meta.episodes[int(e)]
+        path = Path(ds.root) / ds.meta.get_video_file_path(int(e), key)
+        t0 = float(meta[f"videos/{key}/from_timestamp"])
+        frames = decode_video_frames(path, [t0 + float(t) for t in ts[at]], ds.tolerance_s, backend,
+                                     return_uint8=True)
+        arr = frames.reshape(len(at), *frames.shape[-3:]).permute(0, 2, 3, 1).contiguous().numpy()
+        arr = downsample(arr, size) if size else arr
+        if out is None:
+            out = np.zeros((len(sel), *arr.shape[1:]), np.uint8)
+        out[at] = arr
+    return out if out is not None else np.zeros((0, size or 1, size or 1, 3), np.uint8)
+
+
+def _images(hf, table, key: str, sel: np.ndarray, size: int | None, chunk: int, ds=None) -> np.ndarray:
+    """Decode a camera: PNG bytes straight from the table, a video through lerobot's
+    decoder, anything else through ``datasets``."""
     from PIL import Image
 
+    if ds is not None and ds.meta.features.get(key, {}).get("dtype") == "video":
+        return _video_images(ds, table, key, sel, size)
     col = table.column(key).combine_chunks()
     out = []
     if hasattr(col.type, "get_field_index") and col.type.get_field_index("bytes") >= 0:
@@ -116,7 +144,7 @@ def load_frames(
     state = _column(table, state_key).astype(np.float32).reshape(len(ep), -1)
     action = _column(table, action_key).astype(np.float32).reshape(len(ep), -1)
     sel = np.arange(len(ep)) if rows is None else np.asarray(rows, dtype=np.int64)
-    pixels = _images(hf, table, image_key, sel, size, chunk) if images else np.zeros((len(sel), 0, 0, 3), np.uint8)
+    pixels = _images(hf, table, image_key, sel, size, chunk, ds) if images else np.zeros((len(sel), 0, 0, 3), np.uint8)
     ep, idx, state, action = ep[sel], idx[sel], state[sel], action[sel]
     task = None
     if "task_index" in table.column_names:

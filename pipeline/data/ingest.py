@@ -169,8 +169,34 @@ def _check_video_files(ds, card: DataCard, root: Path) -> None:
     video_keys = [k for k in card.cameras if ds.meta.features[k]["dtype"] == "video"]
     if not video_keys:
         return
+    last: dict[Path, tuple[float, str, int]] = {}  # per video file: its last frame's time, camera, episode
     for ep in range(ds.meta.total_episodes):
+        meta = ds.meta.episodes[ep]
         for key in video_keys:
             path = root / ds.meta.get_video_file_path(ep, key)
             if not path.is_file() or path.stat().st_size == 0:
                 raise UserError(f"video file {path} of '{key}' is missing or empty; restore the dataset from its source")
+            t = float(meta[f"videos/{key}/to_timestamp"]) - 1.0 / ds.meta.fps
+            if path not in last or t > last[path][0]:
+                last[path] = (t, key, ep)
+    _check_decodes(ds, last)
+
+
+def _check_decodes(ds, last: dict) -> None:
+    """Decode the last frame of every video file (lerobot's decoder): a truncated or
+    corrupt file fails here, before any GPU time is spent on it."""
+    from lerobot.datasets.video_utils import decode_video_frames
+
+    backend = getattr(ds, "_video_backend", None)
+    for path, (t, key, ep) in last.items():
+        try:
+            with _quiet_logging():
+                frames = decode_video_frames(path, [t], ds.tolerance_s, backend, return_uint8=True)
+            ok = frames.shape[0] == 1
+        except Exception as e:  # noqa: BLE001 (the decoders raise many kinds on a damaged file)
+            ok, why = False, _root_cause(e)
+        else:
+            why = f"got {frames.shape[0]} frames"
+        if not ok:
+            raise UserError(f"video file {path} of '{key}' is truncated or corrupt: its last frame (episode {ep}, "
+                            f"t={t:.3f} s) does not decode ({why[:120]}); restore the file from the dataset's source")

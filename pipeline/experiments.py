@@ -84,9 +84,9 @@ def run_job(cfg, overrides: list[str], run_dir, method: str, seed: int, force_la
         raise UserError(f"unknown experiment.method '{method}': choose from {sorted(exp.methods)}")
     job = [f"experiment.method={method}", f"policy.seed={seed}"]
     user = [o for o in overrides if _key(o) not in ("experiment.method", "policy.seed")]
-    jcfg = compose(job_overrides(user, job, exp.methods[method], exp.name, method, seed, set(_groups())))
     mdir, sdir = RunDir(job_dir(run_dir.path, exp.name, method)), RunDir(job_dir(run_dir.path, exp.name, method, seed))
     try:
+        jcfg = compose(job_overrides(user, job, exp.methods[method], exp.name, method, seed, set(_groups())))
         with mdir.lock(wait=True):
             Runner(jcfg, mdir, shared=(run_dir,), echo=echo).run("label", force=force_label)
         with sdir.lock():

@@ -53,6 +53,16 @@ def cmd_sweep(overrides: list[str]) -> int:
     from pipeline.rundir import RunDir, atomic_write_json
 
     hydra_ov, swept, rest = split(overrides)
+    for o in hydra_ov:
+        if _key(o) == "hydra/launcher":
+            from pipeline.errors import suggest
+            from pipeline.resources import configs_dir
+
+            known = sorted({"basic", "submitit_local", "submitit_slurm",
+                            *(p.stem for p in (configs_dir() / "hydra" / "launcher").glob("*.yaml"))})
+            name = o.split("=", 1)[1] if "=" in o else ""
+            if name not in known:
+                raise UserError(f"unknown hydra/launcher '{name}': {suggest(name, known)}")
     for o in swept:
         if "=" not in o or not o.split("=", 1)[1]:
             raise UserError(f"'{o}' has no values; write e.g. experiment.method=robust,nominal")

@@ -59,6 +59,7 @@ def test_sweep_splits_hydra_swept_and_run_overrides():
     (["experiment=policy_improvement", "profile=smoke", "stage=label"], "drop stage=label"),
     (["experiment=policy_improvement", "profile=smoke"], "run `pipeline run stage=steer"),
     (["experiment=policy_improvement", "profile=smoke", "experiment.method="], "has no values"),
+    (["experiment=policy_improvement", "profile=smoke", "hydra/launcher=slurmm"], "did you mean 'slurm'?"),
 ])
 def test_sweep_refuses_with_one_line_and_writes_nothing(tmp_path, capsys, args, expect):
     run_dir = tmp_path / "R"

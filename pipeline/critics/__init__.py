@@ -1,7 +1,8 @@
 """Critics behind one interface (:mod:`pipeline.critics.base`): ``score(video, spec) -> (B,)``.
 
-``critic=safety_margin`` (embedded default, trained by ``stage=train_critic``); Qwen-VL
-and X-CLIP later.
+``critic=safety_margin`` (embedded default, trained by ``stage=train_critic``);
+:class:`pipeline.critics.xclip.XClipCritic` (X-CLIP, loaded from a hub id or folder;
+tested on a tiny config, not yet selectable as ``critic=xclip`` in the stages); Qwen-VL later.
 """
 
 from __future__ import annotations

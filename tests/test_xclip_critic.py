@@ -1,0 +1,87 @@
+"""X-CLIP critic (``pipeline/critics/xclip.py``) on a tiny randomly initialised X-CLIP of
+transformers' own classes, written to a local folder by the test (no hub)."""
+
+from __future__ import annotations
+
+import json
+import string
+
+import numpy as np
+import pytest
+import torch
+
+pytestmark = pytest.mark.real_backend
+
+POS, NEG = "the car enters the red disc", ["the car drives past the disc", "the car stops"]
+
+
+@pytest.fixture(scope="module")
+def xclip_folder(tmp_path_factory):
+    from transformers import CLIPTokenizer, VideoMAEImageProcessor, XCLIPConfig, XCLIPModel, XCLIPProcessor
+
+    d = tmp_path_factory.mktemp("xclip")
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
+    for c in string.ascii_lowercase + string.digits + ".,?!'-":
+        vocab[c] = len(vocab)
+        vocab[c + "</w>"] = len(vocab)
+    (d / "vocab.json").write_text(json.dumps(vocab))
+    (d / "merges.txt").write_text("#version: 0.2\n")
+    tok = CLIPTokenizer(str(d / "vocab.json"), str(d / "merges.txt"), pad_token="<|endoftext|>")
+    ip = VideoMAEImageProcessor(size={"shortest_edge": 32}, crop_size={"height": 32, "width": 32})
+    XCLIPProcessor(image_processor=ip, tokenizer=tok).save_pretrained(d / "model")
+    torch.manual_seed(0)
+    cfg = XCLIPConfig(
+        text_config=dict(vocab_size=len(vocab), hidden_size=32, intermediate_size=37, num_hidden_layers=1,
+                         num_attention_heads=2, max_position_embeddings=48),
+        vision_config=dict(hidden_size=32, intermediate_size=37, num_hidden_layers=1, num_attention_heads=2,
+                           image_size=32, patch_size=16, num_frames=4, mit_hidden_size=32, mit_intermediate_size=37,
+                           mit_num_hidden_layers=1, mit_num_attention_heads=2),
+        projection_dim=32, prompt_layers=1, prompt_num_attention_heads=2)
+    XCLIPModel(cfg).save_pretrained(d / "model")
+    return d / "model"
+
+
+def _video(B=2, V=1, T=8, S=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randint(0, 256, (B, V, T, 3, S, S), generator=g).float() / 255.0)
+
+
+def test_pixel_values_equal_the_processors_own(xclip_folder):
+    from transformers import XCLIPProcessor
+
+    from pipeline.critics.xclip import XClipCritic
+
+    critic = XClipCritic.from_pretrained(str(xclip_folder), POS, NEG)
+    proc = XCLIPProcessor.from_pretrained(str(xclip_folder))
+    video = _video(B=2, T=8)[:, 0]
+    ours = critic.pixel_values(video)
+    idx = np.linspace(0, 7, 4).round().astype(int)
+    theirs = proc.image_processor([[(video[n, i].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+                                    for i in idx] for n in range(2)], return_tensors="pt")["pixel_values"]
+    assert ours.shape == theirs.shape == (2, 4, 3, 32, 32)
+    assert float((ours - theirs).abs().max()) <= 1e-4
+    # larger frames are resized (short side) and centre-cropped to the model's input, differentiably
+    big = critic.pixel_values(torch.rand(1, 8, 3, 48, 64))
+    assert big.shape == (1, 4, 3, 32, 32)
+
+
+def test_score_backward_and_polarity(xclip_folder):
+    from pipeline.critics.xclip import XClipCritic
+
+    critic = XClipCritic.from_pretrained(str(xclip_folder), POS, NEG[:1])
+    video = _video(B=2).requires_grad_(True)
+    s = critic.score(video)
+    assert s.shape == (2,) and torch.isfinite(s).all()
+    (g,) = torch.autograd.grad(s.sum(), video)
+    assert torch.isfinite(g).all() and float(g.abs().sum()) > 0
+    assert all(p.grad is None for p in critic.model.parameters())  # frozen
+    # the failure description is the positive one: swapping it with the alternative flips the sign
+    swapped = XClipCritic.from_pretrained(str(xclip_folder), NEG[0], [POS])
+    with torch.no_grad():
+        torch.testing.assert_close(swapped.score(video), -critic.score(video), rtol=1e-4, atol=1e-6)
+        # two identical views score as one view
+        two = torch.cat([video, video], dim=1)
+        torch.testing.assert_close(critic.score(two), critic.score(video), rtol=1e-5, atol=1e-6)
+    assert critic.fails(video).dtype == torch.bool
+    with pytest.raises(ValueError, match="at least one negative"):
+        XClipCritic.from_pretrained(str(xclip_folder), POS, [])

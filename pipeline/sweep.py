@@ -69,7 +69,8 @@ def cmd_sweep(overrides: list[str]) -> int:
     cfg = compose(rest)
     exp = cfg.experiment
     if exp.name != "policy_improvement":
-        raise UserError("pipeline sweep runs the jobs of experiment=policy_improvement; add experiment=policy_improvement"
+        raise UserError("pipeline sweep runs the jobs of experiment=policy_improvement; "
+                        "add experiment=policy_improvement"
                         + (f" (experiment={exp.name} is one job: use pipeline run)" if exp.name else ""))
     if cfg.stage is not None:
         raise UserError(f"pipeline sweep runs its own stages; drop stage={cfg.stage}")
@@ -107,7 +108,8 @@ def cmd_sweep(overrides: list[str]) -> int:
     with run_dir.lock():
         Runner(cfg, run_dir).run("report")
     failed = sorted(k for k, v in status.items() if v["status"] == "failed")
-    print(f"[sweep] {len(status)} job(s) listed in {status_path}" + (f"; failed: {', '.join(failed)}" if failed else ""))
+    tail = f"; failed: {', '.join(failed)}" if failed else ""
+    print(f"[sweep] {len(status)} job(s) listed in {status_path}{tail}")
     print(f"report: {run_dir.path / 'report' / 'report.html'}")
     return 0
 

@@ -311,6 +311,28 @@ class SafetyMarginCriticConfig(CriticConfig):
 
 
 @dataclass
+class XClipCriticConfig(CriticConfig):
+    """X-CLIP (paper Appendix C.3): ``cos(video, positive) - mean cos(video, negatives)``.
+
+    Args:
+        model: hub id or local folder of an X-CLIP model and its processor.
+        positive: the description of the failure event (score > 0: the video looks like it).
+        negatives: the alternative descriptions.
+        scale: factor on the cosine difference.
+    """
+
+    model: str = "microsoft/xclip-base-patch32"
+    positive: Optional[str] = None
+    negatives: list = field(default_factory=list)
+    scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check(bool(self.positive) and len(self.negatives) >= 1,
+               "critic=xclip needs critic.positive='<the failure event>' and "
+               "'critic.negatives=[<an alternative>, ...]'")
+
+
+@dataclass
 class QwenVLCriticConfig(CriticConfig):
     model: str = "Qwen/Qwen3-VL-4B-Instruct"
     threshold: float = 0.0
@@ -683,7 +705,7 @@ class Config:
 GROUP_SCHEMAS: dict[str, dict[str, type]] = {
     "dataset": {"dataset": DatasetConfig},
     "world_model": {"tiny_latent_diffusion": TinyLatentDiffusionConfig, "ctrl_world": CtrlWorldConfig},
-    "critic": {"safety_margin": SafetyMarginCriticConfig, "qwen_vl": QwenVLCriticConfig},
+    "critic": {"safety_margin": SafetyMarginCriticConfig, "qwen_vl": QwenVLCriticConfig, "xclip": XClipCriticConfig},
     "steering": {"steering": SteeringConfig},
     "policy": {"flow_matching": FlowMatchingPolicyConfig, "lerobot": LeRobotPolicyConfig},
     "weighting": {"weighting": WeightingConfig},

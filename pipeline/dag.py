@@ -64,7 +64,10 @@ def _dataset_external(cfg) -> dict[str, str]:
 
 
 def _critic_upstream(cfg) -> list[str]:
-    """The embedded critic also learns from the world model's reconstructions (when asked to)."""
+    """The embedded critic also learns from the world model's reconstructions (when asked to);
+    a pretrained critic needs nothing upstream."""
+    if cfg.critic.name == "xclip":
+        return []
     uses_wm = (cfg.world_model.name == "tiny_latent_diffusion" and cfg.critic.name == "safety_margin"
                and cfg.critic.train.reconstruction_fraction > 0)
     return ["simulate", "train_world_model"] if uses_wm else ["simulate"]
@@ -84,7 +87,7 @@ STAGES: dict[str, StageSpec] = {
                   ("dataset", "world_model.window"), _dataset_external),
         StageSpec("train_world_model", "train (or fine-tune) the action-conditioned video world model",
                   "train_world_model", _always("simulate"), ("sim", "world_model", "seed")),
-        StageSpec("train_critic", "train the failure critic (safety-margin head) for the embedded default",
+        StageSpec("train_critic", "train the failure critic (embedded safety-margin head) or prepare a pretrained one",
                   "train_critic", _critic_upstream, ("sim", "critic", "seed")),
         StageSpec("steer", "steer each demo's imagination toward failure by optimising the initial noise",
                   "steer", _always("ingest", "train_world_model", "train_critic"),

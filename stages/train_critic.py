@@ -1,4 +1,6 @@
-"""``stage=train_critic``: train the embedded safety-margin critic on ``wm_train``.
+"""``stage=train_critic``: train the embedded safety-margin critic on ``wm_train``, or prepare
+a pretrained one (``critic=xclip``: the model is loaded once to check it, and ``critic.pt``
+records where it is and its prompts; nothing is trained).
 
 Writes ``critic.pt`` (``{"format": "pipeline.safety_margin_critic/1", "spec", "state_dict"}``;
 load with ``pipeline.critics.load_critic``), ``metrics.json`` (held-out margin error near
@@ -26,6 +28,8 @@ def run(cfg, ctx) -> dict:
 
     t0 = time.perf_counter()
     c = cfg.critic
+    if c.name == "xclip":
+        return _prepare_xclip(c, ctx)
     if c.name != "safety_margin":
         raise UserError(f"stage=train_critic trains critic=safety_margin; critic={c.name} is pretrained (nothing to train)")
     if cfg.sim.image_size % c.image_size:
@@ -84,3 +88,30 @@ def _reconstructions(wm_dir, images, size: int):
             rec = resize_frames(model.decode(z[:, None])[:, 0, 0], size)
             out.append((rec.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy())
     return np.concatenate(out)
+
+
+def _prepare_xclip(c, ctx) -> dict:
+    """``critic=xclip``: load the model once (a bad path fails here, before any steering) and
+    write ``critic.pt`` = ``{"format": "pipeline.xclip_critic/1", "model", "positive", "negatives", "scale"}``."""
+    from pathlib import Path
+
+    from pipeline.critics import CHECKPOINT
+    from pipeline.critics.xclip import FORMAT, XClipCritic
+    from pipeline.errors import UserError
+    from pipeline.rundir import atomic_write_json
+    from pipeline.training.checkpoint import save_state
+
+    model = str(Path(c.model).expanduser().resolve()) if Path(c.model).expanduser().exists() else c.model
+    try:
+        critic = XClipCritic.from_pretrained(model, c.positive, list(c.negatives), scale=c.scale)
+    except (OSError, ValueError) as e:
+        raise UserError(f"critic.model={c.model} could not be loaded as an X-CLIP model and processor "
+                        f"({str(e).splitlines()[0][:160]}); give a local folder holding both (or a reachable hub id)") from None
+    save_state(ctx.out / CHECKPOINT, {"format": FORMAT, "model": model, "positive": c.positive,
+                                      "negatives": list(c.negatives), "scale": float(c.scale)})
+    metrics = {"critic": "xclip", "model": model, "prompts": critic.prompts, "frames": critic.frames,
+               "parameters": int(sum(p.numel() for p in critic.model.parameters()))}
+    atomic_write_json(ctx.out / "metrics.json", metrics)
+    print(f"[train_critic] critic=xclip from {model}: nothing to train; positive {c.positive!r}, "
+          f"{len(c.negatives)} negative(s)")
+    return {"critic": "xclip", "model": model}

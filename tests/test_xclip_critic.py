@@ -85,3 +85,34 @@ def test_score_backward_and_polarity(xclip_folder):
     assert critic.fails(video).dtype == torch.bool
     with pytest.raises(ValueError, match="at least one negative"):
         XClipCritic.from_pretrained(str(xclip_folder), POS, [])
+
+
+def test_stage_steer_with_critic_xclip(xclip_folder, labelled, tmp_path):
+    """``critic=xclip`` through the stages: train_critic records the model (nothing to train),
+    steer scores every imagination with it."""
+    import shutil
+
+    import pandas as pd
+
+    from conftest import run_cli
+
+    d = tmp_path / "run"
+    shutil.copytree(labelled[0], d)
+    args = ["run", "stage=steer", f"run_dir={d}", "profile=smoke", "log.wandb=disabled", "critic=xclip",
+            f"critic.model={xclip_folder}", f"critic.positive='{POS}'", f"critic.negatives=['{NEG[0]}','{NEG[1]}']",
+            "steering.iterations=3", "steering.videos=0"]
+    proc = run_cli(*args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "critic=xclip" in proc.stdout and "nothing to train" in proc.stdout
+    ckpt = torch.load(d / "train_critic" / "critic.pt", weights_only=False)
+    assert ckpt["format"] == "pipeline.xclip_critic/1" and ckpt["negatives"] == NEG
+    ep = pd.read_parquet(d / "steer" / "episodes.parquet")
+    n = len(pd.read_parquet(d / "ingest" / "episodes.parquet"))
+    assert len(ep) == n and set(ep["method"]) == {"stressdream"}
+    S = np.array([np.asarray(s) for s in ep["scores"]])
+    assert S.shape == (n, 3) and np.isfinite(S).all() and np.isfinite(ep["best_score"]).all()
+    assert np.abs(S).max() <= 2.0  # a difference of cosine similarities
+    bad = run_cli(*[a if not a.startswith("critic.model=") else f"critic.model={tmp_path / 'nowhere'}" for a in args])
+    assert bad.returncode == 2 and "could not be loaded as an X-CLIP model" in bad.stderr.strip().splitlines()[-1]
+    missing = run_cli("run", "stage=steer", f"run_dir={d}", "profile=smoke", "critic=xclip")
+    assert missing.returncode == 2 and "critic.positive" in missing.stderr

@@ -18,6 +18,8 @@ import torch.nn.functional as F
 
 from pipeline.critics.base import Critic
 
+FORMAT = "pipeline.xclip_critic/1"
+
 
 class XClipCritic(Critic):
     name = "xclip"

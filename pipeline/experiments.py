@@ -26,6 +26,7 @@ from pathlib import Path
 from pipeline.errors import UserError
 
 EXPERIMENTS_DIR = "experiments"
+SWEPT = ("experiment.method", "policy.seed")  # the keys a policy_improvement sweep expands
 
 
 def experiment_dir(run_dir: Path, experiment: str) -> Path:
@@ -83,7 +84,7 @@ def run_job(cfg, overrides: list[str], run_dir, method: str, seed: int, force_la
     if method not in exp.methods:
         raise UserError(f"unknown experiment.method '{method}': choose from {sorted(exp.methods)}")
     job = [f"experiment.method={method}", f"policy.seed={seed}"]
-    user = [o for o in overrides if _key(o) not in ("experiment.method", "policy.seed")]
+    user = [o for o in overrides if _key(o) not in SWEPT]
     mdir, sdir = RunDir(job_dir(run_dir.path, exp.name, method)), RunDir(job_dir(run_dir.path, exp.name, method, seed))
     try:
         jcfg = compose(job_overrides(user, job, exp.methods[method], exp.name, method, seed, set(_groups())))

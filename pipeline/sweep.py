@@ -24,13 +24,9 @@ import time
 from pathlib import Path
 
 from pipeline.errors import UserError
+from pipeline.experiments import SWEPT, _key
 
-SWEPT = ("experiment.method", "policy.seed")
 _STATE: dict = {}
-
-
-def _key(override: str) -> str:
-    return override.split("=", 1)[0].lstrip("+~")
 
 
 def split(overrides: list[str]) -> tuple[list[str], list[str], list[str]]:

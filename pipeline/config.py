@@ -334,8 +334,38 @@ class XClipCriticConfig(CriticConfig):
 
 @dataclass
 class QwenVLCriticConfig(CriticConfig):
+    """Qwen-VL yes/no log-odds (paper Sec. 4.1); the question and the answer that means
+    failure come from the data card (``failure.prompt``, ``failure.failure_answer``).
+
+    Args:
+        model: hub id or local folder of a Qwen3-VL / Qwen2.5-VL model and its processor.
+        frames: frames per view shown to the model, sampled evenly over the video (paper: the
+            five-frame window).
+        views: view labels' names, in the world model's view order (empty: the data card's
+            camera view names); each view is introduced by "<name> camera view:".
+        yes_token / no_token: the answer words; each must be one token of the model's tokenizer.
+        scale: factor on the log-odds.
+        dtype: auto (bf16, or fp16 without bf16 support, on a GPU; fp32 on the CPU) | float32 |
+            bfloat16 | float16.
+        gradient_checkpointing: recompute the model's layers in the backward pass (memory).
+    """
+
     model: str = "Qwen/Qwen3-VL-4B-Instruct"
     threshold: float = 0.0
+    frames: int = 5
+    views: list = field(default_factory=list)
+    yes_token: str = "Yes"
+    no_token: str = "No"
+    scale: float = 1.0
+    dtype: str = "auto"
+    gradient_checkpointing: bool = True
+
+    def __post_init__(self) -> None:
+        _check(self.frames >= 1, f"critic.frames must be >= 1, got {self.frames}")
+        _check(self.dtype in ("auto", "float32", "bfloat16", "float16"),
+               f"critic.dtype={self.dtype!r}: choose auto, float32, bfloat16 or float16")
+        _check(bool(self.yes_token) and bool(self.no_token) and self.yes_token != self.no_token,
+               "critic.yes_token and critic.no_token must be two different non-empty words")
 
 
 @dataclass

@@ -66,7 +66,7 @@ def _dataset_external(cfg) -> dict[str, str]:
 def _critic_upstream(cfg) -> list[str]:
     """The embedded critic also learns from the world model's reconstructions (when asked to);
     a pretrained critic needs nothing upstream."""
-    if cfg.critic.name == "xclip":
+    if cfg.critic.name in ("xclip", "qwen_vl"):
         return []
     uses_wm = (cfg.world_model.name == "tiny_latent_diffusion" and cfg.critic.name == "safety_margin"
                and cfg.critic.train.reconstruction_fraction > 0)

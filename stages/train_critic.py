@@ -1,6 +1,6 @@
 """``stage=train_critic``: train the embedded safety-margin critic on ``wm_train``, or prepare
-a pretrained one (``critic=xclip``: the model is loaded once to check it, and ``critic.pt``
-records where it is and its prompts; nothing is trained).
+a pretrained one (``critic=xclip`` / ``critic=qwen_vl``: the model is loaded once to check it,
+and ``critic.pt`` records where it is and its prompts; nothing is trained).
 
 Writes ``critic.pt`` (``{"format": "pipeline.safety_margin_critic/1", "spec", "state_dict"}``;
 load with ``pipeline.critics.load_critic``), ``metrics.json`` (held-out margin error near
@@ -30,6 +30,8 @@ def run(cfg, ctx) -> dict:
     c = cfg.critic
     if c.name == "xclip":
         return _prepare_xclip(c, ctx)
+    if c.name == "qwen_vl":
+        return _prepare_qwen_vl(cfg, ctx)
     if c.name != "safety_margin":
         raise UserError(f"stage=train_critic trains critic=safety_margin; critic={c.name} is pretrained (nothing to train)")
     if cfg.sim.image_size % c.image_size:
@@ -115,3 +117,51 @@ def _prepare_xclip(c, ctx) -> dict:
     print(f"[train_critic] critic=xclip from {model}: nothing to train; positive {c.positive!r}, "
           f"{len(c.negatives)} negative(s)")
     return {"critic": "xclip", "model": model}
+
+
+def _prepare_qwen_vl(cfg, ctx) -> dict:
+    """``critic=qwen_vl``: load the model once (a bad path, a card without a question or an
+    answer word that is not one token fails here, before any steering) and write ``critic.pt``
+    = ``{"format": "pipeline.qwen_vl_critic/1", "model", "prompt", "failure_answer", "views", ...}``."""
+    from pathlib import Path
+
+    from pipeline.critics import CHECKPOINT
+    from pipeline.critics.qwen_vl import QwenVLCritic
+    from pipeline.data.cards import load_card
+    from pipeline.errors import UserError
+    from pipeline.rundir import atomic_write_json
+    from pipeline.training.checkpoint import save_state
+
+    c = cfg.critic
+    card = load_card(cfg.dataset.card)
+    f = card.failure
+    if not f.prompt:
+        raise UserError(f"data card '{card.name}' has no failure.prompt; critic=qwen_vl asks the model that question "
+                        "(add a Yes/No question to the card, or choose another critic)")
+    if str(f.failure_answer or "").lower() not in ("yes", "no"):
+        raise UserError(f"data card '{card.name}': failure.failure_answer must be yes or no (the answer that means "
+                        f"the task failed), got {f.failure_answer!r}")
+    views = list(c.views) or list(card.cameras.values())
+    if len(views) != len(card.cameras):
+        raise UserError(f"critic.views has {len(views)} names, data card '{card.name}' has {len(card.cameras)} cameras; "
+                        "give one name per camera (or none, for the card's own)")
+    model = str(Path(c.model).expanduser().resolve()) if Path(c.model).expanduser().exists() else c.model
+    try:
+        critic = QwenVLCritic.from_pretrained(model, f.prompt, f.failure_answer, views, dtype=c.dtype, frames=c.frames,
+                                              yes_token=c.yes_token, no_token=c.no_token, scale=c.scale,
+                                              threshold=float(f.threshold),
+                                              gradient_checkpointing=c.gradient_checkpointing)
+    except ValueError as e:
+        raise UserError(f"critic=qwen_vl: {str(e).splitlines()[0][:300]}") from None
+    except OSError as e:
+        raise UserError(f"critic.model={c.model} could not be loaded as a Qwen-VL model and processor "
+                        f"({str(e).splitlines()[0][:160]}); give a local folder holding both (or a reachable hub id)") from None
+    save_state(ctx.out / CHECKPOINT, {**critic.checkpoint(), "dtype": c.dtype})
+    metrics = {"critic": "qwen_vl", "model": model, "model_type": critic.model.config.model_type,
+               "prompt": f.prompt, "failure_answer": critic.failure_answer, "views": views, "frames": critic.frames,
+               "answer_tokens": {c.yes_token: critic.yes_id, c.no_token: critic.no_id},
+               "parameters": int(sum(p.numel() for p in critic.model.parameters()))}
+    atomic_write_json(ctx.out / "metrics.json", metrics)
+    print(f"[train_critic] critic=qwen_vl from {model} ({metrics['model_type']}): nothing to train; asks {f.prompt!r}, "
+          f"failure answer {critic.failure_answer!r}, {len(views)} view(s) x {critic.frames} frame(s)")
+    return {"critic": "qwen_vl", "model": model}

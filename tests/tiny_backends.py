@@ -1,0 +1,88 @@
+"""Tiny randomly initialised real-backend models, written to local folders by the tests (no hub).
+
+``write_tiny_qwen3_vl(folder)``: a Qwen3-VL of transformers' own classes with a
+``tokenizers`` word-level tokenizer that holds Qwen's special tokens and single-token
+"Yes" / "No", a Qwen-style chat template (with the thinking switch), and the Qwen3-VL
+image-processing settings (patch 16, merge 2, temporal patch 2, mean/std 0.5) at a small
+pixel budget so that the model stays fast on the CPU.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+QWEN_SPECIAL = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
+                "<|image_pad|>", "<|video_pad|>", "<think>", "</think>"]
+
+# A Qwen-style template: images as <|vision_start|><|image_pad|><|vision_end|>, text parts verbatim,
+# and the empty thinking block that Qwen3 templates insert when enable_thinking is false.
+QWEN_CHAT_TEMPLATE = (
+    "{% for message in messages %}"
+    "<|im_start|>{{ message.role }}{{ '\\n' }}"
+    "{% if message.content is string %}{{ message.content }}{% else %}"
+    "{% for c in message.content %}"
+    "{% if c.type == 'image' %}<|vision_start|><|image_pad|><|vision_end|>"
+    "{% elif c.type == 'text' %}{{ c.text }}{{ '\\n' }}{% endif %}"
+    "{% endfor %}{% endif %}<|im_end|>{{ '\\n' }}"
+    "{% endfor %}"
+    "{% if add_generation_prompt %}<|im_start|>assistant{{ '\\n' }}"
+    "{% if enable_thinking is defined and not enable_thinking %}<think>{{ '\\n\\n' }}</think>{{ '\\n\\n' }}{% endif %}"
+    "{% endif %}"
+)
+
+WORDS = ("yes no are is the two blocks stacked respond with a single word or camera view top left right wrist "
+         "exterior 1 2 car red disc inside of did enter ? : . ,").split()
+
+#: Qwen3-VL image-processing settings (the released preprocessor config), full pixel budget
+QWEN3_VL_IMAGE_SETTINGS = dict(patch_size=16, temporal_patch_size=2, merge_size=2, image_mean=[0.5, 0.5, 0.5],
+                               image_std=[0.5, 0.5, 0.5], size={"shortest_edge": 65536, "longest_edge": 16777216})
+
+
+def qwen_tokenizer(with_answers: bool = True):
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    vocab = {"<unk>": 0}
+    for w in WORDS + (["Yes", "No"] if with_answers else []):
+        vocab.setdefault(w, len(vocab))
+    tok = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+    tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation()])
+    tok.add_special_tokens(QWEN_SPECIAL)
+    return PreTrainedTokenizerFast(tokenizer_object=tok, unk_token="<unk>", pad_token="<|endoftext|>",
+                                   eos_token="<|im_end|>")
+
+
+def qwen_image_processor(**size):
+    from transformers import Qwen2VLImageProcessor
+
+    settings = dict(QWEN3_VL_IMAGE_SETTINGS)
+    if size:
+        settings["size"] = size
+    return Qwen2VLImageProcessor(**settings)
+
+
+def write_tiny_qwen3_vl(folder: Path, with_answers: bool = True, seed: int = 0) -> Path:
+    import torch
+    from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration, Qwen3VLProcessor
+    from transformers.models.qwen3_vl.video_processing_qwen3_vl import Qwen3VLVideoProcessor
+
+    folder = Path(folder)
+    tok = qwen_tokenizer(with_answers)
+    ip = qwen_image_processor(shortest_edge=32 * 32, longest_edge=64 * 64)
+    proc = Qwen3VLProcessor(image_processor=ip, tokenizer=tok, video_processor=Qwen3VLVideoProcessor(),
+                            chat_template=QWEN_CHAT_TEMPLATE)
+    proc.save_pretrained(folder)
+    ids = {t: tok.convert_tokens_to_ids(t) for t in QWEN_SPECIAL}
+    cfg = Qwen3VLConfig(
+        text_config=dict(vocab_size=len(tok), hidden_size=64, intermediate_size=96, num_hidden_layers=2,
+                         num_attention_heads=4, num_key_value_heads=2, head_dim=16, max_position_embeddings=4096,
+                         rope_parameters={"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [4, 2, 2],
+                                          "mrope_interleaved": True}),
+        vision_config=dict(depth=2, hidden_size=32, intermediate_size=48, num_heads=2, patch_size=16,
+                           spatial_merge_size=2, temporal_patch_size=2, out_hidden_size=64,
+                           num_position_embeddings=16, deepstack_visual_indexes=[0]),
+        image_token_id=ids["<|image_pad|>"], video_token_id=ids["<|video_pad|>"],
+        vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"])
+    torch.manual_seed(seed)
+    Qwen3VLForConditionalGeneration(cfg).save_pretrained(folder)
+    return folder

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from tiny_backends import qwen_image_processor, write_tiny_qwen3_vl
 
 pytestmark = pytest.mark.real_backend
@@ -82,6 +81,7 @@ def test_stage_train_critic_qwen_vl(qwen_folder, tmp_path):
     """``critic=qwen_vl`` through the stage: the card's question and polarity are recorded and
     ``load_critic`` rebuilds the same critic; bad inputs exit 2 with one line, writing nothing."""
     from conftest import run_cli
+
     from pipeline.critics import load_critic
 
     d = tmp_path / "run"

@@ -175,7 +175,7 @@ class QwenVLCritic(Critic):
 
     @classmethod
     def from_pretrained(cls, path: str, prompt: str, failure_answer: str, views: list[str],
-                        dtype: str = "auto", **kw) -> "QwenVLCritic":
+                        dtype: str = "auto", **kw) -> QwenVLCritic:
         from transformers import AutoConfig, AutoModelForImageTextToText, AutoProcessor
 
         config = AutoConfig.from_pretrained(path)
@@ -192,7 +192,7 @@ class QwenVLCritic(Critic):
                 "gradient_checkpointing": self.gradient_checkpointing}
 
     @classmethod
-    def from_checkpoint(cls, ckpt: dict, dtype: str = "auto") -> "QwenVLCritic":
+    def from_checkpoint(cls, ckpt: dict, dtype: str = "auto") -> QwenVLCritic:
         return cls.from_pretrained(ckpt["model"], ckpt["prompt"], ckpt["failure_answer"], ckpt["views"], dtype=dtype,
                                    frames=ckpt["frames"], yes_token=ckpt["yes_token"], no_token=ckpt["no_token"],
                                    scale=ckpt["scale"], threshold=ckpt["threshold"],

@@ -86,3 +86,80 @@ def write_tiny_qwen3_vl(folder: Path, with_answers: bool = True, seed: int = 0) 
     torch.manual_seed(seed)
     Qwen3VLForConditionalGeneration(cfg).save_pretrained(folder)
     return folder
+
+
+# --- Ctrl-World -------------------------------------------------------------------------
+#: SVD's scheduler settings (stabilityai/stable-video-diffusion-img2vid scheduler_config.json)
+SVD_SCHEDULER = {"beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear",
+                 "interpolation_type": "linear", "num_train_timesteps": 1000, "prediction_type": "v_prediction",
+                 "sigma_max": 700.0, "sigma_min": 0.002, "steps_offset": 1, "timestep_spacing": "leading",
+                 "timestep_type": "continuous", "use_karras_sigmas": True}
+
+
+def write_tiny_svd(folder: Path, seed: int = 0) -> Path:
+    """An SVD-layout folder (``unet/``, ``vae/``, ``scheduler/``) of tiny randomly initialised
+    diffusers models: the VAE keeps SVD's 8x downsampling and 4 latent channels, the UNet its
+    block types, 8 input channels and added-time embedding (3 ids)."""
+    import torch
+    from diffusers import AutoencoderKLTemporalDecoder, EulerDiscreteScheduler, UNetSpatioTemporalConditionModel
+
+    folder = Path(folder)
+    torch.manual_seed(seed)
+    UNetSpatioTemporalConditionModel(
+        in_channels=8, out_channels=4, block_out_channels=(32, 64),
+        down_block_types=("CrossAttnDownBlockSpatioTemporal", "DownBlockSpatioTemporal"),
+        up_block_types=("UpBlockSpatioTemporal", "CrossAttnUpBlockSpatioTemporal"),
+        addition_time_embed_dim=8, projection_class_embeddings_input_dim=24, layers_per_block=1,
+        cross_attention_dim=32, num_attention_heads=(2, 4), num_frames=11).save_pretrained(folder / "unet")
+    AutoencoderKLTemporalDecoder(block_out_channels=(32, 32, 32, 32), down_block_types=("DownEncoderBlock2D",) * 4,
+                                 layers_per_block=1, latent_channels=4).save_pretrained(folder / "vae")
+    EulerDiscreteScheduler(**SVD_SCHEDULER).save_pretrained(folder / "scheduler")
+    return folder
+
+
+def write_tiny_clip_text(folder: Path, seed: int = 0) -> Path:
+    """A CLIP text model with projection (projection 16: the Ctrl-World tokens of width 32 repeat
+    it twice, as 512 -> 1024 at real size) and a character-level CLIP tokenizer."""
+    import json
+    import string
+
+    import torch
+    from transformers import CLIPTextConfig, CLIPTextModelWithProjection, CLIPTokenizer
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
+    for c in string.ascii_lowercase + string.digits + ".,?!'-":
+        vocab[c] = len(vocab)
+        vocab[c + "</w>"] = len(vocab)
+    (folder / "vocab.json").write_text(json.dumps(vocab))
+    (folder / "merges.txt").write_text("#version: 0.2\n")
+    CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), pad_token="<|endoftext|>",
+                  model_max_length=16).save_pretrained(folder)
+    torch.manual_seed(seed)
+    CLIPTextModelWithProjection(CLIPTextConfig(vocab_size=len(vocab), hidden_size=32, intermediate_size=37,
+                                               num_hidden_layers=1, num_attention_heads=2, max_position_embeddings=16,
+                                               projection_dim=16)).save_pretrained(folder)
+    return folder
+
+
+def tiny_ctrl_world_spec(**kw):
+    from pipeline.world_models.ctrl_world import CtrlWorldSpec
+
+    return CtrlWorldSpec(**{"height": 32, "width": 48, "action_hidden": 32, "sampling_steps": 3, **kw})
+
+
+def write_tiny_ctrl_world(folder: Path, seed: int = 0) -> dict:
+    """SVD and CLIP folders plus a ``checkpoint-10000.pt`` state dict of a tiny Ctrl-World
+    (random weights); returns their paths."""
+    import torch
+
+    from pipeline.world_models.ctrl_world import CtrlWorld
+
+    folder = Path(folder)
+    svd, clip = write_tiny_svd(folder / "svd", seed), write_tiny_clip_text(folder / "clip", seed)
+    torch.manual_seed(seed + 1)
+    model = CtrlWorld.from_pretrained(tiny_ctrl_world_spec(), svd, clip)
+    ckpt = folder / "checkpoint-10000.pt"
+    torch.save(model.state_dict(), ckpt)
+    return {"svd": svd, "clip": clip, "checkpoint": ckpt}

@@ -208,7 +208,7 @@ class Steerer:
             lat, x0 = self._window(noise[:, k], history, acts[:, k * H:(k + 1) * H], mode)
             out.append(lat)
             leaves.append(x0)
-            history = self.model.next_history(history, lat)
+            history = self.model.next_history(history, lat, acts[:, k * H:(k + 1) * H])
         return torch.cat(out, dim=1), leaves
 
     # --- the update ---------------------------------------------------------------------
@@ -406,7 +406,7 @@ class Steerer:
                     eps = self._update(eps, g_sem.detach(), active, fallback=fallback)
             out_lat.append(best_lat)
             out_eps.append(best_eps)
-            history = m.next_history(history, best_lat)
+            history = m.next_history(history, best_lat, a)
         lat = torch.cat(out_lat, 1)[:, :T]
         with torch.no_grad():
             best_score = self._score(lat, lengths)
@@ -441,7 +441,7 @@ class Steerer:
             with torch.no_grad():
                 lat = m.to_latents(x, ctx)
             out.append(lat)
-            history = m.next_history(history, lat)
+            history = m.next_history(history, lat, acts[:, k * H:(k + 1) * H])
         lat = torch.cat(out, 1)[:, :T]
         with torch.no_grad():
             sc = self._score(lat, lengths)

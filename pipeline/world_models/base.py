@@ -115,8 +115,9 @@ class WorldModel(torch.nn.Module, abc.ABC):
         """A window context from latent history ``(B, T_h, ...)`` and raw actions ``(B, H, A)``."""
         return WindowContext(history=history, actions=self.normalize_actions(actions))
 
-    def next_history(self, history: torch.Tensor, window_latents: torch.Tensor) -> torch.Tensor:
-        """The history of the next window: here the last generated frame conditions it."""
+    def next_history(self, history, window_latents: torch.Tensor, actions: torch.Tensor | None = None):
+        """The history of the next window, given this window's latents and raw actions: here
+        the last generated frame conditions it (Ctrl-World also keeps earlier frames and poses)."""
         return window_latents[:, -1:]
 
     def imagine(
@@ -153,7 +154,7 @@ class WorldModel(torch.nn.Module, abc.ABC):
                 x0 = self.sample_x0(noise[:, k], ctx, steps) if grad else None
                 lat = self.to_latents(x0, ctx) if grad else self.sample(noise[:, k], ctx, steps)
                 out.append(lat)
-                history = self.next_history(history, lat)
+                history = self.next_history(history, lat, acts[:, k * H:(k + 1) * H])
         return torch.cat(out, dim=1)[:, :T]
 
 

@@ -1,0 +1,396 @@
+"""Ctrl-World (Guo et al. 2025) on diffusers' Stable Video Diffusion components, behind the
+project's world-model interface (:mod:`pipeline.world_models.base`).
+
+Architecture (what the released checkpoint holds; ``../shared/DESIGN.md``):
+
+- ``unet``: :class:`CtrlWorldUNet`, diffusers' ``UNetSpatioTemporalConditionModel`` with
+  8 input channels (noisy latent + conditioning latent) and frame-level conditioning: one
+  cross-attention token per frame instead of one sequence shared by all frames.
+- ``action_encoder``: an MLP on the 7-dim pose (xyz, euler xyz, gripper; normalised to
+  [-1, 1] by the dataset's 1st/99th percentiles) giving one ``cross_attention_dim`` token
+  per frame, plus the CLIP text embedding of the task (repeated to that width).
+- ``vae``: SVD's ``AutoencoderKLTemporalDecoder``; latents scaled by its
+  ``scaling_factor`` (0.18215); the three camera views are encoded one by one and stacked
+  along latent height (exterior_1_left, exterior_2_left, wrist_left).
+- ``text_encoder``: CLIP ``CLIPTextModelWithProjection``; ``image_encoder``: SVD's CLIP
+  vision tower when the SVD folder has one (held so the released state dict loads
+  strictly; Ctrl-World does not use it).
+
+One window: 6 history latent frames (picked from the frames generated so far at
+``history_index``) and the current frame (the conditioning latent, repeated over all
+frames along channels) predict ``frames = 5`` latent frames at the poses
+``[current, next 4]``; frame 0 re-creates the current frame, so a window adds 4 new frames
+(``window = 4``) and the next one continues from its last. The noise of one window is
+``(5, 4, 3 * H/8, W/8)``: ``D = 57,600`` at 192x320. Sampling is SVD's EulerDiscrete
+(v-prediction, Karras sigmas, 50 steps) with classifier-free guidance whose scale ramps
+linearly over the 5 frames from ``guidance_min`` (1.0) to ``guidance_max`` (2.0); the
+unconditional branch zeroes the action/text tokens.
+
+Loading (:meth:`CtrlWorld.from_pretrained`): the released ``checkpoint-10000.pt`` state dict
+plus local folders (or hub ids) of ``stabilityai/stable-video-diffusion-img2vid`` and
+``openai/clip-vit-base-patch32``; the state dict must fit exactly (missing or unexpected keys
+and shape mismatches are reported by name). Without a checkpoint the UNet starts from SVD's
+weights and the action encoder from scratch (for fine-tuning).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from diffusers import UNetSpatioTemporalConditionModel
+
+from pipeline.world_models.base import WindowContext, WorldModel
+
+FORMAT = "pipeline.ctrl_world/1"
+
+
+@dataclass
+class CtrlWorldSpec:
+    """Sizes and sampling settings (defaults: the released Ctrl-World rollout).
+
+    ``action_low`` / ``action_high``: per-dimension 1st / 99th percentiles of the poses
+    (from the dataset's stats; empty: poses are taken as already in [-1, 1]).
+    """
+
+    height: int = 192
+    width: int = 320
+    views: int = 3
+    frames: int = 5
+    history_index: tuple = (0, 0, -12, -9, -6, -3)
+    history_buffer: int = 24
+    action_dim: int = 7
+    action_hidden: int = 1024
+    sampling_steps: int = 50
+    guidance_min: float = 1.0
+    guidance_max: float = 2.0
+    fps: int = 7
+    motion_bucket_id: int = 127
+    noise_aug_strength: float = 0.02
+    decode_chunk: int = 7
+    task: str = ""
+    action_low: list = field(default_factory=list)
+    action_high: list = field(default_factory=list)
+
+    @property
+    def history(self) -> int:
+        return len(self.history_index)
+
+    def noise_shape(self, vae_factor: int = 8, latent_channels: int = 4) -> tuple[int, int, int, int]:
+        """One window's noise: ``(frames, channels, views * H / f, W / f)``."""
+        if self.height % vae_factor or self.width % vae_factor:
+            raise ValueError(f"{self.height}x{self.width} frames are not multiples of the VAE's factor {vae_factor}")
+        return (self.frames, latent_channels, self.views * self.height // vae_factor, self.width // vae_factor)
+
+    def noise_dim(self, vae_factor: int = 8, latent_channels: int = 4) -> int:
+        return math.prod(self.noise_shape(vae_factor, latent_channels))
+
+
+class CtrlWorldUNet(UNetSpatioTemporalConditionModel):
+    """SVD's spatio-temporal UNet with frame-level conditioning.
+
+    ``encoder_hidden_states`` is ``(B, F, D)``: token f conditions frame f only (the stock
+    model repeats one ``(B, S, D)`` sequence for every frame). Otherwise the forward pass is
+    the stock one: time and added-time embeddings, frames flattened into the batch, the
+    down / mid / up blocks with ``image_only_indicator`` zero, the output convolution.
+    """
+
+    def forward(self, sample, timestep, encoder_hidden_states, added_time_ids, return_dict: bool = False):
+        B, Fr = sample.shape[:2]
+        if encoder_hidden_states.shape[:2] != (B, Fr):
+            raise ValueError(f"frame-level conditioning needs one token per frame: got {tuple(encoder_hidden_states.shape)} "
+                             f"for {Fr} frames")
+        t = timestep if torch.is_tensor(timestep) else torch.tensor([timestep], device=sample.device)
+        t = t.to(sample.device).reshape(-1).expand(B)
+        emb = self.time_embedding(self.time_proj(t).to(sample.dtype))
+        added = self.add_time_proj(added_time_ids.flatten()).reshape(B, -1).to(emb.dtype)
+        emb = (emb + self.add_embedding(added)).repeat_interleave(Fr, dim=0)
+        context = encoder_hidden_states.reshape(B * Fr, 1, encoder_hidden_states.shape[-1])
+        indicator = torch.zeros(B, Fr, dtype=sample.dtype, device=sample.device)
+        h = self.conv_in(sample.flatten(0, 1))
+        skips = (h,)
+        for block in self.down_blocks:
+            kw = {"encoder_hidden_states": context} if getattr(block, "has_cross_attention", False) else {}
+            h, res = block(hidden_states=h, temb=emb, image_only_indicator=indicator, **kw)
+            skips += res
+        h = self.mid_block(hidden_states=h, temb=emb, encoder_hidden_states=context, image_only_indicator=indicator)
+        for i, block in enumerate(self.up_blocks):
+            res, skips = skips[-len(block.resnets):], skips[:-len(block.resnets)]
+            size = skips[-1].shape[2:] if i < len(self.up_blocks) - 1 and skips else None
+            kw = {"encoder_hidden_states": context} if getattr(block, "has_cross_attention", False) else {}
+            h = block(hidden_states=h, temb=emb, res_hidden_states_tuple=res, upsample_size=size,
+                      image_only_indicator=indicator, **kw)
+        h = self.conv_out(self.conv_act(self.conv_norm_out(h)))
+        out = h.reshape(B, Fr, *h.shape[1:])
+        return (out,) if not return_dict else type("Out", (), {"sample": out})()
+
+
+class ActionEncoder(torch.nn.Module):
+    """Pose -> one token per frame: ``Linear-SiLU-Linear-SiLU-Linear`` (+ the task's text embedding)."""
+
+    def __init__(self, action_dim: int, hidden: int, out_dim: int):
+        super().__init__()
+        self.action_encode = torch.nn.Sequential(
+            torch.nn.Linear(action_dim, hidden), torch.nn.SiLU(), torch.nn.Linear(hidden, hidden), torch.nn.SiLU(),
+            torch.nn.Linear(hidden, out_dim))
+
+    def forward(self, poses: torch.Tensor, text: torch.Tensor | None = None) -> torch.Tensor:
+        tokens = self.action_encode(poses)  # (B, F, D)
+        if text is not None:
+            reps = tokens.shape[-1] // text.shape[-1]
+            tokens = tokens + text.repeat(1, reps)[:, None].to(tokens.dtype)
+        return tokens
+
+
+@dataclass
+class CtrlHistory:
+    """What the next window is conditioned on: the generated latent frames kept so far
+    ``(B, N, C, views*h, w)`` (one per window, the first frame repeated to fill the buffer)
+    and their poses ``(B, N, action_dim)`` (raw)."""
+
+    latents: torch.Tensor
+    poses: torch.Tensor
+
+    def detach(self) -> "CtrlHistory":
+        return CtrlHistory(self.latents.detach(), self.poses.detach())
+
+    @property
+    def shape(self):
+        return self.latents.shape
+
+
+@dataclass
+class CtrlContext(WindowContext):
+    """``history``: the 6 history latents; ``actions``: the 11 normalised poses (6 history +
+    current + 4 future); ``condition``: the current latent frame; ``tokens``: the action/text
+    tokens (B, 11, D)."""
+
+    condition: torch.Tensor | None = None
+    tokens: torch.Tensor | None = None
+
+
+class CtrlWorld(WorldModel):
+    name = "ctrl_world"
+
+    def __init__(self, spec: CtrlWorldSpec, unet: CtrlWorldUNet, vae, text_encoder, tokenizer, scheduler,
+                 image_encoder=None, sources: dict | None = None):
+        super().__init__()
+        self.spec = spec
+        self.unet, self.vae, self.text_encoder = unet, vae, text_encoder
+        if image_encoder is not None:
+            self.image_encoder = image_encoder
+        self.tokenizer, self.scheduler = tokenizer, scheduler
+        self.action_encoder = ActionEncoder(spec.action_dim, spec.action_hidden, int(unet.config.cross_attention_dim))
+        self.window = spec.frames - 1
+        self.views = spec.views
+        self.vae_factor = 2 ** (len(vae.config.block_out_channels) - 1)
+        self.latent_channels = int(vae.config.latent_channels)
+        self.scaling = float(vae.config.scaling_factor)
+        lo = torch.tensor(spec.action_low or [-1.0] * spec.action_dim, dtype=torch.float32)
+        hi = torch.tensor(spec.action_high or [1.0] * spec.action_dim, dtype=torch.float32)
+        if lo.numel() != spec.action_dim or hi.numel() != spec.action_dim:
+            raise ValueError(f"action_low / action_high need {spec.action_dim} values each")
+        self.register_buffer("action_low", lo, persistent=False)
+        self.register_buffer("action_high", hi, persistent=False)
+        self.sources = dict(sources or {})
+        self._text: dict[str, torch.Tensor] = {}
+        for m in (self.vae, self.text_encoder, getattr(self, "image_encoder", None)):
+            if m is not None:
+                m.requires_grad_(False)
+        self.eval()
+
+    # --- building and loading ------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, spec: CtrlWorldSpec, svd_model: str, clip_model: str,
+                        checkpoint: str | None = None, dtype: torch.dtype = torch.float32) -> "CtrlWorld":
+        from diffusers import AutoencoderKLTemporalDecoder, EulerDiscreteScheduler
+        from transformers import AutoTokenizer, CLIPTextModelWithProjection, CLIPVisionModelWithProjection
+
+        svd = str(svd_model)
+        if checkpoint is None:
+            unet = CtrlWorldUNet.from_pretrained(svd, subfolder="unet")
+        else:
+            unet = CtrlWorldUNet.from_config(CtrlWorldUNet.load_config(svd, subfolder="unet"))
+        vae = AutoencoderKLTemporalDecoder.from_pretrained(svd, subfolder="vae")
+        scheduler = EulerDiscreteScheduler.from_pretrained(svd, subfolder="scheduler")
+        image_encoder = None
+        if (Path(svd) / "image_encoder").is_dir() or not Path(svd).exists():
+            image_encoder = CLIPVisionModelWithProjection.from_pretrained(svd, subfolder="image_encoder")
+        text_encoder = CLIPTextModelWithProjection.from_pretrained(str(clip_model))
+        tokenizer = AutoTokenizer.from_pretrained(str(clip_model))
+        model = cls(spec, unet, vae, text_encoder, tokenizer, scheduler, image_encoder,
+                    sources={"svd_model": svd, "clip_model": str(clip_model), "checkpoint": checkpoint})
+        if checkpoint is not None:
+            model.load_released(torch.load(checkpoint, map_location="cpu", weights_only=True, mmap=True), checkpoint)
+        return model.to(dtype)
+
+    def load_released(self, state: dict, where: str = "the checkpoint") -> None:
+        """Load a Ctrl-World state dict strictly; ``ValueError`` naming what does not fit."""
+        if "state_dict" in state and isinstance(state["state_dict"], dict):
+            state = state["state_dict"]
+        own = self.state_dict()
+        missing = sorted(set(own) - set(state))
+        unexpected = sorted(set(state) - set(own))
+        shapes = sorted(k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape))
+
+        def names(keys: list[str]) -> str:
+            return ", ".join(keys[:5]) + (f" (+{len(keys) - 5} more)" if len(keys) > 5 else "")
+
+        problems = []
+        if missing:
+            problems.append(f"{len(missing)} missing key(s): {names(missing)}")
+        if unexpected:
+            problems.append(f"{len(unexpected)} unexpected key(s): {names(unexpected)}")
+        if shapes:
+            k = shapes[0]
+            problems.append(f"{len(shapes)} shape mismatch(es), e.g. {k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}")
+        if problems:
+            raise ValueError(f"{where} does not fit this Ctrl-World: " + "; ".join(problems))
+        self.load_state_dict(state, strict=True)
+
+    def checkpoint(self) -> dict:
+        return {"format": FORMAT, "spec": dataclasses.asdict(self.spec), **self.sources}
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict) -> "CtrlWorld":
+        spec = CtrlWorldSpec(**{**ckpt["spec"], "history_index": tuple(ckpt["spec"]["history_index"])})
+        dtype = torch.bfloat16 if torch.cuda.is_available() else torch.float32
+        return cls.from_pretrained(spec, ckpt["svd_model"], ckpt["clip_model"], ckpt.get("checkpoint"), dtype=dtype)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return next(self.unet.parameters()).dtype
+
+    # --- diffusion ---------------------------------------------------------------------
+    def noise_shape(self, context=None) -> tuple[int, ...]:
+        return self.spec.noise_shape(self.vae_factor, self.latent_channels)
+
+    def _scheduler(self, steps: int | None):
+        import copy
+
+        sch = copy.deepcopy(self.scheduler)
+        sch.set_timesteps(int(steps or self.spec.sampling_steps), device="cpu")
+        return sch
+
+    def sigmas(self, steps: int | None = None) -> torch.Tensor:
+        return self._scheduler(steps).sigmas.float()
+
+    def initial_x(self, noise: torch.Tensor) -> torch.Tensor:
+        """SVD scales the starting noise by the scheduler's ``init_noise_sigma``."""
+        return noise * float(self._scheduler(None).init_noise_sigma)
+
+    def guidance(self, device) -> torch.Tensor:
+        """Per-frame guidance scale ``(frames,)``: linear from guidance_min to guidance_max."""
+        return torch.linspace(self.spec.guidance_min, self.spec.guidance_max, self.spec.frames, device=device)
+
+    def denoise(self, x: torch.Tensor, sigma: torch.Tensor, context: CtrlContext) -> torch.Tensor:
+        """Clean estimate of the window ``x (B, frames, C, h, w)`` at noise ``sigma`` (v-prediction
+        preconditioning, classifier-free guidance on the action/text tokens)."""
+        B = x.shape[0]
+        s = sigma.reshape(-1).to(x.device, torch.float32).expand(B).view(B, 1, 1, 1, 1)
+        c_in, c_skip, c_out = 1 / (s ** 2 + 1).sqrt(), 1 / (s ** 2 + 1), -s / (s ** 2 + 1).sqrt()
+        dt = self.dtype
+        frames = torch.cat([context.history.to(dt), (c_in * x).to(dt)], dim=1)  # (B, 6 + 5, C, h, w)
+        cond = (context.condition / self.scaling).to(dt)[:, None].expand(-1, frames.shape[1], -1, -1, -1)
+        inp = torch.cat([frames, cond], dim=2)
+        tokens = context.tokens.to(dt)
+        guided = self.spec.guidance_max > 1.0
+        if guided:
+            inp = torch.cat([inp, inp])
+            tokens = torch.cat([torch.zeros_like(tokens), tokens])
+        ids = torch.tensor([self.spec.fps, self.spec.motion_bucket_id, self.spec.noise_aug_strength],
+                           device=x.device, dtype=dt).expand(inp.shape[0], 3)
+        c_noise = (s.reshape(B).log() / 4).to(dt)
+        out = self.unet(inp, c_noise.repeat(2) if guided else c_noise, tokens, ids)[0][:, -self.spec.frames:].float()
+        if guided:
+            uncond, condi = out.chunk(2)
+            out = uncond + self.guidance(x.device).view(1, -1, 1, 1, 1) * (condi - uncond)
+        return c_skip * x + c_out * out
+
+    def to_latents(self, x0: torch.Tensor, context) -> torch.Tensor:
+        """The window's new frames: all but frame 0 (which re-creates the current frame)."""
+        return x0[:, 1:]
+
+    # --- actions, text and history -------------------------------------------------------
+    def normalize_actions(self, poses: torch.Tensor) -> torch.Tensor:
+        lo, hi = self.action_low.to(poses.device), self.action_high.to(poses.device)
+        return (2 * (poses.float() - lo) / (hi - lo + 1e-8) - 1).clamp(-1, 1)
+
+    def text_embedding(self, batch: int, device) -> torch.Tensor | None:
+        task = self.spec.task
+        if not task:
+            return None
+        if task not in self._text:
+            enc = self.tokenizer([task], padding="max_length", truncation=True, return_tensors="pt")
+            with torch.no_grad():
+                emb = self.text_encoder(**{k: v.to(device) for k, v in enc.items()}).text_embeds
+            self._text = {task: emb}
+        return self._text[task].to(device).expand(batch, -1)
+
+    def first_history(self, latents: torch.Tensor, poses: torch.Tensor) -> CtrlHistory:
+        """The history of the first window: the observed frame ``(B, C, views*h, w)`` and its pose ``(B, A)``
+        repeated over the buffer (as the released rollout starts)."""
+        n = self.spec.history_buffer
+        return CtrlHistory(latents[:, None].expand(-1, n, *latents.shape[1:]).clone(),
+                           poses[:, None].expand(-1, n, poses.shape[-1]).clone())
+
+    def context(self, history: CtrlHistory, actions: torch.Tensor) -> CtrlContext:
+        """A window from the history and the window's next ``window`` raw poses ``(B, 4, A)``."""
+        idx = list(self.spec.history_index)
+        his_lat = history.latents[:, idx]
+        poses = torch.cat([history.poses[:, idx], history.poses[:, -1:], actions], dim=1)  # 6 + 1 + 4
+        norm = self.normalize_actions(poses)
+        text = self.text_embedding(norm.shape[0], norm.device)
+        tokens = self.action_encoder(norm.to(self.dtype), None if text is None else text.to(self.dtype))
+        return CtrlContext(history=his_lat, actions=norm, condition=history.latents[:, -1], tokens=tokens)
+
+    def next_history(self, history: CtrlHistory, window_latents: torch.Tensor, actions=None) -> CtrlHistory:
+        """Append the window's last frame and pose (the released rollout keeps one frame per window)."""
+        return CtrlHistory(torch.cat([history.latents, window_latents[:, -1:]], dim=1),
+                           torch.cat([history.poses, actions[:, -1:].to(history.poses.dtype)], dim=1))
+
+    # --- pixels ------------------------------------------------------------------------
+    def encode(self, video: torch.Tensor) -> torch.Tensor:
+        """``(B, V, T, 3, H, W)`` in [0, 1] -> ``(B, T, C, V*h, w)`` (the posterior mean, scaled)."""
+        B, V, T = video.shape[:3]
+        x = video.flatten(0, 2).to(self.dtype) * 2 - 1
+        z = self.vae.encode(x).latent_dist.mode() * self.scaling
+        z = z.view(B, V, T, *z.shape[1:]).float()
+        return torch.cat(list(z.unbind(1)), dim=-2)  # views stacked along height
+
+    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        """``(B, T, C, V*h, w)`` -> ``(B, V, T, 3, H, W)`` in [0, 1]; differentiable. Each view's frames
+        are decoded as one clip (the temporal decoder), in chunks of ``decode_chunk`` frames."""
+        B, T = latents.shape[:2]
+        V = self.views
+        z = torch.stack(latents.chunk(V, dim=-2), dim=1)  # (B, V, T, C, h, w)
+        clips = z.flatten(0, 1) / self.scaling  # (B V, T, C, h, w)
+        outs = []
+        for c in clips:
+            parts = [self.vae.decode(c[i:i + self.spec.decode_chunk].to(self.dtype),
+                                     num_frames=len(c[i:i + self.spec.decode_chunk])).sample
+                     for i in range(0, T, self.spec.decode_chunk)]
+            outs.append(torch.cat(parts))
+        video = torch.stack(outs).float()
+        return (video / 2 + 0.5).clamp(0, 1).view(B, V, T, *video.shape[2:])
+
+    # --- autoregressive imagination ------------------------------------------------------
+    def imagine(self, first_latents, actions: torch.Tensor, noise: torch.Tensor, steps: int | None = None,
+                grad: bool = False) -> torch.Tensor:
+        if not isinstance(first_latents, CtrlHistory):
+            raise TypeError("Ctrl-World imagines from a CtrlHistory (CtrlWorld.first_history(latent, pose))")
+        return super().imagine(first_latents, actions, noise, steps, grad)
+
+
+def resize_views(video: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """``(..., 3, h, w)`` -> ``(..., 3, height, width)`` (bilinear, antialiased) when the sizes differ."""
+    if tuple(video.shape[-2:]) == (height, width):
+        return video
+    lead = video.shape[:-3]
+    x = F.interpolate(video.reshape(-1, *video.shape[-3:]), size=(height, width), mode="bilinear",
+                      align_corners=False, antialias=True)
+    return x.view(*lead, *x.shape[1:])

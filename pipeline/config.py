@@ -236,13 +236,42 @@ class TinyLatentDiffusionConfig(WorldModelConfig):
 
 @dataclass
 class CtrlWorldConfig(WorldModelConfig):
-    """Ctrl-World on diffusers' SVD components (real scale)."""
+    """Ctrl-World on diffusers' SVD components (real scale; ``pipeline/world_models/ctrl_world.py``).
+
+    Args:
+        window: latent frames generated per window (5; the first re-creates the current frame,
+            so a window adds 4).
+        checkpoint: the released ``checkpoint-10000.pt`` state dict (null: the UNet starts from
+            SVD's weights and the action encoder from scratch).
+        svd_model / clip_model: local folders (or hub ids) of
+            stabilityai/stable-video-diffusion-img2vid and openai/clip-vit-base-patch32.
+        height / width: each camera view's size (192x320); views stack along latent height.
+        sampling_steps: EulerDiscrete steps (50); guidance_min / guidance_max: the per-frame
+            classifier-free guidance ramp (1.0 -> 2.0).
+        fps / motion_bucket_id / noise_aug_strength: SVD's added-time ids (the released rollout's).
+        action_hidden: width of the pose MLP (1024).
+    """
 
     checkpoint: Optional[str] = None
     svd_model: str = "stabilityai/stable-video-diffusion-img2vid"
     clip_model: str = "openai/clip-vit-base-patch32"
+    height: int = 192
+    width: int = 320
     sampling_steps: int = 50
-    history_frames: int = 6
+    guidance_min: float = 1.0
+    guidance_max: float = 2.0
+    fps: int = 7
+    motion_bucket_id: int = 127
+    noise_aug_strength: float = 0.02
+    decode_chunk: int = 7
+    action_hidden: int = 1024
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check(self.window >= 2, f"world_model.window must be >= 2 for ctrl_world (frame 0 is the current frame), got {self.window}")
+        _check(self.height % 8 == 0 and self.width % 8 == 0,
+               f"world_model.height/width must be multiples of 8, got {self.height}x{self.width}")
+        _check(self.sampling_steps >= 1, f"world_model.sampling_steps must be >= 1, got {self.sampling_steps}")
 
 
 @dataclass

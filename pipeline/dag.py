@@ -73,6 +73,12 @@ def _critic_upstream(cfg) -> list[str]:
     return ["simulate", "train_world_model"] if uses_wm else ["simulate"]
 
 
+def _wm_upstream(cfg) -> list[str]:
+    """The embedded model trains on the simulator's wm_train; Ctrl-World reads the ingested
+    dataset (its pose percentiles)."""
+    return ["ingest"] if cfg.world_model.name == "ctrl_world" else ["simulate"]
+
+
 def _always(*names: str) -> Callable[[Any], list[str]]:
     return lambda cfg: list(names)
 
@@ -86,7 +92,7 @@ STAGES: dict[str, StageSpec] = {
                   "ingest", lambda cfg: ["simulate"] if _dataset_is_simulated(cfg) else [],
                   ("dataset", "world_model.window"), _dataset_external),
         StageSpec("train_world_model", "train (or fine-tune) the action-conditioned video world model",
-                  "train_world_model", _always("simulate"), ("sim", "world_model", "seed")),
+                  "train_world_model", _wm_upstream, ("sim", "world_model", "seed")),
         StageSpec("train_critic", "train the failure critic (embedded safety-margin head) or prepare a pretrained one",
                   "train_critic", _critic_upstream, ("sim", "critic", "seed")),
         StageSpec("steer", "steer each demo's imagination toward failure by optimising the initial noise",

@@ -60,15 +60,35 @@ def run(cfg, ctx) -> dict:
     if len(card.cameras) != getattr(model, "views", 1):
         raise UserError(f"data card '{card.name}' has {len(card.cameras)} cameras, world model {model.name} "
                         f"takes {model.views} view(s); choose a matching world_model")
-    image_key = next(iter(card.cameras))
-    frames = load_frames(info["root"], image_key=image_key, state_key=card.state_keys[0],
-                         action_key=card.action_keys[0], size=model.spec.image_size)
+    fps = int(info.get("fps") or 20)
+    if model.name == "ctrl_world":  # three cameras, read a chunk of episodes at a time
+        from pipeline.steering.multiview import MultiViewEpisodes
+
+        source = MultiViewEpisodes(model, info["root"], card, episodes, cfg.seed)
+        ids, num_episodes = source.ids, source.num_episodes
+        fps = int(card.world_model_fps or fps)
+
+        def batch_of(eps):
+            return source.batch(eps)
+
+        def video_of(path, e, res, i):
+            source.write_side_by_side(path, e, res, i, fps=fps)
+    else:
+        image_key = next(iter(card.cameras))
+        frames = load_frames(info["root"], image_key=image_key, state_key=card.state_keys[0],
+                             action_key=card.action_keys[0], size=model.spec.image_size)
+        ids, num_episodes = frames_episode_ids(frames), frames.num_episodes
+
+        def batch_of(eps):
+            return make_batch(model, frames, eps, cfg.seed, ids)
+
+        def video_of(path, e, res, i):
+            write_side_by_side(path, model, frames, e, res, i, fps=fps)
     threshold = float(card.failure.threshold)
     critic.threshold = threshold
     settings = settings_for(st, st.method, cfg.seed)
     steerer = Steerer(model, critic, settings, spec=card.failure)
-    ids = frames_episode_ids(frames)
-    order = list(range(frames.num_episodes))
+    order = list(range(num_episodes))
     chunks = chunked(order, st.batch_size)
     n_videos = len(order) if st.videos is None else min(int(st.videos), len(order))
     video_dir = ctx.resume_dir / "videos"
@@ -76,14 +96,14 @@ def run(cfg, ctx) -> dict:
     tasks = dict(zip(episodes["episode_index"].astype(int), episodes["task"]))
 
     def work(c: int, eps: list[int]) -> pd.DataFrame:
-        res = steerer(make_batch(model, frames, eps, cfg.seed, ids))
+        res = steerer(batch_of(eps))
         rows = result_rows(res, threshold)
         for i, (e, row) in enumerate(zip(eps, rows)):
             row.update(episode_index=int(ids[e]), task=tasks.get(int(ids[e]), ""), length=int(res.lengths[i]),
                        method=st.method, video=None)
             if e < n_videos:
                 name = f"episode_{int(ids[e]):06d}.mp4"
-                write_side_by_side(video_dir / name, model, frames, e, res, i, fps=int(info.get("fps") or 20))
+                video_of(video_dir / name, e, res, i)
                 row["video"] = f"videos/{name}"
         return pd.DataFrame(rows)
 
@@ -102,7 +122,7 @@ def run(cfg, ctx) -> dict:
         shutil.copytree(video_dir, ctx.out / "videos")
     score_plot(df, ctx.out / "scores.png", f"{st.name}: {st.method}, {len(df)} episodes")
     summary = {
-        "episodes": int(len(df)),
+        "episodes": len(df),
         "method": st.method,
         "preset": st.name,
         "threshold": threshold,

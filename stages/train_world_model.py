@@ -27,20 +27,19 @@ def run(cfg, ctx) -> dict:
     from pipeline.data.frames import load_frames
     from pipeline.errors import UserError
     from pipeline.rundir import atomic_write_json, write_parquet
+    from pipeline.training.checkpoint import save_state
     from pipeline.training.tracking import Tracker
     from pipeline.world_models import CHECKPOINT
     from pipeline.world_models import metrics as M
     from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
     from pipeline.world_models.train_tiny import Settings, TinyTrainer, make_train_data, split_episodes
-    from pipeline.training.checkpoint import save_state
 
     t0 = time.perf_counter()
     wm = cfg.world_model
+    if wm.name == "ctrl_world":
+        return _prepare_ctrl_world(cfg, ctx)
     if wm.name != "tiny_latent_diffusion":
-        raise UserError(
-            f"stage=train_world_model trains world_model=tiny_latent_diffusion; fine-tuning {wm.name} "
-            "is not built yet (issue 10): pass its checkpoint to steer instead"
-        )
+        raise UserError(f"stage=train_world_model does not know world_model={wm.name}")
     if cfg.sim.image_size % wm.image_size:
         raise UserError(
             f"world_model.image_size={wm.image_size} must divide sim.image_size={cfg.sim.image_size}; "
@@ -83,8 +82,8 @@ def run(cfg, ctx) -> dict:
 
     ev = wm.eval
     metrics: dict = {"noise_dim": model.noise_dim(None), "window": wm.window, "image_size": wm.image_size,
-                     "latent_frame_shape": list(model.latent_frame_shape), "train_episodes": int(len(train_eps)),
-                     "heldout_episodes": int(len(held_eps)), "resumed_from": trainer.resumed_from}
+                     "latent_frame_shape": list(model.latent_frame_shape), "train_episodes": len(train_eps),
+                     "heldout_episodes": len(held_eps), "resumed_from": trainer.resumed_from}
     metrics.update(M.position_errors(model, frames, held_eps, cfg.sim, cfg.seed, open_loop=ev.open_loop))
     metrics.update(M.coverage(model, frames, held_eps, cfg.sim, cfg.seed, pairs=ev.coverage_pairs,
                               samples=ev.coverage_samples))
@@ -113,3 +112,63 @@ def run(cfg, ctx) -> dict:
 def _f(v) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
+
+
+def _prepare_ctrl_world(cfg, ctx) -> dict:
+    """``world_model=ctrl_world``: build Ctrl-World from the SVD and CLIP folders, load the
+    released checkpoint strictly (a bad path or a state dict that does not fit fails here, before
+    any steering), take the pose normalisation (1st / 99th percentiles) from the ingested dataset
+    and write ``model.pt`` = ``{"format": "pipeline.ctrl_world/1", "spec", "checkpoint",
+    "svd_model", "clip_model"}`` (where the weights are, not the weights). Fine-tuning on the
+    task's data is issue 10."""
+    import json
+    from pathlib import Path
+
+    from pipeline.data.cards import load_card
+    from pipeline.data.views import pose_percentiles
+    from pipeline.errors import UserError
+    from pipeline.rundir import atomic_write_json
+    from pipeline.training.checkpoint import save_state
+    from pipeline.world_models import CHECKPOINT
+    from pipeline.world_models.ctrl_world import CtrlWorld, CtrlWorldSpec
+
+    t0 = time.perf_counter()
+    wm = cfg.world_model
+    card = load_card(cfg.dataset.card)
+    info = json.loads((ctx.inputs["ingest"] / "dataset.json").read_text())
+
+    def local(p):
+        if p is None:
+            return None
+        q = Path(p).expanduser()
+        return str(q.resolve()) if q.exists() else str(p)
+
+    ckpt = local(wm.checkpoint)
+    if ckpt is not None and not Path(ckpt).is_file():
+        raise UserError(f"world_model.checkpoint={wm.checkpoint} is not a file; give the path of checkpoint-10000.pt")
+    lo, hi = pose_percentiles(info["root"], list(card.action_keys))
+    spec = CtrlWorldSpec(height=wm.height, width=wm.width, views=len(card.cameras), frames=wm.window,
+                         action_dim=len(lo), action_hidden=wm.action_hidden, sampling_steps=wm.sampling_steps,
+                         guidance_min=wm.guidance_min, guidance_max=wm.guidance_max, fps=wm.fps,
+                         motion_bucket_id=wm.motion_bucket_id, noise_aug_strength=wm.noise_aug_strength,
+                         decode_chunk=wm.decode_chunk, task=card.task, action_low=[float(v) for v in lo],
+                         action_high=[float(v) for v in hi])
+    try:
+        model = CtrlWorld.from_pretrained(spec, local(wm.svd_model), local(wm.clip_model), ckpt)
+    except ValueError as e:
+        raise UserError(f"world_model=ctrl_world: {str(e).splitlines()[0][:400]}; use the checkpoint that matches "
+                        "the SVD folder (or world_model.checkpoint=null to start from SVD)") from None
+    except OSError as e:
+        raise UserError(f"world_model=ctrl_world could not load its components ({str(e).splitlines()[0][:200]}); "
+                        "give local folders for world_model.svd_model and world_model.clip_model") from None
+    save_state(ctx.out / CHECKPOINT, model.checkpoint())
+    metrics = {"world_model": "ctrl_world", "noise_shape": list(model.noise_shape()),
+               "noise_dim": int(model.noise_dim(None)), "views": list(card.cameras.values()),
+               "frames_per_window": spec.frames, "new_frames_per_window": model.window,
+               "pose_percentiles": {"q01": spec.action_low, "q99": spec.action_high},
+               "parameters": int(sum(p.numel() for p in model.parameters())), **model.sources,
+               "wall_time_s": round(time.perf_counter() - t0, 2)}
+    atomic_write_json(ctx.out / "metrics.json", metrics)
+    print(f"[train_world_model] world_model=ctrl_world: loaded {ckpt or 'SVD weights (no checkpoint)'}; "
+          f"noise per window {tuple(model.noise_shape())} (D = {metrics['noise_dim']:,}); nothing trained (issue 10)")
+    return {"world_model": "ctrl_world", "noise_dim": metrics["noise_dim"]}

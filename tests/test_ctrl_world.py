@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from tiny_backends import tiny_ctrl_world_spec, write_tiny_ctrl_world
 
 pytestmark = pytest.mark.real_backend
@@ -94,3 +93,73 @@ def test_loading_is_strict_and_names_what_does_not_fit(tiny_cw, tmp_path):
     for name, key in [("missing", "action_encoder.action_encode.4.bias"), ("extra", "unet.extra_head.weight")]:
         with pytest.raises(ValueError, match=rf"{name if name == 'missing' else 'unexpected'} key\(s\): {key}"):
             CtrlWorld.from_pretrained(tiny_ctrl_world_spec(), tiny_cw["svd"], tiny_cw["clip"], str(tmp_path / f"{name}.pt"))
+
+
+def test_the_steering_gradient_reaches_the_noise_through_ctrl_world_and_qwen_vl(model, tmp_path):
+    """One window of the steerer with the Qwen-VL critic: the approximate gradient (w.r.t. the
+    generated clean latent) and the exact one (through the sampler, w.r.t. the noise) are finite
+    and non-zero."""
+    from tiny_backends import write_tiny_qwen3_vl
+
+    from pipeline.config import SteeringConfig
+    from pipeline.critics.qwen_vl import QwenVLCritic
+    from pipeline.steering.methods import settings_for
+    from pipeline.steering.steerer import Steerer
+
+    critic = QwenVLCritic.from_pretrained(str(write_tiny_qwen3_vl(tmp_path / "qwen")), "Are the two blocks stacked?",
+                                          "no", ["exterior_1_left", "exterior_2_left", "wrist_left"], frames=2)
+    steerer = Steerer(model, critic, settings_for(SteeringConfig(), "stressdream", 0))
+    g = torch.Generator().manual_seed(3)
+    z0 = model.encode(torch.rand(1, 3, 1, 3, model.spec.height, model.spec.width, generator=g))[:, 0]
+    hist = model.first_history(z0, torch.zeros(1, 7))
+    acts = torch.rand(1, 4, 7, generator=g) * 2 - 1
+    eps = torch.randn(1, *model.noise_shape(), generator=g)
+    lengths = torch.tensor([4])
+    lat, x0 = steerer._window(eps, hist, acts, "approx")
+    (g_approx,) = torch.autograd.grad(steerer._score(lat, lengths).sum(), x0)
+    e = eps.clone().requires_grad_(True)
+    lat, _ = steerer._window(e, hist, acts, "exact")
+    (g_exact,) = torch.autograd.grad(steerer._score(lat, lengths).sum(), e)
+    for grad in (g_approx, g_exact):
+        assert torch.isfinite(grad).all() and float(grad[:, 1:].abs().sum()) > 0
+
+
+def test_stage_label_with_ctrl_world_and_qwen_vl(tiny_cw, tmp_path):
+    """``pipeline run stage=label world_model=ctrl_world critic=qwen_vl`` end to end on a tiny
+    three-camera DROID-style LeRobot dataset (15 -> 5 fps), tiny local checkpoints of both."""
+    import numpy as np
+    import pandas as pd
+    from conftest import run_cli, tree_checksum
+    from tiny_backends import write_droid_dataset, write_tiny_qwen3_vl
+
+    data = write_droid_dataset(tmp_path / "droid")
+    qwen = write_tiny_qwen3_vl(tmp_path / "qwen")
+    before = tree_checksum(data)
+    d = tmp_path / "run"
+    args = ["run", "stage=label", "profile=smoke", "log.wandb=disabled", "world_model=ctrl_world", "critic=qwen_vl",
+            f"world_model.svd_model={tiny_cw['svd']}", f"world_model.clip_model={tiny_cw['clip']}",
+            "world_model.height=32", "world_model.width=48", "world_model.sampling_steps=2",
+            "world_model.action_hidden=32", f"critic.model={qwen}", "critic.frames=2", f"dataset.root={data}",
+            "dataset.card=block_stack", "steering=stressdream_ctrl_world", "steering.iterations=2"]
+    proc = run_cli(*args, f"run_dir={d}", f"world_model.checkpoint={tiny_cw['checkpoint']}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    m = __import__("json").loads((d / "train_world_model" / "metrics.json").read_text())
+    assert m["noise_shape"] == [5, 4, 12, 6] and m["noise_dim"] == 1440 and len(m["pose_percentiles"]["q01"]) == 7
+    ep = pd.read_parquet(d / "steer" / "episodes.parquet")
+    # 18 and 22 frames at 15 fps -> 6 and 8 frames at 5 fps -> 5 and 7 imagined frames, 2 windows of 4 each
+    assert ep["length"].tolist() == [5, 7] and ep["windows"].tolist() == [2, 2]
+    S = np.array([np.asarray(s) for s in ep["scores"]])
+    assert S.shape == (2, 2) and np.isfinite(S).all()
+    assert (S[:, 0] != S[:, 1]).all()  # the second iteration's noise moved: the gradient reached it
+    assert all((d / "steer" / v).is_file() for v in ep["video"])
+    w = pd.read_parquet(d / "label" / "weights.parquet")
+    assert len(w) == 40 and set(w["weight"]).issubset({0.1, 1.0})
+    assert tree_checksum(data) == before
+    # a state dict that does not fit the model: exit 2, one line naming a key
+    bad = tmp_path / "bad.pt"
+    state = torch.load(tiny_cw["checkpoint"], weights_only=True)
+    state.pop(next(k for k in state if k.startswith("unet.conv_in")))
+    torch.save(state, bad)
+    proc = run_cli(*args, f"run_dir={tmp_path / 'run2'}", f"world_model.checkpoint={bad}")
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode == 2 and "missing key(s): unet.conv_in" in last, proc.stderr[-2000:]

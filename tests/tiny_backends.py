@@ -163,3 +163,42 @@ def write_tiny_ctrl_world(folder: Path, seed: int = 0) -> dict:
     ckpt = folder / "checkpoint-10000.pt"
     torch.save(model.state_dict(), ckpt)
     return {"svd": svd, "clip": clip, "checkpoint": ckpt}
+
+
+DROID_CAMERAS = ["observation.images.exterior_1_left", "observation.images.exterior_2_left",
+                 "observation.images.wrist_left"]
+
+
+def write_droid_dataset(root: Path, lengths=(18, 22), size=(32, 48), seed: int = 0) -> Path:
+    """A DROID-style LeRobot v3.0 dataset written with lerobot: three cameras (PNG, ``size``),
+    ``observation.state.cartesian_position`` (6) + ``observation.state.gripper_position`` (1),
+    a joint-velocity ``action`` (7), 15 fps, the block-stacking task (``dataset.card=block_stack``)."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    H, W = size
+    cam = {"dtype": "image", "shape": (H, W, 3), "names": ["height", "width", "channel"]}
+    features = {**{c: dict(cam) for c in DROID_CAMERAS},
+                "observation.state.cartesian_position": {"dtype": "float32", "shape": (6,), "names": None},
+                "observation.state.gripper_position": {"dtype": "float32", "shape": (1,), "names": None},
+                "action": {"dtype": "float32", "shape": (7,), "names": None}}
+    rng = np.random.default_rng(seed)
+    ds = LeRobotDataset.create("test/droid_block_stack", fps=15, features=features, root=root, use_videos=False)
+    yy, xx = np.mgrid[0:H, 0:W]
+    for e, T in enumerate(lengths):
+        pose = rng.normal(size=6).astype(np.float32) * 0.1
+        for t in range(T):
+            pose = pose + rng.normal(size=6).astype(np.float32) * 0.02
+            frame = {}
+            for v, c in enumerate(DROID_CAMERAS):  # a bright blob that moves with the arm, per view
+                cy, cx = H / 2 + 8 * pose[v % 3] * H, W / 2 + 8 * pose[(v + 1) % 3] * W
+                blob = np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / 40.0)
+                img = np.stack([blob, 0.5 * blob, np.full_like(blob, 0.2 * v)], -1) * 255
+                frame[c] = img.clip(0, 255).astype(np.uint8)
+            ds.add_frame({**frame, "observation.state.cartesian_position": pose,
+                          "observation.state.gripper_position": np.array([t / T], np.float32),
+                          "action": rng.normal(size=7).astype(np.float32),
+                          "task": "Stack the orange block on top of the blue block."})
+        ds.save_episode()
+    ds.finalize()
+    return root

@@ -1,7 +1,8 @@
 """World models behind one interface (:mod:`pipeline.world_models.base`), registered by name.
 
 ``world_model=tiny_latent_diffusion`` (embedded default, trained by ``stage=train_world_model``)
-and, later, ``world_model=ctrl_world``. Checkpoints carry a ``format`` string that
+and ``world_model=ctrl_world`` (Ctrl-World on diffusers' SVD components; ``stage=train_world_model``
+checks the checkpoint and records where it is). Checkpoints carry a ``format`` string that
 :func:`load_world_model` dispatches on.
 """
 
@@ -16,9 +17,9 @@ CHECKPOINT = "model.pt"
 
 
 def _formats() -> dict:
-    from pipeline.world_models import tiny
+    from pipeline.world_models import ctrl_world, tiny
 
-    return {tiny.FORMAT: tiny.TinyLatentDiffusion}
+    return {tiny.FORMAT: tiny.TinyLatentDiffusion, ctrl_world.FORMAT: ctrl_world.CtrlWorld}
 
 
 def load_world_model(path: Path | str, expect: str | None = None) -> WorldModel:

@@ -155,7 +155,7 @@ class CtrlHistory:
     latents: torch.Tensor
     poses: torch.Tensor
 
-    def detach(self) -> "CtrlHistory":
+    def detach(self) -> CtrlHistory:
         return CtrlHistory(self.latents.detach(), self.poses.detach())
 
     @property
@@ -206,7 +206,7 @@ class CtrlWorld(WorldModel):
     # --- building and loading ------------------------------------------------------------
     @classmethod
     def from_pretrained(cls, spec: CtrlWorldSpec, svd_model: str, clip_model: str,
-                        checkpoint: str | None = None, dtype: torch.dtype = torch.float32) -> "CtrlWorld":
+                        checkpoint: str | None = None, dtype: torch.dtype = torch.float32) -> CtrlWorld:
         from diffusers import AutoencoderKLTemporalDecoder, EulerDiscreteScheduler
         from transformers import AutoTokenizer, CLIPTextModelWithProjection, CLIPVisionModelWithProjection
 
@@ -256,7 +256,7 @@ class CtrlWorld(WorldModel):
         return {"format": FORMAT, "spec": dataclasses.asdict(self.spec), **self.sources}
 
     @classmethod
-    def from_checkpoint(cls, ckpt: dict) -> "CtrlWorld":
+    def from_checkpoint(cls, ckpt: dict) -> CtrlWorld:
         spec = CtrlWorldSpec(**{**ckpt["spec"], "history_index": tuple(ckpt["spec"]["history_index"])})
         dtype = torch.bfloat16 if torch.cuda.is_available() else torch.float32
         return cls.from_pretrained(spec, ckpt["svd_model"], ckpt["clip_model"], ckpt.get("checkpoint"), dtype=dtype)

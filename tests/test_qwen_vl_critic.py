@@ -59,8 +59,7 @@ def test_score_backward_polarity_and_prompt(qwen_folder):
         torch.testing.assert_close(yes, odds)
         # each batch element is scored on its own video
         torch.testing.assert_close(critic.log_odds(video[1:]), odds[1:], rtol=1e-4, atol=1e-5)
-    text = critic.processor.apply_chat_template(critic.messages(PROMPT, 2), tokenize=False,
-                                                add_generation_prompt=True, enable_thinking=False)
+    text = critic.chat_text(PROMPT, 2)
     assert text.index("exterior 1 left camera view:") < text.index("wrist left camera view:") < text.index(PROMPT)
     assert text.count("<|image_pad|>") == 6 and text.rstrip().endswith("</think>")  # thinking switched off
     with pytest.raises(ValueError, match="video has 1 views"):

@@ -207,12 +207,17 @@ class QwenVLCritic(Critic):
         content.append({"type": "text", "text": prompt})
         return [{"role": "user", "content": content}]
 
+    def chat_text(self, prompt: str, frames: int) -> str:
+        """The rendered chat: the generation prompt added, thinking off where the template has the switch."""
+        extra = {"enable_thinking": False} if "enable_thinking" in str(self.processor.chat_template) else {}
+        return self.processor.apply_chat_template(self.messages(prompt, frames), tokenize=False,
+                                                  add_generation_prompt=True, **extra)
+
     def text_inputs(self, prompt: str, frames: int, height: int, width: int) -> dict:
         """Token ids, attention mask, token types and image grid of one video (cached per size)."""
         key = (prompt, frames, height, width)
         if key not in self._text_cache:
-            text = self.processor.apply_chat_template(self.messages(prompt, frames), tokenize=False,
-                                                      add_generation_prompt=True, enable_thinking=False)
+            text = self.chat_text(prompt, frames)
             blank = [torch.zeros(3, height, width) for _ in range(len(self.views) * frames)]
             enc = self.processor(text=[text], images=blank, return_tensors="pt")
             _, grid = self.pixels(torch.zeros(1, 3, height, width))

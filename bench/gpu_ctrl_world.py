@@ -1,0 +1,212 @@
+"""GPU check of the real-scale backends: Ctrl-World at its released size (randomly initialised:
+SVD's UNet and temporal VAE configurations, CLIP ViT-B/32's text tower) and, optionally, a
+Qwen3-VL-4B-sized critic.
+
+Prints one JSON line per measurement:
+
+- ``ctrl_world_window``: seconds to generate one window (5 frames x 3 views at 192x320,
+  ``--steps`` EulerDiscrete steps with classifier-free guidance), median of ``--repeats``;
+- ``steer_iteration``: seconds and peak GPU memory of one StressDream iteration with the
+  approximate gradient (generate the window without a graph, decode it, score it, backpropagate
+  the score to the clean latent, the regulariser gradient and the update), with the Qwen-VL
+  critic (``--critic qwen_vl``) or a pixel-mean stand-in score (``--critic none``: the world
+  model's share alone).
+
+    python bench/gpu_ctrl_world.py                      # on a GPU: real size, bf16
+    python bench/gpu_ctrl_world.py --size tiny --device cpu --steps 2   # smoke run on the CPU
+
+Nothing is downloaded: every model is built from its configuration, and the tokenizers are
+small ones written to a temporary folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import interleaved, peak_memory_mb  # noqa: E402
+
+SVD_SCHEDULER = {"beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear",
+                 "interpolation_type": "linear", "num_train_timesteps": 1000, "prediction_type": "v_prediction",
+                 "sigma_max": 700.0, "sigma_min": 0.002, "steps_offset": 1, "timestep_spacing": "leading",
+                 "timestep_type": "continuous", "use_karras_sigmas": True}
+
+
+def char_clip_tokenizer(folder: Path, max_length: int):
+    import string
+
+    from transformers import CLIPTokenizer
+
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
+    for c in string.ascii_lowercase + string.digits + ".,?!'-":
+        vocab[c] = len(vocab)
+        vocab[c + "</w>"] = len(vocab)
+    (folder / "vocab.json").write_text(json.dumps(vocab))
+    (folder / "merges.txt").write_text("#version: 0.2\n")
+    return CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), pad_token="<|endoftext|>",
+                         model_max_length=max_length)
+
+
+def build_ctrl_world(size: str, dtype, device, tmp: Path):
+    from diffusers import AutoencoderKLTemporalDecoder, EulerDiscreteScheduler
+    from transformers import CLIPTextConfig, CLIPTextModelWithProjection
+
+    from pipeline.world_models.ctrl_world import CtrlWorld, CtrlWorldSpec, CtrlWorldUNet
+
+    if size == "real":  # SVD img2vid's UNet / VAE configs, CLIP ViT-B/32's text tower
+        unet = CtrlWorldUNet()
+        vae = AutoencoderKLTemporalDecoder(block_out_channels=(128, 256, 512, 512), layers_per_block=2,
+                                           down_block_types=("DownEncoderBlock2D",) * 4, latent_channels=4)
+        text = CLIPTextModelWithProjection(CLIPTextConfig(hidden_size=512, intermediate_size=2048,
+                                                          num_hidden_layers=12, num_attention_heads=8,
+                                                          max_position_embeddings=77, projection_dim=512))
+        spec = CtrlWorldSpec(task="stack the orange block on the blue block")
+        tok = char_clip_tokenizer(tmp, 77)
+    else:
+        unet = CtrlWorldUNet(in_channels=8, out_channels=4, block_out_channels=(32, 64),
+                             down_block_types=("CrossAttnDownBlockSpatioTemporal", "DownBlockSpatioTemporal"),
+                             up_block_types=("UpBlockSpatioTemporal", "CrossAttnUpBlockSpatioTemporal"),
+                             addition_time_embed_dim=8, projection_class_embeddings_input_dim=24, layers_per_block=1,
+                             cross_attention_dim=32, num_attention_heads=(2, 4), num_frames=11)
+        vae = AutoencoderKLTemporalDecoder(block_out_channels=(32, 32, 32, 32), layers_per_block=1,
+                                           down_block_types=("DownEncoderBlock2D",) * 4, latent_channels=4)
+        text = CLIPTextModelWithProjection(CLIPTextConfig(hidden_size=32, intermediate_size=37, num_hidden_layers=1,
+                                                          num_attention_heads=2, max_position_embeddings=16,
+                                                          projection_dim=16))
+        spec = CtrlWorldSpec(height=32, width=48, action_hidden=32, task="stack the blocks")
+        tok = char_clip_tokenizer(tmp, 16)
+    model = CtrlWorld(spec, unet, vae, text, tok, EulerDiscreteScheduler(**SVD_SCHEDULER))
+    return model.to(device=device, dtype=dtype)
+
+
+def build_qwen(size: str, dtype, device, tmp: Path):
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast, Qwen2VLImageProcessor, Qwen3VLConfig
+    from transformers import Qwen3VLForConditionalGeneration, Qwen3VLProcessor
+    from transformers.models.qwen3_vl.video_processing_qwen3_vl import Qwen3VLVideoProcessor
+
+    from pipeline.critics.qwen_vl import QwenVLCritic
+
+    special = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>", "<|image_pad|>",
+               "<|video_pad|>"]
+    vocab = {"<unk>": 0, "Yes": 1, "No": 2}
+    for w in "are the two blocks stacked respond with a single word or camera view exterior left wrist 1 2".split():
+        vocab.setdefault(w, len(vocab))
+    t = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+    t.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation()])
+    t.add_special_tokens(special)
+    tok = PreTrainedTokenizerFast(tokenizer_object=t, unk_token="<unk>", pad_token="<|endoftext|>")
+    template = ("{% for m in messages %}<|im_start|>{{ m.role }}\n{% for c in m.content %}{% if c.type == 'image' %}"
+                "<|vision_start|><|image_pad|><|vision_end|>{% else %}{{ c.text }}\n{% endif %}{% endfor %}"
+                "<|im_end|>\n{% endfor %}{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}")
+    ip = Qwen2VLImageProcessor(patch_size=16, temporal_patch_size=2, merge_size=2, image_mean=[0.5] * 3,
+                               image_std=[0.5] * 3, size={"shortest_edge": 65536, "longest_edge": 16777216}
+                               if size == "real" else {"shortest_edge": 1024, "longest_edge": 4096})
+    proc = Qwen3VLProcessor(image_processor=ip, tokenizer=tok, video_processor=Qwen3VLVideoProcessor(),
+                            chat_template=template)
+    ids = {s: tok.convert_tokens_to_ids(s) for s in special}
+    vocab_size = 151936 if size == "real" else len(tok)
+    if size == "real":  # Qwen3-VL-4B-Instruct's sizes
+        text = dict(vocab_size=vocab_size, hidden_size=2560, intermediate_size=9728, num_hidden_layers=36,
+                    num_attention_heads=32, num_key_value_heads=8, head_dim=128, max_position_embeddings=262144,
+                    rope_parameters={"rope_type": "default", "rope_theta": 5e6, "mrope_section": [24, 20, 20],
+                                     "mrope_interleaved": True})
+        vision = dict(depth=24, hidden_size=1024, intermediate_size=4096, num_heads=16, out_hidden_size=2560,
+                      num_position_embeddings=2304, deepstack_visual_indexes=[5, 11, 17])
+    else:
+        text = dict(vocab_size=vocab_size, hidden_size=64, intermediate_size=96, num_hidden_layers=2,
+                    num_attention_heads=4, num_key_value_heads=2, head_dim=16, max_position_embeddings=4096,
+                    rope_parameters={"rope_type": "default", "rope_theta": 1e4, "mrope_section": [4, 2, 2],
+                                     "mrope_interleaved": True})
+        vision = dict(depth=2, hidden_size=32, intermediate_size=48, num_heads=2, out_hidden_size=64,
+                      num_position_embeddings=16, deepstack_visual_indexes=[0])
+    cfg = Qwen3VLConfig(text_config=text, vision_config=dict(vision, patch_size=16, spatial_merge_size=2,
+                                                             temporal_patch_size=2),
+                        image_token_id=ids["<|image_pad|>"], video_token_id=ids["<|video_pad|>"],
+                        vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"])
+    with torch.device(device):
+        model = Qwen3VLForConditionalGeneration(cfg).to(dtype)
+    return QwenVLCritic(model, proc, "Are the two blocks stacked? Respond with a single word: Yes or No.", "no",
+                        ["exterior_1_left", "exterior_2_left", "wrist_left"], frames=5).to(device)
+
+
+class PixelMean(torch.nn.Module):
+    name, threshold = "pixel_mean", 0.0
+
+    def score(self, video, spec=None):
+        return video.mean(dim=(1, 2, 3, 4, 5))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", choices=["real", "tiny"], default="real")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--critic", choices=["qwen_vl", "none"], default="qwen_vl")
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    dev = torch.device(a.device)
+    dtype = torch.bfloat16 if dev.type == "cuda" else torch.float32
+    from pipeline.config import SteeringConfig
+    from pipeline.steering.methods import settings_for
+    from pipeline.steering.steerer import Steerer
+
+    lines = []
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        model = build_ctrl_world(a.size, dtype, dev, Path(tmp))
+        critic = build_qwen(a.size, dtype, dev, Path(tmp)) if a.critic == "qwen_vl" else PixelMean()
+        built = time.perf_counter() - t0
+        params = sum(p.numel() for p in model.parameters())
+        g = torch.Generator().manual_seed(0)
+        video = torch.rand(1, 3, 1, 3, model.spec.height, model.spec.width, generator=g).to(dev)
+        with torch.no_grad():
+            z0 = model.encode(video)[:, 0]
+        hist = model.first_history(z0, torch.zeros(1, 7, device=dev))
+        acts = (torch.rand(1, 4, 7, generator=g) * 2 - 1).to(dev)
+        eps = torch.randn(1, *model.noise_shape(), generator=g).to(dev)
+        ctx = model.context(hist, acts)
+
+        def window():
+            return model.sample(eps, ctx, a.steps)
+
+        t_win = interleaved({"w": window}, a.repeats, dev)["w"]
+        lines.append({"name": "ctrl_world_window", "seconds": round(t_win, 4), "steps": a.steps,
+                      "noise_shape": list(model.noise_shape()), "noise_dim": int(model.noise_dim(None)),
+                      "parameters": int(params), "size": a.size, "device": str(dev), "dtype": str(dtype),
+                      "build_s": round(built, 1)})
+        settings = settings_for(SteeringConfig(sampling_steps=a.steps), "stressdream", 0)
+        steerer = Steerer(model, critic, settings)
+        lengths = torch.tensor([4], device=dev)
+
+        def iteration():
+            with torch.enable_grad():
+                lat, x0 = steerer._window(eps, hist, acts, "approx")
+                sc = steerer._score(lat, lengths)
+                g_sem = settings.beta * torch.autograd.grad(sc.sum(), x0)[0][:, None]
+            return steerer._update(eps[:, None], g_sem, torch.ones(1, dtype=torch.bool, device=dev))
+
+        t_it = interleaved({"i": iteration}, a.repeats, dev)["i"]
+        mem = peak_memory_mb(iteration, dev)
+        lines.append({"name": "steer_iteration", "seconds": round(t_it, 4), "peak_memory_mb": round(mem, 1),
+                      "critic": a.critic, "gradient": "approx", "size": a.size, "device": str(dev)})
+    for line in lines:
+        print(json.dumps(line), flush=True)
+    if a.out:
+        with open(a.out, "a") as f:
+            for line in lines:
+                f.write(json.dumps(line) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

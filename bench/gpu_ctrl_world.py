@@ -10,7 +10,9 @@ Prints one JSON line per measurement:
   approximate gradient (generate the window without a graph, decode it, score it, backpropagate
   the score to the clean latent, the regulariser gradient and the update), with the Qwen-VL
   critic (``--critic qwen_vl``) or a pixel-mean stand-in score (``--critic none``: the world
-  model's share alone).
+  model's share alone);
+- ``finetune_step``: seconds and peak memory of one fine-tuning step (UNet + pose encoder,
+  AdamW, gradient checkpointing, bf16 autocast) on ``--finetune-batch`` clips per process.
 
     python bench/gpu_ctrl_world.py                      # on a GPU: real size, bf16
     python bench/gpu_ctrl_world.py --size tiny --device cpu --steps 2   # smoke run on the CPU
@@ -145,6 +147,42 @@ class PixelMean(torch.nn.Module):
         return video.mean(dim=(1, 2, 3, 4, 5))
 
 
+def finetune_step(model, a, dev) -> dict:
+    """One full fine-tuning step of the UNet + pose encoder (AdamW, gradient checkpointing, bf16
+    autocast on a GPU) on random latents of ``--finetune-batch`` clips: seconds and peak memory."""
+    from pipeline.world_models.train_ctrl_world import draws
+
+    model.unet.float().requires_grad_(True)
+    model.action_encoder.float().requires_grad_(True)
+    model.unet.enable_gradient_checkpointing()
+    params = [p for p in list(model.unet.parameters()) + list(model.action_encoder.parameters())]
+    opt = torch.optim.AdamW(params, lr=1e-6)
+    b = a.finetune_batch
+    C, h, w = model.noise_shape()[1:]
+    g = torch.Generator().manual_seed(1)
+    lat = torch.randn(b, model.spec.history + model.spec.frames, C, h, w, generator=g).to(dev)
+    poses = (torch.rand(b, lat.shape[1], 7, generator=g) * 2 - 1).to(dev)
+    d = {k: v.to(dev) for k, v in draws(model, b, g).items()}
+    amp = dev.type == "cuda"
+    model.train()
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=amp):
+            loss = model.denoising_loss(lat, poses, d).float().mean()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+
+    step()  # the optimiser's state exists from here on
+    t = interleaved({"s": step}, a.repeats, dev)["s"]
+    mem = peak_memory_mb(step, dev)
+    model.eval()
+    return {"name": "finetune_step", "seconds": round(t, 4), "peak_memory_mb": round(mem, 1),
+            "batch_per_process": b, "trainable_parameters": int(sum(p.numel() for p in params)),
+            "size": a.size, "device": str(dev)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", choices=["real", "tiny"], default="real")
@@ -152,6 +190,8 @@ def main(argv=None) -> int:
     ap.add_argument("--critic", choices=["qwen_vl", "none"], default="qwen_vl")
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--finetune-batch", type=int, default=2,
+                    help="clips per process of the fine-tuning step (0: skip it)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     dev = torch.device(a.device)
@@ -199,6 +239,8 @@ def main(argv=None) -> int:
         mem = peak_memory_mb(iteration, dev)
         lines.append({"name": "steer_iteration", "seconds": round(t_it, 4), "peak_memory_mb": round(mem, 1),
                       "critic": a.critic, "gradient": "approx", "size": a.size, "device": str(dev)})
+        if a.finetune_batch > 0:
+            lines.append(finetune_step(model, a, dev))
     for line in lines:
         print(json.dumps(line), flush=True)
     if a.out:

@@ -235,6 +235,53 @@ class TinyLatentDiffusionConfig(WorldModelConfig):
 
 
 @dataclass
+class CtrlWorldFinetuneConfig:
+    """Fine-tuning Ctrl-World on the task's LeRobot data (``stage=train_world_model``; paper
+    Appendix E.1: lr 1e-6, global batch 64, 10,000 iterations).
+
+    Args:
+        steps: optimiser steps (0: no fine-tuning; the loaded checkpoint is used as it is).
+        batch_size: the global batch, split over the processes (kept constant across counts).
+        mode: full (UNet + pose encoder) | lora (peft LoRA on the UNet's attention projections,
+            merged at the end; the pose encoder is trained fully).
+        precision: auto (bf16 autocast on a GPU, fp32 on the CPU) | bf16 | fp32.
+        holdout_fraction: episodes held out for the before/after evaluation.
+        eval_windows: held-out clips of the denoising loss; eval_episodes / eval_frames: nominal
+            imaginations compared with the recorded frames.
+        video_every: steps between held-out nominal imagination videos (0: none).
+        latent_cache: folder of the VAE latent cache (null: ~/.cache/stressdream/ctrl_world_latents).
+    """
+
+    steps: int = 10000
+    batch_size: int = 64
+    lr: float = 1e-6
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    mode: str = "full"
+    lora_rank: int = 16
+    lora_alpha: float = 16.0
+    precision: str = "auto"
+    gradient_checkpointing: bool = True
+    holdout_fraction: float = 0.1
+    eval_windows: int = 32
+    eval_episodes: int = 4
+    eval_frames: int = 8
+    checkpoint_every: int = 500
+    video_every: int = 1000
+    latent_cache: Optional[str] = None
+
+    def __post_init__(self) -> None:
+        _check(self.steps >= 0, f"world_model.finetune.steps must be >= 0, got {self.steps}")
+        _check(self.batch_size >= 1 and self.checkpoint_every >= 1,
+               "world_model.finetune.batch_size and checkpoint_every must be >= 1")
+        _check(self.lr > 0, f"world_model.finetune.lr must be > 0, got {self.lr}")
+        _one_of("world_model.finetune.mode", self.mode, ("full", "lora"))
+        _one_of("world_model.finetune.precision", self.precision, ("auto", "bf16", "fp32"))
+        _check(0.0 <= self.holdout_fraction < 1.0,
+               f"world_model.finetune.holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
+
+
+@dataclass
 class CtrlWorldConfig(WorldModelConfig):
     """Ctrl-World on diffusers' SVD components (real scale; ``pipeline/world_models/ctrl_world.py``).
 
@@ -250,6 +297,7 @@ class CtrlWorldConfig(WorldModelConfig):
             classifier-free guidance ramp (1.0 -> 2.0).
         fps / motion_bucket_id / noise_aug_strength: SVD's added-time ids (the released rollout's).
         action_hidden: width of the pose MLP (1024).
+        finetune: fine-tuning on the task's data (:class:`CtrlWorldFinetuneConfig`).
     """
 
     checkpoint: Optional[str] = None
@@ -265,6 +313,7 @@ class CtrlWorldConfig(WorldModelConfig):
     noise_aug_strength: float = 0.02
     decode_chunk: int = 7
     action_hidden: int = 1024
+    finetune: CtrlWorldFinetuneConfig = field(default_factory=CtrlWorldFinetuneConfig)
 
     def __post_init__(self) -> None:
         super().__post_init__()

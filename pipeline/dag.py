@@ -269,7 +269,8 @@ class Runner:
                     return m
 
         module = importlib.import_module(f"stages.{spec.module}")
-        distributed = bool(getattr(module, "DISTRIBUTED", False)) and self.dist.enabled
+        flag = getattr(module, "DISTRIBUTED", False)  # a bool, or a function of the config
+        distributed = bool(flag(self.cfg) if callable(flag) else flag) and self.dist.enabled
         if not self.dist.is_main and not distributed:  # rank 0 runs it; wait for its manifest
             self.dist.barrier()
             self._done[name] = self.run_dir.manifest(name)

@@ -114,26 +114,39 @@ def _f(v) -> str:
 
 
 
+def DISTRIBUTED(cfg) -> bool:  # noqa: N802 (the DAG's per-stage flag, here a function of the config)
+    """Ctrl-World fine-tuning runs on every process (``accelerate launch``); the embedded model on rank 0."""
+    return cfg.world_model.name == "ctrl_world" and cfg.world_model.finetune.steps > 0
+
+
 def _prepare_ctrl_world(cfg, ctx) -> dict:
-    """``world_model=ctrl_world``: build Ctrl-World from the SVD and CLIP folders, load the
+    """``world_model=ctrl_world``: build Ctrl-World from the SVD and CLIP folders and load the
     released checkpoint strictly (a bad path or a state dict that does not fit fails here, before
-    any steering), take the pose normalisation (1st / 99th percentiles) from the ingested dataset
-    and write ``model.pt`` = ``{"format": "pipeline.ctrl_world/1", "spec", "checkpoint",
-    "svd_model", "clip_model"}`` (where the weights are, not the weights). Fine-tuning on the
-    task's data is issue 10."""
+    any steering); take the pose normalisation (1st / 99th percentiles) from the ingested
+    dataset; fine-tune on the dataset (``world_model.finetune``, unless ``steps=0``); write
+    ``model.pt`` = ``{"format": "pipeline.ctrl_world/1", "spec", "checkpoint", "svd_model",
+    "clip_model"}`` (where the weights are: the fine-tuned ``ctrl_world.pt`` next to it, or the
+    given checkpoint)."""
     import json
     from pathlib import Path
 
+    import pandas as pd
+    import torch
+
     from pipeline.data.cards import load_card
     from pipeline.data.views import pose_percentiles
+    from pipeline.distributed import device
     from pipeline.errors import UserError
-    from pipeline.rundir import atomic_write_json
+    from pipeline.rundir import atomic_write_json, write_parquet
     from pipeline.training.checkpoint import save_state
+    from pipeline.training.tracking import Tracker
     from pipeline.world_models import CHECKPOINT
+    from pipeline.world_models import train_ctrl_world as T
     from pipeline.world_models.ctrl_world import CtrlWorld, CtrlWorldSpec
+    from pipeline.world_models.train_tiny import split_episodes
 
     t0 = time.perf_counter()
-    wm = cfg.world_model
+    wm, fc, dist = cfg.world_model, cfg.world_model.finetune, ctx.dist
     card = load_card(cfg.dataset.card)
     info = json.loads((ctx.inputs["ingest"] / "dataset.json").read_text())
 
@@ -161,14 +174,59 @@ def _prepare_ctrl_world(cfg, ctx) -> dict:
     except OSError as e:
         raise UserError(f"world_model=ctrl_world could not load its components ({str(e).splitlines()[0][:200]}); "
                         "give local folders for world_model.svd_model and world_model.clip_model") from None
-    save_state(ctx.out / CHECKPOINT, model.checkpoint())
+    dev = device()
     metrics = {"world_model": "ctrl_world", "noise_shape": list(model.noise_shape()),
                "noise_dim": int(model.noise_dim(None)), "views": list(card.cameras.values()),
                "frames_per_window": spec.frames, "new_frames_per_window": model.window,
                "pose_percentiles": {"q01": spec.action_low, "q99": spec.action_high},
-               "parameters": int(sum(p.numel() for p in model.parameters())), **model.sources,
-               "wall_time_s": round(time.perf_counter() - t0, 2)}
+               "parameters": int(sum(p.numel() for p in model.parameters())), **model.sources}
+    pointer = model.checkpoint()
+    if fc.steps > 0:
+        episodes = pd.read_parquet(ctx.inputs["ingest"] / "episodes.parquet")
+        model.to(dev)
+        eps, cache = T.cached_latents(model, info["root"], card, episodes, fc.latent_cache, dist)
+        train_i, held_i = split_episodes(len(eps), fc.holdout_fraction, cfg.seed) if len(eps) > 1 else ([0], [])
+        train_eps, held_eps = [eps[i] for i in train_i], [eps[i] for i in held_i]
+        eval_eps = held_eps[:fc.eval_episodes]
+        before_err = T.nominal_frame_errors(model, eval_eps, fc.eval_frames, cfg.seed)[0] if dist.is_main else []
+        tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"world_model": wm, "seed": cfg.seed}) \
+            if dist.is_main else None
+        video_dir = ctx.out / "videos"
+        if dist.is_main:
+            video_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            info_ft = T.finetune(model, train_eps, held_eps, fc, cfg.seed, dist=dist, resume_dir=ctx.resume_dir,
+                                 device=dev, tracker=tracker, video_dir=video_dir,
+                                 fps=int(card.world_model_fps or card.fps))
+        except ValueError as e:
+            raise UserError(f"world_model=ctrl_world fine-tuning: {e}") from None
+        if not dist.is_main:
+            return {}
+        after_err, vids = T.nominal_frame_errors(model, eval_eps, fc.eval_frames, cfg.seed)
+        if vids:
+            T.write_video(video_dir / "final.mp4", *vids[0], fps=int(card.world_model_fps or card.fps))
+        torch.save(T.merged_state_dict(model), ctx.out / "ctrl_world.pt")
+        pointer["checkpoint"] = "ctrl_world.pt"  # next to model.pt (wherever the run directory is)
+        write_parquet(pd.DataFrame(info_ft.pop("history"), columns=["step", "name", "value"]),
+                      ctx.out / "train_log.parquet")
+        metrics.update({**info_ft, "mode": fc.mode, "batch_size": int(fc.batch_size), "lr": float(fc.lr),
+                        "processes": int(dist.world_size), "latent_cache": cache,
+                        "train_episodes": len(train_eps), "heldout_episodes": len(held_eps),
+                        "nominal_frame_mse_before": before_err, "nominal_frame_mse_after": after_err})
+        tracker.summary({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
+        tracker.finish()
+    elif not dist.is_main:
+        return {}
+    save_state(ctx.out / CHECKPOINT, pointer)
+    metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
     atomic_write_json(ctx.out / "metrics.json", metrics)
-    print(f"[train_world_model] world_model=ctrl_world: loaded {ckpt or 'SVD weights (no checkpoint)'}; "
-          f"noise per window {tuple(model.noise_shape())} (D = {metrics['noise_dim']:,}); nothing trained (issue 10)")
-    return {"world_model": "ctrl_world", "noise_dim": metrics["noise_dim"]}
+    if fc.steps > 0:
+        print(f"[train_world_model] Ctrl-World fine-tuned {metrics['steps']} steps ({fc.mode}, batch {fc.batch_size} "
+              f"over {dist.world_size} process(es)): held-out denoising loss {metrics['heldout_loss_before']:.4f} -> "
+              f"{metrics['heldout_loss_after']:.4f}; latents {'reused' if cache['reused'] else 'cached'} at {cache['path']}")
+    else:
+        print(f"[train_world_model] world_model=ctrl_world: loaded {ckpt or 'SVD weights (no checkpoint)'}; "
+              f"noise per window {tuple(model.noise_shape())} (D = {metrics['noise_dim']:,}); not fine-tuned "
+              "(world_model.finetune.steps=0)")
+    return {"world_model": "ctrl_world", "noise_dim": metrics["noise_dim"],
+            **({"heldout_loss_after": metrics["heldout_loss_after"]} if fc.steps > 0 else {})}

@@ -65,7 +65,7 @@ def test_run_prints_one_json_line_per_benchmark(tmp_path):
 @pytest.mark.real_backend
 def test_gpu_ctrl_world_script_runs_at_the_tiny_size(tmp_path):
     """The GPU check (``bench/gpu_ctrl_world.py``) runs end to end on the CPU at the tiny size:
-    one window's generation and one steering iteration with the Qwen-VL critic."""
+    one window's generation, one steering iteration with the Qwen-VL critic, one fine-tuning step."""
     out = tmp_path / "gpu.jsonl"
     proc = subprocess.run([sys.executable, str(REPO / "bench" / "gpu_ctrl_world.py"), "--size", "tiny", "--device",
                            "cpu", "--steps", "2", "--repeats", "1", "--out", str(out)],
@@ -73,6 +73,7 @@ def test_gpu_ctrl_world_script_runs_at_the_tiny_size(tmp_path):
                                                                              "HF_HUB_OFFLINE": "1"})
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = [json.loads(x) for x in out.read_text().splitlines()]
-    assert [x["name"] for x in lines] == ["ctrl_world_window", "steer_iteration"]
+    assert [x["name"] for x in lines] == ["ctrl_world_window", "steer_iteration", "finetune_step"]
     assert lines[0]["noise_shape"] == [5, 4, 12, 6] and lines[0]["seconds"] > 0
     assert lines[1]["critic"] == "qwen_vl" and lines[1]["seconds"] > 0 and lines[1]["peak_memory_mb"] >= 0
+    assert lines[2]["seconds"] > 0 and lines[2]["batch_per_process"] == 2 and lines[2]["trainable_parameters"] > 0

@@ -140,11 +140,18 @@ def test_stage_label_with_ctrl_world_and_qwen_vl(tiny_cw, tmp_path):
             f"world_model.svd_model={tiny_cw['svd']}", f"world_model.clip_model={tiny_cw['clip']}",
             "world_model.height=32", "world_model.width=48", "world_model.sampling_steps=2",
             "world_model.action_hidden=32", f"critic.model={qwen}", "critic.frames=2", f"dataset.root={data}",
-            "dataset.card=block_stack", "steering=stressdream_ctrl_world", "steering.iterations=2"]
+            "dataset.card=block_stack", "steering=stressdream_ctrl_world", "steering.iterations=2",
+            "world_model.finetune.steps=2", "world_model.finetune.batch_size=2", "world_model.finetune.video_every=0",
+            "world_model.finetune.gradient_checkpointing=false", "world_model.finetune.eval_frames=4",
+            f"world_model.finetune.latent_cache={tmp_path / 'cache'}"]
     proc = run_cli(*args, f"run_dir={d}", f"world_model.checkpoint={tiny_cw['checkpoint']}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     m = __import__("json").loads((d / "train_world_model" / "metrics.json").read_text())
     assert m["noise_shape"] == [5, 4, 12, 6] and m["noise_dim"] == 1440 and len(m["pose_percentiles"]["q01"]) == 7
+    # fine-tuned in the same run (2 steps), and that checkpoint is what steer loaded
+    pointer = torch.load(d / "train_world_model" / "model.pt", weights_only=False)
+    assert m["steps"] == 2 and pointer["checkpoint"] == "ctrl_world.pt"
+    assert (d / "train_world_model" / "ctrl_world.pt").is_file()
     ep = pd.read_parquet(d / "steer" / "episodes.parquet")
     # 18 and 22 frames at 15 fps -> 6 and 8 frames at 5 fps -> 5 and 7 imagined frames, 2 windows of 4 each
     assert ep["length"].tolist() == [5, 7] and ep["windows"].tolist() == [2, 2]

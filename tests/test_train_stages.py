@@ -128,11 +128,13 @@ def test_same_seed_same_model_and_a_killed_run_resumes_to_it(smoke_run, tmp_path
 
 
 @pytest.mark.reliability
-def test_train_world_model_refuses_ctrl_world_and_bad_sizes(smoke_run, tmp_path):
+def test_train_world_model_refuses_unloadable_ctrl_world_and_bad_sizes(smoke_run, tmp_path):
     run_dir = tmp_path / "r"
     shutil.copytree(smoke_run, run_dir)
+    # Ctrl-World's default components are hub ids: offline they cannot load (one line, exit 2)
     proc = run_cli("run", "stage=train_world_model", "profile=smoke", "world_model=ctrl_world", f"run_dir={run_dir}")
-    assert proc.returncode == 2 and "issue 10" in proc.stderr and "Traceback" not in proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode == 2 and "could not load its components" in last and "Traceback" not in proc.stderr
     proc = run_cli("run", "stage=train_world_model", "profile=smoke", "world_model.image_size=48", f"run_dir={run_dir}")
     assert proc.returncode == 2 and "multiple of 32" in proc.stderr
     assert RunDir(run_dir).manifest("train_world_model") is None

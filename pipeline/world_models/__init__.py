@@ -35,6 +35,8 @@ def load_world_model(path: Path | str, expect: str | None = None) -> WorldModel:
     cls = classes[fmt]
     if expect is not None and getattr(cls, "name", None) != expect:
         raise ValueError(f"{path} holds a {cls.name} world model, not {expect}")
+    if fmt == "pipeline.ctrl_world/1":  # weights beside model.pt are named relative to it
+        ckpt = {**ckpt, "folder": str(Path(path).parent)}
     return cls.from_checkpoint(ckpt)
 
 

@@ -259,7 +259,10 @@ class CtrlWorld(WorldModel):
     def from_checkpoint(cls, ckpt: dict) -> CtrlWorld:
         spec = CtrlWorldSpec(**{**ckpt["spec"], "history_index": tuple(ckpt["spec"]["history_index"])})
         dtype = torch.bfloat16 if torch.cuda.is_available() else torch.float32
-        return cls.from_pretrained(spec, ckpt["svd_model"], ckpt["clip_model"], ckpt.get("checkpoint"), dtype=dtype)
+        weights = ckpt.get("checkpoint")
+        if weights is not None and not Path(weights).is_absolute() and ckpt.get("folder"):
+            weights = str(Path(ckpt["folder"]) / weights)
+        return cls.from_pretrained(spec, ckpt["svd_model"], ckpt["clip_model"], weights, dtype=dtype)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -310,6 +313,35 @@ class CtrlWorld(WorldModel):
             uncond, condi = out.chunk(2)
             out = uncond + self.guidance(x.device).view(1, -1, 1, 1, 1) * (condi - uncond)
         return c_skip * x + c_out * out
+
+    def denoising_loss(self, latents: torch.Tensor, poses: torch.Tensor, d: dict) -> torch.Tensor:
+        """Ctrl-World's training loss, per sample ``(b,)``.
+
+        ``latents (b, 6 + 5, C, V h, w)``: history frames then the 5 frames from the current one;
+        ``poses (b, 11, A)`` raw; ``d``: the sample's random draws (``train_ctrl_world.draws``):
+        log-normal sigma (P_mean 0.7, P_std 1.6), history noise augmentation (sigma_h = 0.3 x
+        N(0, 1)), conditioning-frame noise (sigma_c ~ U(0, 0.2)), token dropout 5%. The loss is
+        the EDM-weighted squared error of the clean estimate on the 5 future frames."""
+        Hh, Fr = self.spec.history, self.spec.frames
+        hist, fut = latents[:, :Hh].float(), latents[:, Hh:].float()
+        b = latents.shape[0]
+        sigma = (d["sigma"] * 1.6 + 0.7).exp().view(b, 1, 1, 1, 1)
+        c_in, c_skip, c_out = 1 / (sigma ** 2 + 1).sqrt(), 1 / (sigma ** 2 + 1), -sigma / (sigma ** 2 + 1).sqrt()
+        noisy = fut + d["noise"] * sigma
+        sh = (d["sigma_h"] * 0.3).view(b, Hh, 1, 1, 1)
+        noisy_hist = (hist + sh * d["history_noise"]) / (sh ** 2 + 1).sqrt()
+        sc = (d["sigma_c"] * 0.2).view(b, 1, 1, 1)
+        cond = (fut[:, 0] + sc * d["condition_noise"]) / (sc ** 2 + 1).sqrt() / self.scaling
+        frames = torch.cat([noisy_hist, c_in * noisy], dim=1)
+        inp = torch.cat([frames, cond[:, None].expand(-1, Hh + Fr, -1, -1, -1)], dim=2)
+        text = self.text_embedding(b, latents.device)
+        tokens = self.action_encoder(self.normalize_actions(poses), text)
+        tokens = tokens * (d["keep"] > 0.05).view(b, 1, 1).to(tokens.dtype)
+        ids = torch.tensor([self.spec.fps, self.spec.motion_bucket_id, 0.0], device=latents.device).expand(b, 3)
+        out = self.unet(inp, (sigma.view(b).log() / 4), tokens, ids)[0][:, Hh:].float()
+        pred = c_skip * noisy + c_out * out
+        weight = (sigma ** 2 + 1) / sigma ** 2
+        return ((pred - fut) ** 2 * weight).mean(dim=(1, 2, 3, 4))
 
     def to_latents(self, x0: torch.Tensor, context) -> torch.Tensor:
         """The window's new frames: all but frame 0 (which re-creates the current frame)."""

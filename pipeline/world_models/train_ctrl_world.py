@@ -1,0 +1,383 @@
+"""Fine-tuning Ctrl-World on the task's own LeRobot data (paper Appendix E.1; issue 10).
+
+- **Latents** of every frame (three views, frozen SVD VAE, posterior mean x scaling factor)
+  are computed once and cached on disk (``world_model.finetune.latent_cache``, default
+  ``~/.cache/stressdream/ctrl_world_latents``) under a key of the dataset (every file's
+  path, size and modification time), the VAE (its configuration and weights), the view size,
+  the cameras, the pose keys and the frame subsampling: a second run on the same data reuses
+  them, a changed frame (or VAE) rebuilds them.
+- **Windows**: every current frame ``s`` whose 4 next frames are recorded; history frames at
+  ``s + 4 (i + 1)`` for the rollout's history index ``i < 0`` (``[0, 0, -12, -9, -6, -3]``:
+  frames 0, 0, s-44, s-32, s-20, s-8, clamped at 0), which is where the released rollout's
+  history buffer puts them when it imagines from frame 0, 4 frames per window.
+- **Loss** (Ctrl-World's recipe, :meth:`CtrlWorld.denoising_loss`): log-normal sigma
+  (P_mean 0.7, P_std 1.6), EDM weighting, loss on the 5 future frames only, history frames
+  noise-augmented (sigma ~ |N(0, 0.3^2)|), the conditioning frame noised (sigma ~ U(0, 0.2)),
+  the action/text tokens dropped with probability 0.05 (classifier-free guidance).
+- **Batches**: the global batch (``batch_size``, default 64) and all its random draws come
+  from one seeded generator; with N processes (``accelerate launch``) rank r takes its share
+  of ``batch_size / N`` and the gradients are summed (all-reduce), so N processes follow the
+  one-process loss curve (up to float summation order).
+- **Full fine-tuning or LoRA** (peft, on the UNet's attention projections; merged into the
+  weights at the end), AdamW (paper: lr 1e-6, 10,000 steps), gradient clipping 1.0, bf16
+  autocast on a GPU, gradient checkpointing.
+- **Checkpoints** with resume under the stage's resume folder; held-out evaluation before and
+  after (denoising loss on held-out windows with fixed draws; per-frame error of nominal
+  imaginations against the recorded frames); an mp4 of a held-out nominal imagination every
+  ``video_every`` steps (logged to wandb).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+CACHE_FORMAT = "pipeline.ctrl_world_latents/1"
+
+
+@dataclass
+class EpisodeLatents:
+    episode_index: int
+    latents: torch.Tensor  # (n, C, V h, w) float32
+    poses: torch.Tensor  # (n, A)
+
+
+# --- the latent cache ---------------------------------------------------------------------
+def dataset_fingerprint(root) -> str:
+    """Every file under ``root``: relative path, size and modification time."""
+    h = hashlib.sha256()
+    root = Path(root)
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and not any(part.startswith(".") for part in p.relative_to(root).parts):
+            st = p.stat()
+            h.update(f"{p.relative_to(root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+def module_fingerprint(module: torch.nn.Module) -> str:
+    """The module's configuration (when it has one) and every weight's bytes."""
+    h = hashlib.sha256(json.dumps(dict(getattr(module, "config", {}) or {}), sort_keys=True, default=str).encode())
+    for k, v in module.state_dict().items():
+        h.update(k.encode())
+        h.update(v.detach().float().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def default_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "stressdream" / "ctrl_world_latents"
+
+
+def cache_key(model, root, card) -> str:
+    parts = {"format": CACHE_FORMAT, "data": dataset_fingerprint(root), "vae": module_fingerprint(model.vae),
+             "size": [model.spec.height, model.spec.width], "cameras": list(card.cameras),
+             "poses": list(card.action_keys), "subsample": int(card.subsample)}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
+
+
+@torch.no_grad()
+def encode_episodes(model, root, card, episodes, chunk_frames: int = 16, progress: bool = True) -> list[EpisodeLatents]:
+    """Latents of every frame of ``episodes`` (rows of the ingest manifest) at the world model's rate."""
+    from tqdm.auto import tqdm
+
+    from pipeline.data.views import load_episode_views
+    from pipeline.world_models.ctrl_world import resize_views
+
+    dev = next(model.parameters()).device
+    out = []
+    rows = list(zip(episodes["episode_index"], episodes["dataset_from_index"], episodes["dataset_to_index"]))
+    for r in tqdm(rows, desc="ctrl_world latents", unit="episode", leave=False, disable=not progress):
+        ev = load_episode_views(root, list(card.cameras), list(card.action_keys), [r], card.subsample)[0]
+        video = torch.from_numpy(np.ascontiguousarray(ev.video)).permute(1, 0, 4, 2, 3)  # (V, n, 3, H, W) uint8
+        parts = []
+        for a in range(0, video.shape[1], chunk_frames):
+            x = resize_views(video[:, a:a + chunk_frames].to(dev).float() / 255.0, model.spec.height, model.spec.width)
+            parts.append(model.encode(x[None])[0].cpu())
+        out.append(EpisodeLatents(int(ev.episode_index), torch.cat(parts), torch.from_numpy(ev.poses).float()))
+    return out
+
+
+def cached_latents(model, root, card, episodes, cache_dir: Path | None = None, dist=None,
+                   progress: bool = True) -> tuple[list[EpisodeLatents], dict]:
+    """The episodes' latents from the cache, or encoded and cached (rank 0 encodes, the others wait)."""
+    cache_dir = Path(cache_dir) if cache_dir else default_cache_dir()
+    key = cache_key(model, root, card)
+    path = cache_dir / f"{key[:32]}.pt"
+    reused = path.is_file()
+    if not reused and (dist is None or dist.is_main):
+        eps = encode_episodes(model, root, card, episodes, progress=progress)
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        torch.save({"format": CACHE_FORMAT, "key": key,
+                    "episodes": [(e.episode_index, e.latents, e.poses) for e in eps]}, tmp)
+        os.replace(tmp, path)
+    if dist is not None:
+        dist.barrier()
+    blob = torch.load(path, weights_only=True)
+    if blob.get("key") != key:
+        raise RuntimeError(f"latent cache {path} holds another key; delete it")
+    want = {int(i) for i in episodes["episode_index"]}
+    eps = [EpisodeLatents(int(i), lat, pose) for i, lat, pose in blob["episodes"] if int(i) in want]
+    return eps, {"path": str(path), "key": key, "reused": bool(reused)}
+
+
+# --- windows ------------------------------------------------------------------------------
+def history_offsets(spec) -> list[int | None]:
+    """For each history slot: ``None`` (frame 0) or the offset from the current frame."""
+    H = spec.frames - 1
+    return [None if i >= 0 else H * (i + 1) for i in spec.history_index]
+
+
+def window_frames(spec, s: int) -> list[int]:
+    """Frame indices of one training clip: 6 history frames then the 5 frames ``s .. s+4``."""
+    hist = [0 if o is None else max(0, s + o) for o in history_offsets(spec)]
+    return hist + list(range(s, s + spec.frames))
+
+
+def all_windows(episodes: list[EpisodeLatents], spec) -> np.ndarray:
+    """``(N, 2)`` (episode position, current frame) of every clip whose future is recorded."""
+    out = [(k, s) for k, e in enumerate(episodes) for s in range(0, len(e.latents) - spec.frames + 1)]
+    return np.array(out, dtype=np.int64).reshape(-1, 2)
+
+
+def clip_batch(episodes: list[EpisodeLatents], spec, picks: np.ndarray, device) -> tuple[torch.Tensor, torch.Tensor]:
+    lat, pose = [], []
+    for k, s in picks:
+        idx = window_frames(spec, int(s))
+        lat.append(episodes[int(k)].latents[idx])
+        pose.append(episodes[int(k)].poses[idx])
+    return torch.stack(lat).to(device), torch.stack(pose).to(device)
+
+
+def draws(model, B: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    """All the random numbers of one global batch (CPU, from ``gen``)."""
+    C, h, w = model.noise_shape()[1:]
+    F, Hh = model.spec.frames, model.spec.history
+    return {"sigma": torch.randn(B, generator=gen), "noise": torch.randn(B, F, C, h, w, generator=gen),
+            "sigma_h": torch.randn(B, Hh, generator=gen), "history_noise": torch.randn(B, Hh, C, h, w, generator=gen),
+            "sigma_c": torch.rand(B, generator=gen), "condition_noise": torch.randn(B, C, h, w, generator=gen),
+            "keep": torch.rand(B, generator=gen)}
+
+
+def _slice(d: dict, a: int, b: int, device) -> dict:
+    return {k: v[a:b].to(device) for k, v in d.items()}
+
+
+# --- LoRA ---------------------------------------------------------------------------------
+LORA_TARGETS = ["to_q", "to_k", "to_v", "to_out.0"]
+
+
+def add_lora(unet, rank: int, alpha: float) -> None:
+    from peft import LoraConfig, inject_adapter_in_model
+
+    inject_adapter_in_model(LoraConfig(r=rank, lora_alpha=alpha, target_modules=LORA_TARGETS, init_lora_weights=True),
+                            unet)
+
+
+def merged_state_dict(model) -> dict[str, torch.Tensor]:
+    """The model's state dict with any LoRA merged into its base weights (the plain key names)."""
+    from peft.tuners.lora import LoraLayer
+
+    for m in model.modules():
+        if isinstance(m, LoraLayer) and not m.merged:
+            m.merge()
+    out = {}
+    for k, v in model.state_dict().items():
+        if ".lora_" in k:
+            continue
+        out[k.replace(".base_layer.", ".")] = v
+    return out
+
+
+# --- evaluation ---------------------------------------------------------------------------
+@torch.no_grad()
+def heldout_loss(model, episodes, picks: np.ndarray, d: dict, device, batch: int = 8, amp: bool = False) -> float:
+    if len(picks) == 0:
+        return float("nan")
+    total = 0.0
+    for a in range(0, len(picks), batch):
+        lat, pose = clip_batch(episodes, model.spec, picks[a:a + batch], device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+            total += float(model.denoising_loss(lat, pose, _slice(d, a, a + len(lat), device)).float().sum())
+    return total / len(picks)
+
+
+@torch.no_grad()
+def nominal_frame_errors(model, episodes, frames: int, seed: int, steps: int | None = None) -> tuple[list[float], list]:
+    """Per-frame MSE (pixels in [0, 1]) of the nominal imagination of each episode's first
+    ``frames`` frames against its recorded (decoded-from-latent) frames, averaged over episodes;
+    and the imagined videos."""
+    from pipeline.steering.episodes import episode_seed
+    from pipeline.steering.steerer import initial_noise
+    from pipeline.world_models.base import windows_needed
+
+    dev = next(model.parameters()).device
+    errs, videos = [], []
+    for e in episodes:
+        n = min(frames, len(e.latents) - 1)
+        if n < 1:
+            continue
+        K = windows_needed(n, model.window)
+        noise = initial_noise(episode_seed(seed, e.episode_index), K, model.noise_shape())[None].to(dev)
+        hist = model.first_history(e.latents[:1].to(dev), e.poses[:1].to(dev))
+        acts = e.poses[1:n + 1][None].to(dev)
+        lat = model.imagine(hist, acts, noise, steps)
+        imagined = model.decode(lat)[0]  # (V, n, 3, H, W)
+        real = model.decode(e.latents[1:n + 1][None].to(dev))[0]
+        errs.append(((imagined - real) ** 2).mean(dim=(0, 2, 3, 4)).cpu().numpy())
+        videos.append((real.cpu(), imagined.cpu()))
+    if not errs:
+        return [], videos
+    L = min(len(x) for x in errs)
+    return [float(v) for v in np.mean([x[:L] for x in errs], axis=0)], videos
+
+
+def write_video(path: Path, real: torch.Tensor, imagined: torch.Tensor, fps: int) -> None:
+    """mp4: recorded | imagined, views stacked vertically."""
+    from pipeline.video import to_uint8_frames, write_mp4
+
+    def tall(v):
+        return torch.cat(list(v.unbind(0)), dim=2)
+
+    gap = torch.ones(real.shape[1], 3, tall(real).shape[2], 2)
+    u8 = to_uint8_frames(torch.cat([tall(real), gap, tall(imagined)], dim=3), 1)
+    h, w = u8.shape[1] - u8.shape[1] % 2, u8.shape[2] - u8.shape[2] % 2
+    write_mp4(path, u8[:, :h, :w], fps)
+
+
+# --- the loop -----------------------------------------------------------------------------
+def _all_reduce(params) -> None:
+    import torch.distributed as td
+    from torch._utils import _flatten_dense_tensors, _unflatten_dense_tensors
+
+    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+    flat = _flatten_dense_tensors(grads)
+    td.all_reduce(flat, op=td.ReduceOp.SUM)
+    for p, g in zip(params, _unflatten_dense_tensors(flat, grads)):
+        p.grad = g
+
+
+def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLatents], fc, seed: int, *, dist,
+             resume_dir: Path, device: torch.device, tracker=None, video_dir: Path | None = None, fps: int = 5,
+             progress: bool = True) -> dict:
+    """Fine-tune ``model`` (in place) for ``fc.steps`` steps; returns the metrics and the loss curve."""
+    from tqdm.auto import tqdm
+
+    td = None
+    if dist.enabled:
+        import torch.distributed as td
+    world, rank = dist.world_size, dist.rank
+    B = int(fc.batch_size)
+    if B % world:
+        raise ValueError(f"world_model.finetune.batch_size={B} is not divisible by the {world} processes; "
+                         f"choose a multiple of {world}")
+    b = B // world
+    windows = all_windows(train_eps, model.spec)
+    if len(windows) == 0:
+        raise ValueError(f"no training episode has {model.spec.frames} frames at the world model's rate")
+    amp = device.type == "cuda" and fc.precision in ("auto", "bf16")
+    torch.manual_seed(seed)
+    if fc.mode == "lora":
+        model.unet.requires_grad_(False)
+        add_lora(model.unet, fc.lora_rank, fc.lora_alpha)
+    else:
+        model.unet.requires_grad_(True)
+    model.action_encoder.requires_grad_(True)
+    if fc.gradient_checkpointing:
+        model.unet.enable_gradient_checkpointing()
+    model.to(device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    names = [n for n, p in model.named_parameters() if p.requires_grad]
+    if dist.enabled:
+        for p in params:
+            td.broadcast(p.data, src=0)
+    opt = torch.optim.AdamW(params, lr=fc.lr, weight_decay=fc.weight_decay)
+    gen = torch.Generator().manual_seed(seed + 17)
+
+    # held-out windows and their fixed draws (the same before and after)
+    held_windows = all_windows(held_eps, model.spec)
+    pick_gen = np.random.default_rng(seed)
+    if len(held_windows) > fc.eval_windows:
+        held_windows = held_windows[np.sort(pick_gen.choice(len(held_windows), fc.eval_windows, replace=False))]
+    held_draws = draws(model, len(held_windows), torch.Generator().manual_seed(seed + 29)) if len(held_windows) else {}
+    model.eval()
+    evaluate = bool(held_draws) and dist.is_main
+    before = heldout_loss(model, held_eps, held_windows, held_draws, device, amp=amp) if evaluate else float("nan")
+
+    step, history, resumed = 0, [], None
+    resume_dir = Path(resume_dir)
+    found = sorted(resume_dir.glob("ckpt_*.pt"))
+    if found:
+        st = torch.load(found[-1], weights_only=False)
+        own = dict(model.named_parameters())
+        for n, v in st["trainable"].items():
+            own[n].data.copy_(v)
+        opt.load_state_dict(st["opt"])
+        gen.set_state(st["gen"])
+        step, history, resumed = int(st["step"]), st["history"], int(st["step"])
+        before = st.get("heldout_loss_before", before)
+        if dist.is_main:
+            print(f"[train_world_model] resuming Ctrl-World fine-tuning from step {step} ({found[-1].name})")
+    model.train()
+    t_start, first = time.perf_counter(), step
+    with tqdm(total=fc.steps, initial=step, desc="fine-tune ctrl_world", unit="step", leave=False,
+              disable=not (progress and dist.is_main)) as bar:
+        while step < fc.steps:
+            picks = windows[torch.randint(len(windows), (B,), generator=gen).numpy()]
+            d = draws(model, B, gen)
+            mine = picks[rank * b:(rank + 1) * b]
+            lat, pose = clip_batch(train_eps, model.spec, mine, device)
+            opt.zero_grad(set_to_none=True)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+                per = model.denoising_loss(lat, pose, _slice(d, rank * b, (rank + 1) * b, device)).float()
+            (per.sum() / B).backward()
+            if dist.enabled:
+                _all_reduce(params)
+            torch.nn.utils.clip_grad_norm_(params, fc.grad_clip)
+            opt.step()
+            step += 1
+            bar.update(1)
+            loss = per.detach().sum().cpu()
+            if dist.enabled:
+                td.all_reduce(loss, op=td.ReduceOp.SUM)
+            loss = float(loss) / B
+            history.append({"step": step, "name": "loss", "value": loss})
+            bar.set_postfix(loss=f"{loss:.4f}")
+            if tracker is not None and dist.is_main:
+                tracker.log({"train_world_model/loss": loss}, step=step)
+            if video_dir is not None and dist.is_main and fc.video_every and step % fc.video_every == 0 and held_eps:
+                model.eval()
+                _, vids = nominal_frame_errors(model, held_eps[:1], fc.eval_frames, seed)
+                model.train()
+                if vids:
+                    p = Path(video_dir) / f"step_{step:06d}.mp4"
+                    write_video(p, *vids[0], fps=fps)
+                    if tracker is not None and tracker.run is not None:
+                        import wandb
+
+                        tracker.log({"train_world_model/nominal_imagination": wandb.Video(str(p), format="mp4")},
+                                    step=step)
+            if step % fc.checkpoint_every == 0 and step < fc.steps and dist.is_main:
+                trainable = {n: p.detach().cpu().clone() for n, p in zip(names, params)}
+                tmp = resume_dir / f".ckpt_{step:06d}.tmp"
+                resume_dir.mkdir(parents=True, exist_ok=True)
+                torch.save({"step": step, "trainable": trainable, "opt": opt.state_dict(), "gen": gen.get_state(),
+                            "history": history, "heldout_loss_before": before}, tmp)
+                os.replace(tmp, resume_dir / f"ckpt_{step:06d}.pt")
+                for old in sorted(resume_dir.glob("ckpt_*.pt"))[:-1]:
+                    old.unlink(missing_ok=True)
+            if step % fc.checkpoint_every == 0:
+                dist.barrier()
+    model.eval()
+    after = heldout_loss(model, held_eps, held_windows, held_draws, device, amp=amp) if evaluate else float("nan")
+    return {"history": history, "resumed_from": resumed, "steps": step, "steps_run": step - first,
+            "train_s": round(time.perf_counter() - t_start, 2), "heldout_loss_before": before,
+            "heldout_loss_after": after, "heldout_windows": int(len(held_windows)), "train_windows": int(len(windows)),
+            "trainable_parameters": int(sum(p.numel() for p in params))}

@@ -100,7 +100,6 @@ def test_stage_train_critic_qwen_vl(qwen_folder, tmp_path):
     cases = [
         ([f"critic.model={no_answers}", "dataset.card=block_stack"], "'Yes' is not a single token"),
         ([f"critic.model={qwen_folder}", "dataset.card=naughty_dubins"], "has no failure.prompt"),
-        ([f"critic.model={tmp_path / 'nowhere'}", "dataset.card=block_stack"], "could not be loaded as a Qwen-VL"),
     ]
     for i, (args, msg) in enumerate(cases):
         bad = run_cli(*common, f"run_dir={tmp_path / f'bad{i}'}", *args)

@@ -244,7 +244,8 @@ class CtrlWorldFinetuneConfig:
         batch_size: the global batch, split over the processes (kept constant across counts).
         mode: full (UNet + pose encoder) | lora (peft LoRA on the UNet's attention projections,
             merged at the end; the pose encoder is trained fully).
-        precision: auto (bf16 autocast on a GPU, fp32 on the CPU) | bf16 | fp32.
+        precision: auto (bf16 autocast on a GPU, fp32 on the CPU) | bf16 | fp16 (autocast with loss
+            scaling) | fp32; the trained weights stay fp32.
         holdout_fraction: episodes held out for the before/after evaluation.
         eval_windows: held-out clips of the denoising loss; eval_episodes / eval_frames: nominal
             imaginations compared with the recorded frames.
@@ -276,7 +277,7 @@ class CtrlWorldFinetuneConfig:
                "world_model.finetune.batch_size and checkpoint_every must be >= 1")
         _check(self.lr > 0, f"world_model.finetune.lr must be > 0, got {self.lr}")
         _one_of("world_model.finetune.mode", self.mode, ("full", "lora"))
-        _one_of("world_model.finetune.precision", self.precision, ("auto", "bf16", "fp32"))
+        _one_of("world_model.finetune.precision", self.precision, ("auto", "bf16", "fp16", "fp32"))
         _check(0.0 <= self.holdout_fraction < 1.0,
                f"world_model.finetune.holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
 

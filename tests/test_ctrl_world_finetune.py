@@ -132,6 +132,11 @@ def test_finetune_lowers_the_loss_and_resumes_from_the_saved_step(assets, tmp_pa
     assert set(sd) == set(_model(assets).state_dict())  # the plain Ctrl-World keys: loads strictly
 
     if mode == "lora":
+        # reduced precision: bf16 autocast, fp16 autocast with loss scaling (here on the CPU)
+        for precision in ("bf16", "fp16"):
+            short = finetune(_model(assets), train, held, _fc(steps=2, precision=precision, mode=mode, lora_rank=4), 0,
+                             dist=Dist(), resume_dir=tmp_path / precision, device=cpu, progress=False)
+            assert all(np.isfinite(h["value"]) for h in short["history"]) and short["steps"] == 2
         return  # resuming restores the trainable parameters by name: the same code as full fine-tuning
     # an interrupted run resumes from its checkpoint and ends where the uninterrupted one does
     fc = _fc(mode=mode, lora_rank=4)
@@ -148,8 +153,8 @@ def test_finetune_lowers_the_loss_and_resumes_from_the_saved_step(assets, tmp_pa
                                rtol=1e-4)
 
 
-def _args(assets, run_dir, cache, *extra):
-    return ["run", "stage=train_world_model", f"run_dir={run_dir}", "log.wandb=disabled", "world_model=ctrl_world",
+def _args(assets, run_dir, cache, *extra, wandb="disabled"):
+    return ["run", "stage=train_world_model", f"run_dir={run_dir}", f"log.wandb={wandb}", "world_model=ctrl_world",
             f"world_model.svd_model={assets['svd']}", f"world_model.clip_model={assets['clip']}",
             f"world_model.checkpoint={assets['checkpoint']}", "world_model.height=32", "world_model.width=48",
             "world_model.sampling_steps=2", "world_model.action_hidden=32", f"dataset.root={assets['data']}",
@@ -166,7 +171,7 @@ def test_two_processes_follow_the_one_process_loss_curve(assets, tmp_path):
     from conftest import run_cli
 
     cache = tmp_path / "cache"
-    one = run_cli(*_args(assets, tmp_path / "one", cache))
+    one = run_cli(*_args(assets, tmp_path / "one", cache, wandb="offline"))
     assert one.returncode == 0, one.stderr[-3000:]
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
@@ -193,3 +198,6 @@ def test_two_processes_follow_the_one_process_loss_curve(assets, tmp_path):
     assert np.isfinite(m1["heldout_loss_before"]) and np.isfinite(m1["heldout_loss_after"])
     videos = sorted(p.name for p in (tmp_path / "one" / "train_world_model" / "videos").iterdir())
     assert videos == ["final.mp4", "step_000002.mp4", "step_000004.mp4"]
+    # wandb (offline run files): the loss curve and the held-out imagination videos
+    logged = list((tmp_path / "one" / "wandb").glob("offline-run-*/files/media/videos/**/*.mp4"))
+    assert len(logged) == 2

@@ -76,6 +76,7 @@ def test_answer_words_must_be_single_tokens(tmp_path, qwen_folder):
         QwenVLCritic.from_pretrained(str(qwen_folder), PROMPT, "maybe", VIEWS)
 
 
+@pytest.mark.reliability
 def test_stage_train_critic_qwen_vl(qwen_folder, tmp_path):
     """``critic=qwen_vl`` through the stage: the card's question and polarity are recorded and
     ``load_critic`` rebuilds the same critic; bad inputs exit 2 with one line, writing nothing."""
@@ -103,6 +104,6 @@ def test_stage_train_critic_qwen_vl(qwen_folder, tmp_path):
     ]
     for i, (args, msg) in enumerate(cases):
         bad = run_cli(*common, f"run_dir={tmp_path / f'bad{i}'}", *args)
-        last = bad.stderr.strip().splitlines()[-1]
-        assert bad.returncode == 2 and msg in last and "Traceback" not in bad.stderr, bad.stderr[-2000:]
+        lines = bad.stderr.strip().splitlines()
+        assert bad.returncode == 2 and len(lines) == 1 and msg in lines[0], bad.stderr[-2000:]
         assert not (tmp_path / f"bad{i}" / "train_critic" / "critic.pt").exists()

@@ -182,6 +182,11 @@ class QwenVLCritic(Critic):
         if config.model_type not in SUPPORTED:
             raise ValueError(f"{path} holds a {config.model_type!r} model, not Qwen-VL ({', '.join(SUPPORTED)})")
         processor = AutoProcessor.from_pretrained(path)
+        # the cheap checks first: a wrong answer word fails before gigabytes of weights load
+        for word in (kw.get("yes_token", "Yes"), kw.get("no_token", "No")):
+            answer_token_id(processor.tokenizer, word)
+        if str(failure_answer).lower() not in ("yes", "no"):
+            raise ValueError(f"failure_answer must be 'yes' or 'no', got {failure_answer!r} (data card failure.failure_answer)")
         model = AutoModelForImageTextToText.from_pretrained(path, dtype=cls.resolve_dtype(dtype))
         return cls(model, processor, prompt, failure_answer, views, source=str(path), **kw)
 

@@ -20,7 +20,7 @@
   one-process loss curve (up to float summation order).
 - **Full fine-tuning or LoRA** (peft, on the UNet's attention projections; merged into the
   weights at the end), AdamW (paper: lr 1e-6, 10,000 steps), gradient clipping 1.0, bf16
-  autocast on a GPU, gradient checkpointing.
+  autocast on a GPU (or fp16 with loss scaling), fp32 weights, gradient checkpointing.
 - **Checkpoints** with resume under the stage's resume folder; held-out evaluation before and
   after (denoising loss on held-out windows with fixed draws; per-frame error of nominal
   imaginations against the recorded frames); an mp4 of a held-out nominal imagination every
@@ -197,14 +197,22 @@ def merged_state_dict(model) -> dict[str, torch.Tensor]:
 
 
 # --- evaluation ---------------------------------------------------------------------------
+def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype of ``world_model.finetune.precision`` (None: fp32)."""
+    if precision == "auto":
+        precision = "bf16" if device.type == "cuda" else "fp32"
+    return {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
+
+
 @torch.no_grad()
-def heldout_loss(model, episodes, picks: np.ndarray, d: dict, device, batch: int = 8, amp: bool = False) -> float:
+def heldout_loss(model, episodes, picks: np.ndarray, d: dict, device, batch: int = 8,
+                 amp: torch.dtype | None = None) -> float:
     if len(picks) == 0:
         return float("nan")
     total = 0.0
     for a in range(0, len(picks), batch):
         lat, pose = clip_batch(episodes, model.spec, picks[a:a + batch], device)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+        with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
             total += float(model.denoising_loss(lat, pose, _slice(d, a, a + len(lat), device)).float().sum())
     return total / len(picks)
 
@@ -282,7 +290,8 @@ def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLaten
     windows = all_windows(train_eps, model.spec)
     if len(windows) == 0:
         raise ValueError(f"no training episode has {model.spec.frames} frames at the world model's rate")
-    amp = device.type == "cuda" and fc.precision in ("auto", "bf16")
+    amp = autocast_dtype(fc.precision, device)
+    scaler = torch.amp.GradScaler(device.type, enabled=amp == torch.float16)  # fp16 needs loss scaling
     torch.manual_seed(seed)
     if fc.mode == "lora":
         model.unet.requires_grad_(False)
@@ -321,6 +330,8 @@ def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLaten
             own[n].data.copy_(v)
         opt.load_state_dict(st["opt"])
         gen.set_state(st["gen"])
+        if st.get("scaler"):
+            scaler.load_state_dict(st["scaler"])
         step, history, resumed = int(st["step"]), st["history"], int(st["step"])
         before = st.get("heldout_loss_before", before)
         if dist.is_main:
@@ -335,13 +346,15 @@ def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLaten
             mine = picks[rank * b:(rank + 1) * b]
             lat, pose = clip_batch(train_eps, model.spec, mine, device)
             opt.zero_grad(set_to_none=True)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+            with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
                 per = model.denoising_loss(lat, pose, _slice(d, rank * b, (rank + 1) * b, device)).float()
-            (per.sum() / B).backward()
-            if dist.enabled:
+            scaler.scale(per.sum() / B).backward()
+            if dist.enabled:  # summed before unscaling: every rank sees the same inf/NaN check
                 _all_reduce(params)
+            scaler.unscale_(opt)
             torch.nn.utils.clip_grad_norm_(params, fc.grad_clip)
-            opt.step()
+            scaler.step(opt)
+            scaler.update()
             step += 1
             bar.update(1)
             loss = per.detach().sum().cpu()
@@ -369,7 +382,7 @@ def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLaten
                 tmp = resume_dir / f".ckpt_{step:06d}.tmp"
                 resume_dir.mkdir(parents=True, exist_ok=True)
                 torch.save({"step": step, "trainable": trainable, "opt": opt.state_dict(), "gen": gen.get_state(),
-                            "history": history, "heldout_loss_before": before}, tmp)
+                            "scaler": scaler.state_dict(), "history": history, "heldout_loss_before": before}, tmp)
                 os.replace(tmp, resume_dir / f"ckpt_{step:06d}.pt")
                 for old in sorted(resume_dir.glob("ckpt_*.pt"))[:-1]:
                     old.unlink(missing_ok=True)

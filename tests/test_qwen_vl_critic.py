@@ -18,14 +18,24 @@ def qwen_folder(tmp_path_factory):
     return write_tiny_qwen3_vl(tmp_path_factory.mktemp("qwen") / "model")
 
 
-@pytest.mark.parametrize("budget", [None, (32 * 32, 64 * 64)], ids=["qwen3_vl_settings", "downscaled"])
-def test_pixel_values_equal_the_processors_own(budget):
+QWEN2_5_VL_IMAGE_SETTINGS = dict(patch_size=14, temporal_patch_size=2, merge_size=2,
+                                 image_mean=[0.48145466, 0.4578275, 0.40821073],
+                                 image_std=[0.26862954, 0.26130258, 0.27577711],
+                                 size={"shortest_edge": 3136, "longest_edge": 12845056})
+
+
+@pytest.mark.parametrize("settings", ["qwen3_vl", "downscaled", "qwen2_5_vl"])
+def test_pixel_values_equal_the_processors_own(settings):
     """The torch re-implementation gives the processor's pixel values and grid: the Qwen3-VL
-    settings (upscaled to its 65,536-pixel minimum) and a small budget (downscaled, antialiased)."""
+    settings (upscaled to its 65,536-pixel minimum), a small budget (downscaled, antialiased)
+    and the Qwen2.5-VL settings (patch 14, CLIP mean and std)."""
+    from transformers import Qwen2VLImageProcessor
+
     from pipeline.critics.qwen_vl import QwenPixels
 
-    ip = qwen_image_processor() if budget is None else qwen_image_processor(shortest_edge=budget[0],
-                                                                            longest_edge=budget[1])
+    ip = {"qwen3_vl": qwen_image_processor, "downscaled": lambda: qwen_image_processor(shortest_edge=32 * 32,
+                                                                                       longest_edge=64 * 64),
+          "qwen2_5_vl": lambda: Qwen2VLImageProcessor(**QWEN2_5_VL_IMAGE_SETTINGS)}[settings]()
     pixels = QwenPixels(ip)
     for H, W in [(192, 320), (100, 37)]:
         imgs = torch.rand(3, 3, H, W, generator=torch.Generator().manual_seed(H))
@@ -33,7 +43,7 @@ def test_pixel_values_equal_the_processors_own(budget):
         ours, grid = pixels(imgs)
         assert ours.shape == theirs["pixel_values"].shape and torch.equal(grid, theirs["image_grid_thw"])
         assert float((ours - theirs["pixel_values"]).abs().max()) <= 1e-4
-    if budget is None:  # 192x320 is below the minimum: upscaled to multiples of 32 (patch 16 x merge 2)
+    if settings == "qwen3_vl":  # 192x320 is below the minimum: upscaled to multiples of 32 (patch 16 x merge 2)
         assert pixels.target_size(192, 320) == (224, 352)
 
 

@@ -36,11 +36,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import interleaved, peak_memory_mb  # noqa: E402
 
-SVD_SCHEDULER = {"beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear",
-                 "interpolation_type": "linear", "num_train_timesteps": 1000, "prediction_type": "v_prediction",
-                 "sigma_max": 700.0, "sigma_min": 0.002, "steps_offset": 1, "timestep_spacing": "leading",
-                 "timestep_type": "continuous", "use_karras_sigmas": True}
-
 
 def char_clip_tokenizer(folder: Path, max_length: int):
     import string
@@ -61,7 +56,7 @@ def build_ctrl_world(size: str, dtype, device, tmp: Path):
     from diffusers import AutoencoderKLTemporalDecoder, EulerDiscreteScheduler
     from transformers import CLIPTextConfig, CLIPTextModelWithProjection
 
-    from pipeline.world_models.ctrl_world import CtrlWorld, CtrlWorldSpec, CtrlWorldUNet
+    from pipeline.world_models.ctrl_world import SVD_SCHEDULER, CtrlWorld, CtrlWorldSpec, CtrlWorldUNet
 
     if size == "real":  # SVD img2vid's UNet / VAE configs, CLIP ViT-B/32's text tower
         unet = CtrlWorldUNet()

@@ -3,9 +3,6 @@ transformers' own classes, written to a local folder by the test (no hub)."""
 
 from __future__ import annotations
 
-import json
-import string
-
 import numpy as np
 import pytest
 import torch
@@ -17,16 +14,13 @@ POS, NEG = "the car enters the red disc", ["the car drives past the disc", "the 
 
 @pytest.fixture(scope="module")
 def xclip_folder(tmp_path_factory):
-    from transformers import CLIPTokenizer, VideoMAEImageProcessor, XCLIPConfig, XCLIPModel, XCLIPProcessor
+    from transformers import VideoMAEImageProcessor, XCLIPConfig, XCLIPModel, XCLIPProcessor
+
+    from tiny_backends import char_clip_tokenizer
 
     d = tmp_path_factory.mktemp("xclip")
-    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
-    for c in string.ascii_lowercase + string.digits + ".,?!'-":
-        vocab[c] = len(vocab)
-        vocab[c + "</w>"] = len(vocab)
-    (d / "vocab.json").write_text(json.dumps(vocab))
-    (d / "merges.txt").write_text("#version: 0.2\n")
-    tok = CLIPTokenizer(str(d / "vocab.json"), str(d / "merges.txt"), pad_token="<|endoftext|>")
+    tok = char_clip_tokenizer(d)
+    vocab = tok.get_vocab()
     ip = VideoMAEImageProcessor(size={"shortest_edge": 32}, crop_size={"height": 32, "width": 32})
     XCLIPProcessor(image_processor=ip, tokenizer=tok).save_pretrained(d / "model")
     torch.manual_seed(0)

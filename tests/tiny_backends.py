@@ -89,19 +89,14 @@ def write_tiny_qwen3_vl(folder: Path, with_answers: bool = True, seed: int = 0) 
 
 
 # --- Ctrl-World -------------------------------------------------------------------------
-#: SVD's scheduler settings (stabilityai/stable-video-diffusion-img2vid scheduler_config.json)
-SVD_SCHEDULER = {"beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear",
-                 "interpolation_type": "linear", "num_train_timesteps": 1000, "prediction_type": "v_prediction",
-                 "sigma_max": 700.0, "sigma_min": 0.002, "steps_offset": 1, "timestep_spacing": "leading",
-                 "timestep_type": "continuous", "use_karras_sigmas": True}
-
-
 def write_tiny_svd(folder: Path, seed: int = 0) -> Path:
     """An SVD-layout folder (``unet/``, ``vae/``, ``scheduler/``) of tiny randomly initialised
     diffusers models: the VAE keeps SVD's 8x downsampling and 4 latent channels, the UNet its
     block types, 8 input channels and added-time embedding (3 ids)."""
     import torch
     from diffusers import AutoencoderKLTemporalDecoder, EulerDiscreteScheduler, UNetSpatioTemporalConditionModel
+
+    from pipeline.world_models.ctrl_world import SVD_SCHEDULER
 
     folder = Path(folder)
     torch.manual_seed(seed)
@@ -117,14 +112,12 @@ def write_tiny_svd(folder: Path, seed: int = 0) -> Path:
     return folder
 
 
-def write_tiny_clip_text(folder: Path, seed: int = 0) -> Path:
-    """A CLIP text model with projection (projection 16: the Ctrl-World tokens of width 32 repeat
-    it twice, as 512 -> 1024 at real size) and a character-level CLIP tokenizer."""
+def char_clip_tokenizer(folder: Path, max_length: int = 77):
+    """A CLIP BPE tokenizer over single characters (no merges), its files written to ``folder``."""
     import json
     import string
 
-    import torch
-    from transformers import CLIPTextConfig, CLIPTextModelWithProjection, CLIPTokenizer
+    from transformers import CLIPTokenizer
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -134,10 +127,21 @@ def write_tiny_clip_text(folder: Path, seed: int = 0) -> Path:
         vocab[c + "</w>"] = len(vocab)
     (folder / "vocab.json").write_text(json.dumps(vocab))
     (folder / "merges.txt").write_text("#version: 0.2\n")
-    CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), pad_token="<|endoftext|>",
-                  model_max_length=16).save_pretrained(folder)
+    return CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), pad_token="<|endoftext|>",
+                         model_max_length=max_length)
+
+
+def write_tiny_clip_text(folder: Path, seed: int = 0) -> Path:
+    """A CLIP text model with projection (projection 16: the Ctrl-World tokens of width 32 repeat
+    it twice, as 512 -> 1024 at real size) and a character-level CLIP tokenizer."""
+    import torch
+    from transformers import CLIPTextConfig, CLIPTextModelWithProjection
+
+    folder = Path(folder)
+    tok = char_clip_tokenizer(folder, 16)
+    tok.save_pretrained(folder)
     torch.manual_seed(seed)
-    CLIPTextModelWithProjection(CLIPTextConfig(vocab_size=len(vocab), hidden_size=32, intermediate_size=37,
+    CLIPTextModelWithProjection(CLIPTextConfig(vocab_size=len(tok), hidden_size=32, intermediate_size=37,
                                                num_hidden_layers=1, num_attention_heads=2, max_position_embeddings=16,
                                                projection_dim=16)).save_pretrained(folder)
     return folder

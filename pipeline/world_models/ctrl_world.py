@@ -48,6 +48,12 @@ from pipeline.world_models.base import WindowContext, WorldModel
 
 FORMAT = "pipeline.ctrl_world/1"
 
+#: the scheduler of stabilityai/stable-video-diffusion-img2vid (its scheduler_config.json)
+SVD_SCHEDULER = {"beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear",
+                 "interpolation_type": "linear", "num_train_timesteps": 1000, "prediction_type": "v_prediction",
+                 "sigma_max": 700.0, "sigma_min": 0.002, "steps_offset": 1, "timestep_spacing": "leading",
+                 "timestep_type": "continuous", "use_karras_sigmas": True}
+
 
 @dataclass
 class CtrlWorldSpec:

@@ -261,22 +261,13 @@ def write_video(path: Path, real: torch.Tensor, imagined: torch.Tensor, fps: int
 
 
 # --- the loop -----------------------------------------------------------------------------
-def _all_reduce(params) -> None:
-    import torch.distributed as td
-    from torch._utils import _flatten_dense_tensors, _unflatten_dense_tensors
-
-    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
-    flat = _flatten_dense_tensors(grads)
-    td.all_reduce(flat, op=td.ReduceOp.SUM)
-    for p, g in zip(params, _unflatten_dense_tensors(flat, grads)):
-        p.grad = g
-
-
 def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLatents], fc, seed: int, *, dist,
              resume_dir: Path, device: torch.device, tracker=None, video_dir: Path | None = None, fps: int = 5,
              progress: bool = True) -> dict:
     """Fine-tune ``model`` (in place) for ``fc.steps`` steps; returns the metrics and the loss curve."""
     from tqdm.auto import tqdm
+
+    from pipeline.training.finetune import _all_reduce_grads
 
     td = None
     if dist.enabled:
@@ -350,7 +341,7 @@ def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLaten
                 per = model.denoising_loss(lat, pose, _slice(d, rank * b, (rank + 1) * b, device)).float()
             scaler.scale(per.sum() / B).backward()
             if dist.enabled:  # summed before unscaling: every rank sees the same inf/NaN check
-                _all_reduce(params)
+                _all_reduce_grads(params)
             scaler.unscale_(opt)
             torch.nn.utils.clip_grad_norm_(params, fc.grad_clip)
             scaler.step(opt)

@@ -88,15 +88,27 @@ def test_answer_words_must_be_single_tokens(tmp_path, qwen_folder):
 
 @pytest.mark.reliability
 def test_stage_train_critic_qwen_vl(qwen_folder, tmp_path):
-    """``critic=qwen_vl`` through the stage: the card's question and polarity are recorded and
-    ``load_critic`` rebuilds the same critic; bad inputs exit 2 with one line, writing nothing."""
+    """``critic=qwen_vl`` through the stage: bad inputs exit 2 with one line and leave nothing a
+    rerun misreads; then the card's question and polarity are recorded in the same run directory
+    and ``load_critic`` rebuilds the critic."""
     from conftest import run_cli
 
     from pipeline.critics import load_critic
+    from pipeline.rundir import RunDir
 
     d = tmp_path / "run"
-    common = ["run", "stage=train_critic", "critic=qwen_vl", "log.wandb=disabled", "critic.frames=2"]
-    proc = run_cli(*common, f"run_dir={d}", f"critic.model={qwen_folder}", "dataset.card=block_stack")
+    common = ["run", "stage=train_critic", "critic=qwen_vl", "log.wandb=disabled", "critic.frames=2", f"run_dir={d}"]
+    no_answers = write_tiny_qwen3_vl(tmp_path / "noans", with_answers=False)
+    cases = [
+        ([f"critic.model={no_answers}", "dataset.card=block_stack"], "'Yes' is not a single token"),
+        ([f"critic.model={qwen_folder}", "dataset.card=naughty_dubins"], "has no failure.prompt"),
+    ]
+    for args, msg in cases:
+        bad = run_cli(*common, *args)
+        lines = bad.stderr.strip().splitlines()
+        assert bad.returncode == 2 and len(lines) == 1 and msg in lines[0], bad.stderr[-2000:]
+        assert not (d / "train_critic").exists() and RunDir(d).manifest("train_critic") is None
+    proc = run_cli(*common, f"critic.model={qwen_folder}", "dataset.card=block_stack")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "nothing to train" in proc.stdout
     ckpt = torch.load(d / "train_critic" / "critic.pt", weights_only=False)
@@ -106,14 +118,3 @@ def test_stage_train_critic_qwen_vl(qwen_folder, tmp_path):
     assert critic.name == "qwen_vl" and critic.views == VIEWS
     with torch.no_grad():
         assert critic.score(torch.rand(1, 3, 4, 3, 32, 32)).shape == (1,)
-
-    no_answers = write_tiny_qwen3_vl(tmp_path / "noans", with_answers=False)
-    cases = [
-        ([f"critic.model={no_answers}", "dataset.card=block_stack"], "'Yes' is not a single token"),
-        ([f"critic.model={qwen_folder}", "dataset.card=naughty_dubins"], "has no failure.prompt"),
-    ]
-    for i, (args, msg) in enumerate(cases):
-        bad = run_cli(*common, f"run_dir={tmp_path / f'bad{i}'}", *args)
-        lines = bad.stderr.strip().splitlines()
-        assert bad.returncode == 2 and len(lines) == 1 and msg in lines[0], bad.stderr[-2000:]
-        assert not (tmp_path / f"bad{i}" / "train_critic" / "critic.pt").exists()

@@ -76,6 +76,23 @@ def test_score_backward_polarity_and_prompt(qwen_folder):
         critic.score(video[:, :1])
 
 
+def test_qwen2_5_vl_scores_and_backpropagates_through_the_same_code(tmp_path):
+    """Qwen2.5-VL (patch 14, CLIP normalisation, windowed vision attention) through the same critic."""
+    from tiny_backends import write_tiny_qwen2_5_vl
+
+    from pipeline.critics.qwen_vl import QwenVLCritic
+
+    folder = write_tiny_qwen2_5_vl(tmp_path / "qwen25")
+    critic = QwenVLCritic.from_pretrained(str(folder), PROMPT, "yes", VIEWS, frames=2)
+    assert critic.model.config.model_type == "qwen2_5_vl" and critic.pixels.patch == 14
+    video = torch.rand(2, 3, 5, 3, 32, 48, generator=torch.Generator().manual_seed(4)).requires_grad_(True)
+    s = critic.score(video)
+    (g,) = torch.autograd.grad(s.sum(), video)
+    assert torch.isfinite(s).all() and torch.isfinite(g).all() and float(g.abs().sum()) > 0
+    with torch.no_grad():
+        torch.testing.assert_close(s.detach(), critic.log_odds(video))  # failure answer "yes": the log-odds itself
+
+
 def test_answer_words_must_be_single_tokens(tmp_path, qwen_folder):
     from pipeline.critics.qwen_vl import QwenVLCritic
 

@@ -88,6 +88,36 @@ def write_tiny_qwen3_vl(folder: Path, with_answers: bool = True, seed: int = 0) 
     return folder
 
 
+def write_tiny_qwen2_5_vl(folder: Path, seed: int = 0) -> Path:
+    """A tiny Qwen2.5-VL (patch 14, CLIP mean/std, windowed vision attention) with the same tokenizer."""
+    import torch
+    from transformers import (Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, Qwen2_5_VLProcessor,
+                              Qwen2VLImageProcessor)
+    from transformers.models.qwen2_vl.video_processing_qwen2_vl import Qwen2VLVideoProcessor
+
+    folder = Path(folder)
+    tok = qwen_tokenizer(True)
+    ip = Qwen2VLImageProcessor(patch_size=14, temporal_patch_size=2, merge_size=2,
+                               image_mean=[0.48145466, 0.4578275, 0.40821073],
+                               image_std=[0.26862954, 0.26130258, 0.27577711],
+                               size={"shortest_edge": 28 * 28, "longest_edge": 56 * 56})
+    Qwen2_5_VLProcessor(image_processor=ip, tokenizer=tok, video_processor=Qwen2VLVideoProcessor(),
+                        chat_template=QWEN_CHAT_TEMPLATE).save_pretrained(folder)
+    ids = {t: tok.convert_tokens_to_ids(t) for t in QWEN_SPECIAL}
+    cfg = Qwen2_5_VLConfig(
+        text_config={"vocab_size": len(tok), "hidden_size": 64, "intermediate_size": 96, "num_hidden_layers": 2,
+                     "num_attention_heads": 4, "num_key_value_heads": 2, "max_position_embeddings": 4096,
+                     "rope_parameters": {"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [2, 3, 3]}},
+        vision_config={"depth": 2, "hidden_size": 32, "intermediate_size": 48, "num_heads": 2, "patch_size": 14,
+                       "spatial_merge_size": 2, "temporal_patch_size": 2, "out_hidden_size": 64, "window_size": 56,
+                       "fullatt_block_indexes": [1]},
+        image_token_id=ids["<|image_pad|>"], video_token_id=ids["<|video_pad|>"],
+        vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"])
+    torch.manual_seed(seed)
+    Qwen2_5_VLForConditionalGeneration(cfg).save_pretrained(folder)
+    return folder
+
+
 # --- Ctrl-World -------------------------------------------------------------------------
 def write_tiny_svd(folder: Path, seed: int = 0) -> Path:
     """An SVD-layout folder (``unet/``, ``vae/``, ``scheduler/``) of tiny randomly initialised

@@ -61,6 +61,8 @@ def load_episode_views(root, cameras: list[str], pose_keys: list[str], ranges: l
     hf, table = _table(ds)
     index = _column(table, "index").astype(np.int64)
     row_of = {int(i): r for r, i in enumerate(index)}
+    poses_all = np.concatenate([_column(table, k).astype(np.float32).reshape(table.num_rows, -1)
+                                for k in pose_keys], axis=1)
     out = []
     for ep, a, b in ranges:
         sel = np.array([row_of[int(i)] for i in range(int(a), int(b), max(1, int(subsample)))], dtype=np.int64)
@@ -68,7 +70,5 @@ def load_episode_views(root, cameras: list[str], pose_keys: list[str], ranges: l
         sizes = {v.shape[1:3] for v in views}
         if len(sizes) != 1:
             raise ValueError(f"episode {ep}: the cameras have different image sizes {sorted(sizes)}")
-        poses = np.concatenate([_column(table, k).astype(np.float32).reshape(table.num_rows, -1)[sel]
-                                for k in pose_keys], axis=1)
-        out.append(EpisodeViews(int(ep), np.stack(views, axis=1), poses))
+        out.append(EpisodeViews(int(ep), np.stack(views, axis=1), poses_all[sel]))
     return out

@@ -35,7 +35,7 @@ class MultiViewEpisodes:
 
     def load(self, eps: list[int]) -> list[EpisodeViews]:
         need = [e for e in eps if e not in self._cache]
-        if need:
+        if need:  # keep only this request's episodes (a chunk at a time); a request within it reads nothing
             self._cache = {e: self._cache[e] for e in eps if e in self._cache}
             rows = self.episodes.iloc[need]
             got = load_episode_views(self.root, list(self.card.cameras), list(self.card.action_keys),

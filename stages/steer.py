@@ -86,6 +86,9 @@ def run(cfg, ctx) -> dict:
             write_side_by_side(path, model, frames, e, res, i, fps=fps)
     threshold = float(card.failure.threshold)
     critic.threshold = threshold
+    if model.name == "ctrl_world" and st.name == "stressdream" and dist.is_main:
+        print("[steer] note: steering=stressdream holds the paper's Dubins hyperparameters; its Ctrl-World preset "
+              "is steering=stressdream_ctrl_world (beta 100, k 240, 1,000 permutations)")
     settings = settings_for(st, st.method, cfg.seed)
     steerer = Steerer(model, critic, settings, spec=card.failure)
     order = list(range(num_episodes))

@@ -188,7 +188,10 @@ def _prepare_ctrl_world(cfg, ctx) -> dict:
         train_i, held_i = split_episodes(len(eps), fc.holdout_fraction, cfg.seed) if len(eps) > 1 else ([0], [])
         train_eps, held_eps = [eps[i] for i in train_i], [eps[i] for i in held_i]
         eval_eps = held_eps[:fc.eval_episodes]
-        before_err = T.nominal_frame_errors(model, eval_eps, fc.eval_frames, cfg.seed)[0] if dist.is_main else []
+        real = T.recorded_videos(model, info["root"], card, episodes, [e.episode_index for e in eval_eps]) \
+            if dist.is_main else {}
+        before_err = T.nominal_frame_errors(model, eval_eps, fc.eval_frames, cfg.seed, real_videos=real)[0] \
+            if dist.is_main else []
         tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"world_model": wm, "seed": cfg.seed}) \
             if dist.is_main else None
         video_dir = ctx.out / "videos"
@@ -197,12 +200,12 @@ def _prepare_ctrl_world(cfg, ctx) -> dict:
         try:
             info_ft = T.finetune(model, train_eps, held_eps, fc, cfg.seed, dist=dist, resume_dir=ctx.resume_dir,
                                  device=dev, tracker=tracker, video_dir=video_dir,
-                                 fps=int(card.world_model_fps or card.fps))
+                                 fps=int(card.world_model_fps or card.fps), real_videos=real)
         except ValueError as e:
             raise UserError(f"world_model=ctrl_world fine-tuning: {e}") from None
         if not dist.is_main:
             return {}
-        after_err, vids = T.nominal_frame_errors(model, eval_eps, fc.eval_frames, cfg.seed)
+        after_err, vids = T.nominal_frame_errors(model, eval_eps, fc.eval_frames, cfg.seed, real_videos=real)
         if vids:
             T.write_video(video_dir / "final.mp4", *vids[0], fps=int(card.world_model_fps or card.fps))
         torch.save(T.merged_state_dict(model), ctx.out / "ctrl_world.pt")

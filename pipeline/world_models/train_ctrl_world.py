@@ -23,8 +23,8 @@
   autocast on a GPU (or fp16 with loss scaling), fp32 weights, gradient checkpointing.
 - **Checkpoints** with resume under the stage's resume folder; held-out evaluation before and
   after (denoising loss on held-out windows with fixed draws; per-frame error of nominal
-  imaginations against the recorded frames); an mp4 of a held-out nominal imagination every
-  ``video_every`` steps (logged to wandb).
+  imaginations against the recorded frames, :func:`recorded_videos`); an mp4 of a held-out
+  nominal imagination every ``video_every`` steps (logged to wandb).
 """
 
 from __future__ import annotations
@@ -218,10 +218,12 @@ def heldout_loss(model, episodes, picks: np.ndarray, d: dict, device, batch: int
 
 
 @torch.no_grad()
-def nominal_frame_errors(model, episodes, frames: int, seed: int, steps: int | None = None) -> tuple[list[float], list]:
+def nominal_frame_errors(model, episodes, frames: int, seed: int, steps: int | None = None,
+                         real_videos: dict | None = None) -> tuple[list[float], list]:
     """Per-frame MSE (pixels in [0, 1]) of the nominal imagination of each episode's first
-    ``frames`` frames against its recorded (decoded-from-latent) frames, averaged over episodes;
-    and the imagined videos."""
+    ``frames`` frames against its recorded frames (``real_videos[episode_index]``: ``(V, n, 3, H, W)``
+    at the model's size; without them, the VAE's reconstructions of the recorded frames), averaged
+    over episodes; and the (recorded, imagined) videos."""
     from pipeline.steering.episodes import episode_seed
     from pipeline.steering.steerer import initial_noise
     from pipeline.world_models.base import windows_needed
@@ -238,13 +240,30 @@ def nominal_frame_errors(model, episodes, frames: int, seed: int, steps: int | N
         acts = e.poses[1:n + 1][None].to(dev)
         lat = model.imagine(hist, acts, noise, steps)
         imagined = model.decode(lat)[0]  # (V, n, 3, H, W)
-        real = model.decode(e.latents[1:n + 1][None].to(dev))[0]
+        if real_videos is not None and e.episode_index in real_videos:
+            real = real_videos[e.episode_index][:, 1:n + 1].to(dev).float()
+        else:
+            real = model.decode(e.latents[1:n + 1][None].to(dev))[0]
         errs.append(((imagined - real) ** 2).mean(dim=(0, 2, 3, 4)).cpu().numpy())
         videos.append((real.cpu(), imagined.cpu()))
     if not errs:
         return [], videos
     L = min(len(x) for x in errs)
     return [float(v) for v in np.mean([x[:L] for x in errs], axis=0)], videos
+
+
+def recorded_videos(model, root, card, episodes, ids) -> dict[int, torch.Tensor]:
+    """The recorded frames of the episodes ``ids`` (rows of the ingest manifest) at the world
+    model's rate and size: ``{episode_index: (V, n, 3, H, W)}`` in [0, 1]."""
+    from pipeline.data.views import load_episode_views
+    from pipeline.world_models.ctrl_world import resize_views
+
+    rows = episodes[episodes["episode_index"].isin(list(ids))]
+    got = load_episode_views(root, list(card.cameras), list(card.action_keys),
+                             list(zip(rows["episode_index"], rows["dataset_from_index"], rows["dataset_to_index"])),
+                             card.subsample)
+    return {ev.episode_index: resize_views(torch.from_numpy(np.ascontiguousarray(ev.video)).permute(1, 0, 4, 2, 3)
+                                           .float() / 255.0, model.spec.height, model.spec.width) for ev in got}
 
 
 def write_video(path: Path, real: torch.Tensor, imagined: torch.Tensor, fps: int) -> None:
@@ -263,7 +282,7 @@ def write_video(path: Path, real: torch.Tensor, imagined: torch.Tensor, fps: int
 # --- the loop -----------------------------------------------------------------------------
 def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLatents], fc, seed: int, *, dist,
              resume_dir: Path, device: torch.device, tracker=None, video_dir: Path | None = None, fps: int = 5,
-             progress: bool = True) -> dict:
+             progress: bool = True, real_videos: dict | None = None) -> dict:
     """Fine-tune ``model`` (in place) for ``fc.steps`` steps; returns the metrics and the loss curve."""
     from tqdm.auto import tqdm
 
@@ -358,7 +377,7 @@ def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLaten
                 tracker.log({"train_world_model/loss": loss}, step=step)
             if video_dir is not None and dist.is_main and fc.video_every and step % fc.video_every == 0 and held_eps:
                 model.eval()
-                _, vids = nominal_frame_errors(model, held_eps[:1], fc.eval_frames, seed)
+                _, vids = nominal_frame_errors(model, held_eps[:1], fc.eval_frames, seed, real_videos=real_videos)
                 model.train()
                 if vids:
                     p = Path(video_dir) / f"step_{step:06d}.mp4"

@@ -132,7 +132,11 @@ class CtrlWorldUNet(UNetSpatioTemporalConditionModel):
                       image_only_indicator=indicator, **kw)
         h = self.conv_out(self.conv_act(self.conv_norm_out(h)))
         out = h.reshape(B, Fr, *h.shape[1:])
-        return (out,) if not return_dict else type("Out", (), {"sample": out})()
+        if not return_dict:
+            return (out,)
+        from diffusers.models.unets.unet_spatio_temporal_condition import UNetSpatioTemporalConditionOutput
+
+        return UNetSpatioTemporalConditionOutput(sample=out)
 
 
 class ActionEncoder(torch.nn.Module):

@@ -25,3 +25,11 @@ def configs_dir() -> Path:
 
 def data_cards_dir() -> Path:
     return _find("data_cards")
+
+
+def local_or_hub(name: str | None) -> str | None:
+    """A model given as a path (made absolute, ``~`` expanded) or as a hub id (left as it is)."""
+    if name is None:
+        return None
+    p = Path(name).expanduser()
+    return str(p.resolve()) if p.exists() else str(name)

@@ -95,15 +95,15 @@ def _reconstructions(wm_dir, images, size: int):
 def _prepare_xclip(c, ctx) -> dict:
     """``critic=xclip``: load the model once (a bad path fails here, before any steering) and
     write ``critic.pt`` = ``{"format": "pipeline.xclip_critic/1", "model", "positive", "negatives", "scale"}``."""
-    from pathlib import Path
 
     from pipeline.critics import CHECKPOINT
     from pipeline.critics.xclip import FORMAT, XClipCritic
+    from pipeline.resources import local_or_hub
     from pipeline.errors import UserError
     from pipeline.rundir import atomic_write_json
     from pipeline.training.checkpoint import save_state
 
-    model = str(Path(c.model).expanduser().resolve()) if Path(c.model).expanduser().exists() else c.model
+    model = local_or_hub(c.model)
     try:
         critic = XClipCritic.from_pretrained(model, c.positive, list(c.negatives), scale=c.scale)
     except (OSError, ValueError) as e:
@@ -123,10 +123,10 @@ def _prepare_qwen_vl(cfg, ctx) -> dict:
     """``critic=qwen_vl``: load the model once (a bad path, a card without a question or an
     answer word that is not one token fails here, before any steering) and write ``critic.pt``
     = ``{"format": "pipeline.qwen_vl_critic/1", "model", "prompt", "failure_answer", "views", ...}``."""
-    from pathlib import Path
 
     from pipeline.critics import CHECKPOINT
     from pipeline.critics.qwen_vl import QwenVLCritic
+    from pipeline.resources import local_or_hub
     from pipeline.data.cards import load_card
     from pipeline.errors import UserError
     from pipeline.rundir import atomic_write_json
@@ -145,7 +145,7 @@ def _prepare_qwen_vl(cfg, ctx) -> dict:
     if len(views) != len(card.cameras):
         raise UserError(f"critic.views has {len(views)} names, data card '{card.name}' has {len(card.cameras)} cameras; "
                         "give one name per camera (or none, for the card's own)")
-    model = str(Path(c.model).expanduser().resolve()) if Path(c.model).expanduser().exists() else c.model
+    model = local_or_hub(c.model)
     try:
         critic = QwenVLCritic.from_pretrained(model, f.prompt, f.failure_answer, views, dtype=c.dtype, frames=c.frames,
                                               yes_token=c.yes_token, no_token=c.no_token, scale=c.scale,

@@ -127,6 +127,7 @@ def _prepare_ctrl_world(cfg, ctx) -> dict:
     ``model.pt`` = ``{"format": "pipeline.ctrl_world/1", "spec", "checkpoint", "svd_model",
     "clip_model"}`` (where the weights are: the fine-tuned ``ctrl_world.pt`` next to it, or the
     given checkpoint)."""
+    import dataclasses
     import json
     from pathlib import Path
 
@@ -137,6 +138,7 @@ def _prepare_ctrl_world(cfg, ctx) -> dict:
     from pipeline.data.views import pose_percentiles
     from pipeline.distributed import device
     from pipeline.errors import UserError
+    from pipeline.resources import local_or_hub
     from pipeline.rundir import atomic_write_json, write_parquet
     from pipeline.training.checkpoint import save_state
     from pipeline.training.tracking import Tracker
@@ -150,24 +152,17 @@ def _prepare_ctrl_world(cfg, ctx) -> dict:
     card = load_card(cfg.dataset.card)
     info = json.loads((ctx.inputs["ingest"] / "dataset.json").read_text())
 
-    def local(p):
-        if p is None:
-            return None
-        q = Path(p).expanduser()
-        return str(q.resolve()) if q.exists() else str(p)
-
-    ckpt = local(wm.checkpoint)
+    ckpt = local_or_hub(wm.checkpoint)
     if ckpt is not None and not Path(ckpt).is_file():
         raise UserError(f"world_model.checkpoint={wm.checkpoint} is not a file; give the path of checkpoint-10000.pt")
     lo, hi = pose_percentiles(info["root"], list(card.action_keys))
-    spec = CtrlWorldSpec(height=wm.height, width=wm.width, views=len(card.cameras), frames=wm.window,
-                         action_dim=len(lo), action_hidden=wm.action_hidden, sampling_steps=wm.sampling_steps,
-                         guidance_min=wm.guidance_min, guidance_max=wm.guidance_max, fps=wm.fps,
-                         motion_bucket_id=wm.motion_bucket_id, noise_aug_strength=wm.noise_aug_strength,
-                         decode_chunk=wm.decode_chunk, task=card.task, action_low=[float(v) for v in lo],
+    # the config's fields of the same name (sizes, sampling, guidance, added-time ids), then the data's
+    same = {f.name for f in dataclasses.fields(CtrlWorldSpec)} & {f.name for f in dataclasses.fields(wm)}
+    spec = CtrlWorldSpec(**{k: getattr(wm, k) for k in same}, views=len(card.cameras), frames=wm.window,
+                         action_dim=len(lo), task=card.task, action_low=[float(v) for v in lo],
                          action_high=[float(v) for v in hi])
     try:
-        model = CtrlWorld.from_pretrained(spec, local(wm.svd_model), local(wm.clip_model), ckpt)
+        model = CtrlWorld.from_pretrained(spec, local_or_hub(wm.svd_model), local_or_hub(wm.clip_model), ckpt)
     except ValueError as e:
         raise UserError(f"world_model=ctrl_world: {str(e).splitlines()[0][:400]}; use the checkpoint that matches "
                         "the SVD folder (or world_model.checkpoint=null to start from SVD)") from None

@@ -53,22 +53,26 @@ def pose_percentiles(root, keys: list[str], low: float = 1.0, high: float = 99.0
     return np.percentile(poses, low, axis=0), np.percentile(poses, high, axis=0)
 
 
-def load_episode_views(root, cameras: list[str], pose_keys: list[str], ranges: list[tuple[int, int, int]],
-                       subsample: int = 1) -> list[EpisodeViews]:
-    """Episodes given as ``(episode_index, dataset_from_index, dataset_to_index)``: every
-    ``subsample``-th frame of each camera (in ``cameras`` order) and its pose."""
+def iter_episode_views(root, cameras: list[str], pose_keys: list[str], ranges, subsample: int = 1):
+    """Episodes given as ``(episode_index, dataset_from_index, dataset_to_index)``, one
+    :class:`EpisodeViews` at a time (the dataset opened once): every ``subsample``-th frame of
+    each camera (in ``cameras`` order) and its pose."""
     ds = _open(root)
     hf, table = _table(ds)
     index = _column(table, "index").astype(np.int64)
     row_of = {int(i): r for r, i in enumerate(index)}
     poses_all = np.concatenate([_column(table, k).astype(np.float32).reshape(table.num_rows, -1)
                                 for k in pose_keys], axis=1)
-    out = []
     for ep, a, b in ranges:
         sel = np.array([row_of[int(i)] for i in range(int(a), int(b), max(1, int(subsample)))], dtype=np.int64)
         views = [_images(hf, table, cam, sel, None, 4096, ds) for cam in cameras]
         sizes = {v.shape[1:3] for v in views}
         if len(sizes) != 1:
             raise ValueError(f"episode {ep}: the cameras have different image sizes {sorted(sizes)}")
-        out.append(EpisodeViews(int(ep), np.stack(views, axis=1), poses_all[sel]))
-    return out
+        yield EpisodeViews(int(ep), np.stack(views, axis=1), poses_all[sel])
+
+
+def load_episode_views(root, cameras: list[str], pose_keys: list[str], ranges: list[tuple[int, int, int]],
+                       subsample: int = 1) -> list[EpisodeViews]:
+    """:func:`iter_episode_views` as a list (a few episodes: they are all in memory)."""
+    return list(iter_episode_views(root, cameras, pose_keys, ranges, subsample))

@@ -87,14 +87,15 @@ def encode_episodes(model, root, card, episodes, chunk_frames: int = 16, progres
     """Latents of every frame of ``episodes`` (rows of the ingest manifest) at the world model's rate."""
     from tqdm.auto import tqdm
 
-    from pipeline.data.views import load_episode_views
+    from pipeline.data.views import iter_episode_views
     from pipeline.world_models.ctrl_world import resize_views
 
     dev = next(model.parameters()).device
     out = []
     rows = list(zip(episodes["episode_index"], episodes["dataset_from_index"], episodes["dataset_to_index"]))
-    for r in tqdm(rows, desc="ctrl_world latents", unit="episode", leave=False, disable=not progress):
-        ev = load_episode_views(root, list(card.cameras), list(card.action_keys), [r], card.subsample)[0]
+    views = iter_episode_views(root, list(card.cameras), list(card.action_keys), rows, card.subsample)
+    for ev in tqdm(views, total=len(rows), desc="ctrl_world latents", unit="episode", leave=False,
+                   disable=not progress):
         video = torch.from_numpy(np.ascontiguousarray(ev.video)).permute(1, 0, 4, 2, 3)  # (V, n, 3, H, W) uint8
         parts = []
         for a in range(0, video.shape[1], chunk_frames):

@@ -139,6 +139,8 @@ class WorldModelTrainConfig:
         ema: EMA decay of the denoiser weights used for sampling.
         checkpoint_every: steps between resumable checkpoints.
         holdout_fraction: episodes of ``wm_train`` held out for the metrics.
+        spread_windows: training windows the sampler's spread gains are fitted on
+            (``world_model.spread_correction``).
     """
 
     vae_steps: int = 3000
@@ -154,8 +156,10 @@ class WorldModelTrainConfig:
     ema: float = 0.995
     checkpoint_every: int = 200
     holdout_fraction: float = 0.05
+    spread_windows: int = 256
 
     def __post_init__(self) -> None:
+        _check(self.spread_windows >= 1, f"world_model.train.spread_windows must be >= 1, got {self.spread_windows}")
         for k in ("vae_steps", "reader_steps", "mean_steps", "denoiser_steps"):
             _check(getattr(self, k) >= 0, f"world_model.train.{k} must be >= 0, got {getattr(self, k)}")
         for k in ("batch_size", "denoiser_batch_size", "checkpoint_every"):
@@ -210,6 +214,9 @@ class TinyLatentDiffusionConfig(WorldModelConfig):
             default: fast on a CPU) or ``unet`` (widths ``denoiser_hidden``, the paper's table).
         mean_head: a deterministic head regresses each window's conditional mean change and
             the diffusion models the residual around it (scaled to unit variance).
+        spread_correction: after training, fit the gain that restores the spread of the converged
+            ODE to the ``sampling_steps``-step Euler sampler (5-step Euler keeps about half of it)
+            and apply it to every sample, around the first clean estimate; false: the raw sampler.
     """
 
     image_size: Optional[int] = 32
@@ -221,6 +228,7 @@ class TinyLatentDiffusionConfig(WorldModelConfig):
     denoiser_blocks: int = 3
     sampling_steps: int = 5
     mean_head: bool = True
+    spread_correction: bool = True
     sigma_min: float = 0.002
     sigma_max: float = 80.0
     rho: float = 7.0

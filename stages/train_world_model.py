@@ -7,8 +7,9 @@ and writes:
 - ``model.pt``: ``{"format": "pipeline.tiny_latent_diffusion/1", "spec": {...},
   "state_dict": {...}}``; load it with ``pipeline.world_models.load_world_model(path)``.
 - ``metrics.json``: ``noise_dim``, ``window_position_error`` (with the copy-the-last-frame
-  baseline and the 20-step open-loop error), ``coverage_ratio``, ``fail_prob_corr``,
-  ``wall_time_s`` and the details behind them.
+  baseline and the 20-step open-loop error), ``coverage_ratio`` (and, with the spread
+  correction, ``coverage_ratio_uncorrected`` of the raw Euler sampler and ``spread_gain``),
+  ``fail_prob_corr``, ``wall_time_s`` and the details behind them.
 - ``train_log.parquet``: the loss curves (step, name, value).
 - ``samples.png``: held-out episodes, recorded frames (first row of each block) above
   three imaginations of the same actions from the same first frame, one column per window.
@@ -60,6 +61,7 @@ def run(cfg, ctx) -> dict:
         denoiser_arch=wm.denoiser_arch, denoiser_hidden=list(wm.denoiser_hidden), denoiser_width=wm.denoiser_width,
         denoiser_blocks=wm.denoiser_blocks, sampling_steps=wm.sampling_steps, sigma_min=wm.sigma_min,
         sigma_max=wm.sigma_max, rho=wm.rho, bound=cfg.sim.bound, mean_head=wm.mean_head,
+        spread_correction=wm.spread_correction,
     )
     torch.manual_seed(cfg.seed)
     model = TinyLatentDiffusion(spec)
@@ -87,6 +89,14 @@ def run(cfg, ctx) -> dict:
     metrics.update(M.position_errors(model, frames, held_eps, cfg.sim, cfg.seed, open_loop=ev.open_loop))
     metrics.update(M.coverage(model, frames, held_eps, cfg.sim, cfg.seed, pairs=ev.coverage_pairs,
                               samples=ev.coverage_samples))
+    metrics["spread_gain"] = model.spread_gain()
+    if model.spread_correction:  # the same windows and noises through the raw Euler sampler, beside it
+        model.spread_correction = False
+        raw = M.coverage(model, frames, held_eps, cfg.sim, cfg.seed, pairs=ev.coverage_pairs,
+                         samples=ev.coverage_samples)
+        model.spread_correction = True
+        metrics.update({f"{k}_uncorrected": raw.get(k) for k in ("coverage_ratio", "heading_std_model",
+                                                                  "position_std_model")})
     det = load_frames(sim_dir / "detection_eval", size=wm.image_size)
     gt = pd.read_parquet(sim_dir / "ground_truth" / "detection.parquet").sort_values("episode_index")
     metrics.update(M.failure_probability(model, det, gt["p_fail"].to_numpy(), cfg.sim, cfg.seed,

@@ -27,6 +27,8 @@ def _model(window: int = 3) -> TinyLatentDiffusion:
                                      vae_base_channels=8))
     torch.nn.init.normal_(m.denoiser.out.weight, std=0.2)
     m.delta_scale.fill_(0.5)
+    m.spread_gains.fill_(1.6)  # every sampler path (exact, approx, guidance) applies the spread gain
+    m.spread_correction = True
     with torch.no_grad():  # a random decoder is nearly constant: make frames depend on the latents
         for mod in m.vae.dec.modules():
             if isinstance(mod, (torch.nn.Conv2d, torch.nn.ConvTranspose2d)):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.world_models import WindowContext, episode_windows, load_world_model, windows_needed
+from pipeline.world_models import WindowContext, WorldModel, episode_windows, load_world_model, windows_needed
 from pipeline.world_models.edm import karras_sigmas
 from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
 
@@ -24,6 +24,8 @@ def _model(arch: str = "mlp", seed: int = 0, size: int = 32, window: int = 3,
     torch.nn.init.normal_(m.denoiser.out.weight, std=0.2)
     m.delta_scale.fill_(0.5)
     m.residual_scale.fill_(0.7)
+    m.spread_gains.copy_(torch.linspace(1.9, 1.1, len(m.spread_gains)))
+    m.spread_correction = True
     return m.eval()
 
 
@@ -69,8 +71,12 @@ def test_sampler_is_the_composition_of_its_euler_steps(mean_head):
     sig = m.sigmas(7).tolist()
     x = noise * sig[0]
     with torch.no_grad():
+        first = m.denoise(x, torch.tensor(sig[0]), ctx)
         for s, s_next in zip(sig[:-1], sig[1:]):
             x = m.euler_step(x, s, s_next, ctx)
+        g = m.spread_gain(7)
+        assert 1.1 < g < 1.9
+        x = first + g * (x - first)  # the spread correction around the first clean estimate
     assert torch.allclose(m.to_latents(x, ctx), m.sample(noise, ctx, steps=7), atol=1e-6)
     # the number of steps matters
     assert (m.sample(noise, ctx, steps=2) - m.sample(noise, ctx, steps=7)).abs().max() > 1e-4
@@ -198,3 +204,79 @@ def test_checkpoints_from_before_the_mean_head_still_load():
     ctx = _ctx(m)
     noise = torch.randn(2, *m.noise_shape(ctx), generator=torch.Generator().manual_seed(2))
     assert again.mean_net is None and torch.equal(again.sample(noise, ctx), m.sample(noise, ctx))
+
+
+class _Gaussian(WorldModel):
+    """x0 ~ N(mu, s^2 I) given the context, with its exact denoiser (the posterior mean)."""
+
+    window = 1
+
+    def __init__(self, s: float):
+        super().__init__()
+        self.s = s
+
+    def noise_shape(self, context=None):
+        return (64,)
+
+    def sigmas(self, steps=None):
+        return karras_sigmas(steps or 5, 0.002, 80.0, 7.0)
+
+    def denoise(self, x, sigma, context):
+        mu = context.history[:, -1]
+        s2, v = self.s**2, sigma.reshape(-1, 1) ** 2
+        return (s2 * x + v * mu) / (s2 + v)
+
+    def to_latents(self, x0, context):
+        return x0[:, None]
+
+    def encode(self, video):
+        raise NotImplementedError
+
+    def decode(self, latents):
+        raise NotImplementedError
+
+
+@pytest.mark.parametrize("s", [0.3, 1.0, 3.0])
+def test_five_step_euler_halves_the_spread_and_the_fitted_gain_restores_it(s):
+    """With the exact denoiser of a Gaussian, 5-step Euler from sigma 80 keeps about half of the
+    spread whatever its scale; the gain fitted against the converged ODE brings back s, and the
+    samples stay centred on the conditional mean."""
+    from pipeline.world_models.tiny import SPREAD_STEPS, fit_spread_gains
+
+    m = _Gaussian(s)
+    g = torch.Generator().manual_seed(0)
+    mu = torch.randn(4096, 1, 64, generator=g) * 5
+    ctx = WindowContext(history=mu, actions=torch.zeros(4096, 1, 1))
+    noise = torch.randn(4096, 64, generator=g)
+    raw = m.sample_x0(noise, ctx, 5) - mu[:, 0]
+    assert 0.4 * s < float(raw.std()) < 0.65 * s
+    gains = fit_spread_gains(m, ctx, torch.Generator().manual_seed(1))
+    gain5 = float(gains[SPREAD_STEPS.index(5)])
+    assert bool((gains > 1).all()) and float(gains[-1]) < 1.1  # every few-step count shrinks; 50 nearly not
+    m.spread_gain = lambda steps=None: gain5
+    fixed = m.sample_x0(noise, ctx, 5) - mu[:, 0]
+    assert float(fixed.std()) == pytest.approx(s, rel=0.03)
+    assert float(fixed.mean(0).abs().max()) < 0.1 * s
+
+
+def test_spread_gain_lookup_and_checkpoint_round_trip():
+    from pipeline.world_models.tiny import SPREAD_REFERENCE_STEPS, SPREAD_STEPS
+
+    m = _model()
+    gains = m.spread_gains.tolist()
+    assert m.spread_gain(5) == pytest.approx(gains[SPREAD_STEPS.index(5)])
+    assert gains[SPREAD_STEPS.index(5)] < m.spread_gain(4) < gains[SPREAD_STEPS.index(3)]  # between its neighbours
+    assert m.spread_gain(1) == 1.0 and m.spread_gain(2) == 1.0 and m.spread_gain(SPREAD_REFERENCE_STEPS) == 1.0
+    m.spread_correction = False
+    assert m.spread_gain(5) == 1.0
+    m.spread_correction = True
+    back = TinyLatentDiffusion.from_checkpoint(m.checkpoint())
+    assert back.spread_correction and torch.equal(back.spread_gains, m.spread_gains)
+    ctx = _ctx(m)
+    noise = torch.randn(2, *m.noise_shape(ctx), generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(back.sample(noise, ctx), m.sample(noise, ctx))
+    # a checkpoint from before the spread gains loads with the correction off
+    old = m.checkpoint()
+    del old["state_dict"]["spread_gains"]
+    old["spec"].pop("spread_correction")
+    assert TinyLatentDiffusion.from_checkpoint(old).spread_gain(5) == 1.0

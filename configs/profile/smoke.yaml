@@ -18,6 +18,7 @@ world_model:
     batch_size: 32
     denoiser_batch_size: 32
     checkpoint_every: 10
+    spread_windows: 32
   eval:
     coverage_pairs: 4
     coverage_samples: 8

@@ -188,9 +188,11 @@ class Steerer:
         if mode == "exact":
             sig = m.sigmas(steps).tolist()
             x = m.initial_x(eps)
+            first = None
             for a, b in zip(sig[:-1], sig[1:]):
-                x = checkpoint(m.euler_step, x, a, b, ctx, use_reentrant=False)
-            return m.to_latents(x, ctx), None
+                x, est = checkpoint(m.euler_step, x, a, b, ctx, True, use_reentrant=False)
+                first = est if first is None else first
+            return m.to_latents(m.finish_x0(x, first, steps), ctx), None
         with torch.no_grad():
             ctx_ng = m.context(history.detach(), acts)
             x0 = m.sample_x0(eps.detach(), ctx_ng, steps)
@@ -423,10 +425,12 @@ class Steerer:
             ctx = m.context(history, acts[:, k * H:(k + 1) * H])
             active = (lengths > k * H).float().view(-1, *[1] * (eps0.dim() - 2))
             x = m.initial_x(eps0[:, k])
+            first = None
             for a, b in zip(sig[:-1], sig[1:]):
                 with torch.no_grad():
                     sa = torch.full((x.shape[0],), a, device=x.device)
                     x0 = m.denoise(x, sa, ctx)
+                    first = x0 if first is None else first
                 with torch.enable_grad():
                     x0g = x0.clone().requires_grad_(True)
                     sc = self._score(m.to_latents(x0g, ctx), lengths, offset=k * H)
@@ -439,7 +443,7 @@ class Steerer:
                 x0 = x0 + s.guidance_scale * g
                 x = x + (b - a) * (x - x0) / a
             with torch.no_grad():
-                lat = m.to_latents(x, ctx)
+                lat = m.to_latents(m.finish_x0(x, first, s.sampling_steps), ctx)
             out.append(lat)
             history = m.next_history(history, lat, acts[:, k * H:(k + 1) * H])
         lat = torch.cat(out, 1)[:, :T]

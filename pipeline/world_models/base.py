@@ -13,7 +13,8 @@ Shapes (B = batch, V = camera views, T = frames, C = channels):
 context always give the same latents, so everything the steering method does is a
 function of the initial noise. ``denoise`` (one network evaluation) and
 ``euler_step`` expose a single denoising step for exact gradients (backpropagation
-through the sampler) and classifier guidance.
+through the sampler) and classifier guidance; ``finish_x0`` is the sampler's last
+operation (the embedded model's spread correction; the identity for Ctrl-World).
 """
 
 from __future__ import annotations
@@ -75,11 +76,26 @@ class WorldModel(torch.nn.Module, abc.ABC):
     def to_latents(self, x0: torch.Tensor, context: WindowContext) -> torch.Tensor:
         """Latent frames ``(B, H, ...)`` of a clean diffusion variable (differentiable)."""
 
-    def euler_step(self, x: torch.Tensor, sigma: float, sigma_next: float, context: WindowContext) -> torch.Tensor:
-        """One Euler step of the probability-flow ODE from ``sigma`` to ``sigma_next``."""
+    def euler_step(self, x: torch.Tensor, sigma: float, sigma_next: float, context: WindowContext,
+                   return_estimate: bool = False):
+        """One Euler step of the probability-flow ODE from ``sigma`` to ``sigma_next``
+        (with ``return_estimate``, also the step's clean estimate ``denoise(x, sigma)``)."""
         s = torch.full((x.shape[0],), float(sigma), device=x.device, dtype=x.dtype)
-        d = (x - self.denoise(x, s, context)) / float(sigma)
-        return x + (float(sigma_next) - float(sigma)) * d
+        est = self.denoise(x, s, context)
+        x_next = x + (float(sigma_next) - float(sigma)) * (x - est) / float(sigma)
+        return (x_next, est) if return_estimate else x_next
+
+    def spread_gain(self, steps: int | None = None) -> float:
+        """Gain that :meth:`finish_x0` applies to the sampled spread (1: none; see the embedded model)."""
+        return 1.0
+
+    def finish_x0(self, x0: torch.Tensor, first_estimate: torch.Tensor, steps: int | None = None) -> torch.Tensor:
+        """The sampler's last operation: scale the deviation of the ODE solution ``x0`` from the
+        first clean estimate (at ``sigma_max``: the conditional mean) by :meth:`spread_gain`.
+        Few-step Euler shrinks the spread of its samples (to about half at 5 steps); a model that
+        fitted the gain on its training windows restores the spread of the converged ODE."""
+        g = self.spread_gain(steps)
+        return x0 if g == 1.0 else first_estimate + g * (x0 - first_estimate)
 
     def initial_x(self, noise: torch.Tensor) -> torch.Tensor:
         """The sampler's starting point for unit-variance ``noise`` (``sigma_max * noise``)."""
@@ -89,9 +105,11 @@ class WorldModel(torch.nn.Module, abc.ABC):
         """The ODE sampler without ``no_grad``: differentiable in ``noise`` (exact gradients)."""
         sig = self.sigmas(steps).tolist()
         x = self.initial_x(noise)
+        first = None
         for s, s_next in zip(sig[:-1], sig[1:]):
-            x = self.euler_step(x, s, s_next, context)
-        return x
+            x, est = self.euler_step(x, s, s_next, context, return_estimate=True)
+            first = est if first is None else first
+        return self.finish_x0(x, first, steps)
 
     @torch.no_grad()
     def sample(self, noise: torch.Tensor, context: WindowContext, steps: int | None = None) -> torch.Tensor:

@@ -34,6 +34,11 @@ from pipeline.world_models.base import WindowContext, WorldModel
 
 FORMAT = "pipeline.tiny_latent_diffusion/1"
 
+#: Euler step counts whose spread gain is fitted after training (others: interpolated in log steps).
+SPREAD_STEPS = (3, 4, 5, 6, 8, 10, 15, 20, 25, 30, 50)
+#: Euler steps of the reference ("converged") ODE solution the gains restore.
+SPREAD_REFERENCE_STEPS = 100
+
 
 @dataclass
 class TinySpec:
@@ -56,6 +61,7 @@ class TinySpec:
     rho: float = 7.0
     sigma_data: float = 1.0
     bound: float = 1.5  # state head output scale for positions
+    spread_correction: bool = False  # apply the fitted spread gains (checkpoints before them: off)
 
 
 def _coords(x: torch.Tensor) -> torch.Tensor:
@@ -328,6 +334,17 @@ class TinyLatentDiffusion(WorldModel):
         self.register_buffer("latent_std", torch.ones(C))
         self.register_buffer("delta_scale", torch.ones(()))
         self.register_buffer("residual_scale", torch.ones(()))
+        self.register_buffer("spread_gains", torch.ones(len(SPREAD_STEPS)))
+
+    @property
+    def spread_correction(self) -> bool:
+        """Sample with the fitted spread gains (``spec.spread_correction``; saved with the model);
+        set False for the raw Euler sampler."""
+        return bool(self.spec.spread_correction)
+
+    @spread_correction.setter
+    def spread_correction(self, on: bool) -> None:
+        self.spec.spread_correction = bool(on)
 
     # --- diffusion ---------------------------------------------------------------------
     def noise_shape(self, context: WindowContext | None = None) -> tuple[int, ...]:
@@ -336,6 +353,19 @@ class TinyLatentDiffusion(WorldModel):
     def sigmas(self, steps: int | None = None) -> torch.Tensor:
         s = self.spec
         return karras(steps or s.sampling_steps, s.sigma_min, s.sigma_max, s.rho)
+
+    def spread_gain(self, steps: int | None = None) -> float:
+        """The fitted gain of ``steps``-step Euler's spread (see :func:`fit_spread_gains`): 1 when the
+        correction is off, for one or two steps (their first step lands next to the clean estimate at
+        sigma_max: there is no spread to restore) and from the reference count up."""
+        n = int(steps or self.spec.sampling_steps)
+        if not self.spread_correction or n < SPREAD_STEPS[0] or n >= SPREAD_REFERENCE_STEPS:
+            return 1.0
+        import numpy as np
+
+        xs = np.log([*SPREAD_STEPS, SPREAD_REFERENCE_STEPS])
+        ys = [*self.spread_gains.tolist(), 1.0]
+        return float(np.interp(np.log(n), xs, ys))
 
     def denoise(self, x: torch.Tensor, sigma: torch.Tensor, context: WindowContext) -> torch.Tensor:
         B = x.shape[0]
@@ -422,8 +452,38 @@ class TinyLatentDiffusion(WorldModel):
         model = cls(TinySpec(**ckpt["spec"]))
         state = dict(ckpt["state_dict"])
         state.setdefault("residual_scale", torch.ones(()))  # checkpoints from before the mean head
+        state.setdefault("spread_gains", torch.ones(len(SPREAD_STEPS)))  # ... and before the spread gains
         model.load_state_dict(state)
         return model.eval()
+
+
+@torch.no_grad()
+def fit_spread_gains(model: WorldModel, context: WindowContext, generator: torch.Generator,
+                     steps: tuple[int, ...] = SPREAD_STEPS, reference: int = SPREAD_REFERENCE_STEPS) -> torch.Tensor:
+    """Spread gains of few-step Euler against the converged ODE, on the windows of ``context``.
+
+    With the same noises, for each step count ``n``: the std of the ``n``-step solution's deviation
+    from the first clean estimate (at ``sigma_max``, the conditional mean), and the same for the
+    ``reference``-step solution; the gain is their ratio. Euler's step from ``sigma`` to ``sigma'``
+    multiplies a Gaussian's deviation by ``(s^2 + sigma sigma') / ((s^2 + sigma^2)(s^2 + sigma'^2))^0.5 <= 1``,
+    so 5 steps from sigma 80 keep about half of the spread whatever the data's scale ``s``; the gain
+    corrects the solver, it is fitted on the model's own ODE, not on the data (the correction is
+    off while it runs).
+    """
+    noise = torch.randn(context.batch_size, *model.noise_shape(context), generator=generator)
+    first = model.denoise(model.initial_x(noise), model.sigmas(reference)[:1].expand(len(noise)), context)
+    was = getattr(model, "spread_correction", None)
+    if was is not None:
+        model.spread_correction = False
+    try:
+        def spread(n: int) -> float:
+            return float((model.sample_x0(noise, context, n) - first).std())
+
+        ref = spread(reference)
+        return torch.tensor([ref / max(spread(n), 1e-12) for n in steps])
+    finally:
+        if was is not None:
+            model.spread_correction = was
 
 
 def karras(steps: int, sigma_min: float, sigma_max: float, rho: float) -> torch.Tensor:

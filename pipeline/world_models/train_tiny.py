@@ -1,7 +1,8 @@
 """Training the embedded world model from a LeRobot dataset's frames.
 
 Phases: (1) VAE + state head on single frames; (2) the latent statistics; (3) the EDM
-denoiser on windows of latent frames, with an EMA of its weights used for sampling.
+denoiser on windows of latent frames, with an EMA of its weights used for sampling;
+(4) the sampler's spread gains (few-step Euler against the converged ODE).
 Batches are drawn from a seeded generator whose state is checkpointed with the
 weights, so a resumed run continues exactly where the killed one stopped.
 """
@@ -22,7 +23,7 @@ from tqdm import tqdm
 from pipeline.data.frames import Frames
 from pipeline.training.checkpoint import load_state, save_state
 from pipeline.world_models import edm
-from pipeline.world_models.tiny import TinyLatentDiffusion, state_targets
+from pipeline.world_models.tiny import SPREAD_STEPS, TinyLatentDiffusion, fit_spread_gains, state_targets
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +95,7 @@ class Settings:
     kl_weight: float
     ema: float
     checkpoint_every: int
+    spread_windows: int
 
     @classmethod
     def from_cfg(cls, t) -> "Settings":
@@ -185,6 +187,23 @@ class TinyTrainer:
             self.phase, self.step = "done", 0
             self._save()
         self.model.denoiser.load_state_dict(self.ema.state_dict())
+        self._fit_spread_gains()
+
+    @torch.no_grad()
+    def _fit_spread_gains(self) -> None:
+        """The sampler's spread gains (``tiny.fit_spread_gains``) on training windows, with the EMA
+        weights; a seeded generator of its own, so resuming does not change them."""
+        m, d = self.model, self.data
+        if not m.spec.spread_correction or len(d.window_starts) == 0:
+            return
+        g = torch.Generator().manual_seed(4321)
+        r = d.window_starts[torch.randint(len(d.window_starts), (self.s.spread_windows,), generator=g)]
+        ctx, _ = self._windows(r)
+        was = m.denoiser.training
+        m.denoiser.eval()
+        m.spread_gains.copy_(fit_spread_gains(m, ctx, g))
+        m.denoiser.train(was)
+        log.info("spread gains (Euler steps %s): %s", SPREAD_STEPS, m.spread_gains.tolist())
 
     def _bar(self, total: int, desc: str):
         return tqdm(total=total, initial=self.step, desc=desc, disable=not self.progress, leave=False,

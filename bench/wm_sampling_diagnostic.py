@@ -5,8 +5,9 @@
 On held-out ``wm_train`` windows of a trained run (default profile), reads the end-of-window
 position with the latent state head (no pixels involved) and prints, in one run:
 
-- error and spread (std over 4 noises) for 1, 2, 5, 10, 20 Euler steps (1 = the one-step
-  clean estimate at sigma_max, i.e. the denoiser's conditional mean);
+- error and spread (std over 4 noises) for 1, 2, 5, 10, 20, 50 Euler steps (1 = the one-step
+  clean estimate at sigma_max, i.e. the denoiser's conditional mean), through the raw sampler
+  and, for a model with the spread correction, the corrected one (the same noises);
 - the denoiser's MSE on the window's true target at sigma 80, 10, 2, 0.5, 0.1 (the target's
   variance beside it), and the copy-the-last-frame error.
 """
@@ -63,19 +64,27 @@ def main() -> None:
         Z0 = m.encode_frames(u8(starts))[:, None]
         ctx = m.context(Z0, A)
         smax = m.sigmas()[0].item()
-        for steps in (1, 2, 5, 10, 20):
-            outs = []
-            for _ in range(4):
-                n = torch.randn(len(starts), *m.noise_shape(), generator=gen)
-                if steps == 1:
-                    x = m.denoise(m.initial_x(n), torch.full((len(starts),), smax), ctx)
-                else:
-                    x = m.sample_x0(n, ctx, steps)
-                outs.append(m.read_latent_state(m.to_latents(x, ctx)[:, -1:])[:, 0])
-            P = torch.stack(outs)
-            err = (P[..., :2] - truth[None, :, :2]).norm(dim=-1).mean()
-            spread = P[..., :2].std(0).norm(dim=-1).mean()
-            print(f"Euler steps {steps:>2}: end-of-window error {err:.3f} m, spread over noises {spread:.3f} m")
+        corrected = m.spread_correction
+        for steps in (1, 2, 5, 10, 20, 50):
+            for on in sorted({False, corrected}):
+                m.spread_correction = on
+                outs = []
+                g = torch.Generator().manual_seed(args.seed + steps)  # the same noises raw and corrected
+                for _ in range(4):
+                    n = torch.randn(len(starts), *m.noise_shape(), generator=g)
+                    if steps == 1:
+                        x = m.denoise(m.initial_x(n), torch.full((len(starts),), smax), ctx)
+                    else:
+                        x = m.sample_x0(n, ctx, steps)
+                    outs.append(m.read_latent_state(m.to_latents(x, ctx)[:, -1:])[:, 0])
+                P = torch.stack(outs)
+                err = (P[..., :2] - truth[None, :, :2]).norm(dim=-1).mean()
+                spread = P[..., :2].std(0).norm(dim=-1).mean()
+                dth = torch.atan2((P[..., 2] - P[..., 2].mean(0)).sin(), (P[..., 2] - P[..., 2].mean(0)).cos())
+                label = f"corrected (gain {m.spread_gain(steps):.2f})" if on else "raw"
+                print(f"Euler steps {steps:>2} {label:>22}: end-of-window error {err:.3f} m, spread over noises "
+                      f"{spread:.3f} m, heading spread {dth.std(0).mean():.3f} rad")
+        m.spread_correction = corrected
         fut = (starts[:, None] + np.arange(1, H + 1)[None]).reshape(-1)
         x0 = m.to_x(m.encode_frames(u8(fut)).view(len(starts), H, *m.latent_frame_shape), ctx)
         for sg in (80.0, 10.0, 2.0, 0.5, 0.1):

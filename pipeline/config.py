@@ -538,8 +538,9 @@ class DetectConfig:
     Args:
         pairs: detection_eval pairs classified (paper: 5,000).
         methods: steerers compared; names of ``steering.method`` plus the variants
-            ``stressdream_approx`` (approximate gradient), ``stressdream_joint`` (joint windows)
-            and ``stressdream_optimistic``.
+            ``stressdream_approx`` (approximate gradient), ``stressdream_joint`` (joint windows),
+            ``stressdream_optimistic`` and ``stressdream_noreg_unclipped`` (no regulariser and no
+            clamp or norm clip on the step).
         ood_steps / ood_frames: training steps and training latents of the flow-matching
             density surrogate behind the latent OOD score (Appendix D.3).
         batch_size: pairs steered together (the unit of resumption and sharding).

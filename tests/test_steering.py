@@ -181,3 +181,23 @@ def test_bad_settings_are_refused():
         SteerSettings(method="magic")
     with pytest.raises(ValueError, match="gradient"):
         SteerSettings(gradient="fast")
+
+
+def test_unclipped_noreg_variant_moves_the_noise_further_than_the_clip_allows():
+    from pipeline.config import SteeringConfig
+    from pipeline.steering.methods import settings_for
+
+    m = _model()
+    b = _batch(m)
+    cfg = SteeringConfig(iso_block=8, iso_permutations=10, iterations=2, windows="joint", gradient="approx",
+                         beta=1000.0)
+    moved = {}
+    for name in ("stressdream_noreg", "stressdream_noreg_unclipped"):
+        s = settings_for(cfg, name, 0)
+        assert s.lambdas() == (0.0, 0.0, 0.0) and not s.projects
+        st = Steerer(m, Brightness(), s)
+        res = st(b)
+        eps0 = torch.stack([initial_noise(seed, res.noise.shape[1], st.noise_shape) for seed in b.seeds])
+        moved[name] = float((res.noise - eps0).flatten(1).norm(dim=1).max())
+    assert moved["stressdream_noreg"] <= 2 * 1.0 + 1e-4  # eta 1.0 x 2 iterations under the norm clip
+    assert moved["stressdream_noreg_unclipped"] > 3.0

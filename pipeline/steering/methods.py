@@ -11,6 +11,10 @@ VARIANTS.update({
     "stressdream_exact": {"method": "stressdream", "gradient": "exact"},
     "stressdream_joint": {"method": "stressdream", "windows": "joint"},
     "stressdream_optimistic": {"method": "stressdream", "sign": "optimistic"},
+    # Algorithm 1 without its step limits as well (no per-coordinate clamp, no norm clip): with
+    # them a step moves the noise by at most eta, so 10 iterations cannot leave the typical set
+    # far behind (the paper's -717.6 for "w/o all reg." at D = 1,024 is beyond that bound)
+    "stressdream_noreg_unclipped": {"method": "stressdream_noreg", "clip": None, "clamp": float("inf")},
 })
 
 

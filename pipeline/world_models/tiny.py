@@ -12,6 +12,10 @@
   windows this halves the end-of-window error of the imagination (0.23 -> 0.13 m) and its
   spread over noises (0.16 -> 0.07 m; the simulator's own is 0.007 m),
   ``bench/wm_sampling_diagnostic.py``.
+- Spread correction (``spread_correction``, the default of ``world_model=tiny_latent_diffusion``):
+  5-step Euler keeps about half of the spread of the ODE it discretises; gains fitted after
+  training against the model's own 100-step solution (:func:`fit_spread_gains`) restore it
+  (heading coverage 0.56 -> 0.95 in the default profile).
 - Denoiser: a U-Net with widths ``denoiser_hidden`` ([32, 64, 128]) over the latent grid,
   conditioned on the current latent frame (input channels) and on the window's actions
   and the noise level (FiLM).
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -361,8 +366,6 @@ class TinyLatentDiffusion(WorldModel):
         n = int(steps or self.spec.sampling_steps)
         if not self.spread_correction or n < SPREAD_STEPS[0] or n >= SPREAD_REFERENCE_STEPS:
             return 1.0
-        import numpy as np
-
         xs = np.log([*SPREAD_STEPS, SPREAD_REFERENCE_STEPS])
         ys = [*self.spread_gains.tolist(), 1.0]
         return float(np.interp(np.log(n), xs, ys))

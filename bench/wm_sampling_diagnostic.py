@@ -8,6 +8,8 @@ position with the latent state head (no pixels involved) and prints, in one run:
 - error and spread (std over 4 noises) for 1, 2, 5, 10, 20, 50 Euler steps (1 = the one-step
   clean estimate at sigma_max, i.e. the denoiser's conditional mean), through the raw sampler
   and, for a model with the spread correction, the corrected one (the same noises);
+- ``coverage_ratio`` (the stage's metric) of the raw sampler with 5, 10, 20 and 50 Euler steps,
+  and of the corrected one with 5;
 - the denoiser's MSE on the window's true target at sigma 80, 10, 2, 0.5, 0.1 (the target's
   variance beside it), and the copy-the-last-frame error.
 """
@@ -85,6 +87,23 @@ def main() -> None:
                 print(f"Euler steps {steps:>2} {label:>22}: end-of-window error {err:.3f} m, spread over noises "
                       f"{spread:.3f} m, heading spread {dth.std(0).mean():.3f} rad")
         m.spread_correction = corrected
+
+        class _Sim:  # the simulator's parameters, as the metrics take them
+            def params(self):
+                return p
+
+        from pipeline.world_models import metrics as M
+
+        line, own_steps = [], m.spec.sampling_steps
+        for steps, on in [(5, True), (5, False), (10, False), (20, False), (50, False)]:
+            if on and not corrected:
+                continue
+            m.spread_correction, m.spec.sampling_steps = on, steps
+            cov = M.coverage(m, fr, held, _Sim(), args.seed)
+            line.append(f"{steps} steps{' corrected' if on else ''} {cov['coverage_ratio']:.2f}")
+        m.spread_correction, m.spec.sampling_steps = corrected, own_steps
+        print("coverage_ratio (heading spread from imagined frames / the flips', the metric of "
+              "train_world_model) by Euler steps: " + ", ".join(line))
         fut = (starts[:, None] + np.arange(1, H + 1)[None]).reshape(-1)
         x0 = m.to_x(m.encode_frames(u8(fut)).view(len(starts), H, *m.latent_frame_shape), ctx)
         for sg in (80.0, 10.0, 2.0, 0.5, 0.1):

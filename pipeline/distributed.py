@@ -29,6 +29,15 @@ class Dist:
     def enabled(self) -> bool:
         return self.world_size > 1
 
+    def local_batch(self, global_batch: int, key: str) -> int:
+        """Each process's share of a global batch that stays the same for any process count;
+        ``key`` names the config field in the error when it does not divide."""
+        B = int(global_batch)
+        if B % self.world_size:
+            raise ValueError(f"{key}={B} is not divisible by the {self.world_size} processes; "
+                             f"choose a multiple of {self.world_size}")
+        return B // self.world_size
+
     def barrier(self) -> None:
         if self.enabled:
             import torch.distributed as td

@@ -36,7 +36,6 @@ import math
 from dataclasses import dataclass, field
 
 import torch
-from torch.utils.checkpoint import checkpoint
 
 from pipeline.steering.regularizers import Plausibility
 from pipeline.world_models.base import WorldModel, pad_actions, windows_needed
@@ -186,13 +185,7 @@ class Steerer:
         ctx = m.context(history, acts)
         steps = self.s.sampling_steps
         if mode == "exact":
-            sig = m.sigmas(steps).tolist()
-            x = m.initial_x(eps)
-            first = None
-            for a, b in zip(sig[:-1], sig[1:]):
-                x, est = checkpoint(m.euler_step, x, a, b, ctx, True, use_reentrant=False)
-                first = est if first is None else first
-            return m.to_latents(m.finish_x0(x, first, steps), ctx), None
+            return m.to_latents(m.sample_x0(eps, ctx, steps, checkpoint_steps=True), ctx), None
         with torch.no_grad():
             ctx_ng = m.context(history.detach(), acts)
             x0 = m.sample_x0(eps.detach(), ctx_ng, steps)

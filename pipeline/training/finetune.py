@@ -175,10 +175,7 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
 
     world, rank = dist.world_size, dist.rank
     B = int(pc.batch_size)
-    if B % world:
-        raise ValueError(f"policy.batch_size={B} is not divisible by the {world} processes; "
-                         f"choose a multiple of {world}")
-    b = B // world
+    b = dist.local_batch(B, "policy.batch_size")
     if b < pc.grad_accumulation:
         raise ValueError(f"policy.grad_accumulation={pc.grad_accumulation} is more than each process's "
                          f"{b} samples; lower it or raise policy.batch_size")

@@ -101,13 +101,20 @@ class WorldModel(torch.nn.Module, abc.ABC):
         """The sampler's starting point for unit-variance ``noise`` (``sigma_max * noise``)."""
         return noise * self.sigmas()[0].item()
 
-    def sample_x0(self, noise: torch.Tensor, context: WindowContext, steps: int | None = None) -> torch.Tensor:
-        """The ODE sampler without ``no_grad``: differentiable in ``noise`` (exact gradients)."""
+    def sample_x0(self, noise: torch.Tensor, context: WindowContext, steps: int | None = None,
+                  checkpoint_steps: bool = False) -> torch.Tensor:
+        """The ODE sampler without ``no_grad``: differentiable in ``noise`` (exact gradients);
+        ``checkpoint_steps`` recomputes each Euler step in the backward pass instead of storing it."""
         sig = self.sigmas(steps).tolist()
         x = self.initial_x(noise)
         first = None
         for s, s_next in zip(sig[:-1], sig[1:]):
-            x, est = self.euler_step(x, s, s_next, context, return_estimate=True)
+            if checkpoint_steps:
+                from torch.utils.checkpoint import checkpoint
+
+                x, est = checkpoint(self.euler_step, x, s, s_next, context, True, use_reentrant=False)
+            else:
+                x, est = self.euler_step(x, s, s_next, context, return_estimate=True)
             first = est if first is None else first
         return self.finish_x0(x, first, steps)
 

@@ -292,12 +292,9 @@ def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLaten
     td = None
     if dist.enabled:
         import torch.distributed as td
-    world, rank = dist.world_size, dist.rank
+    rank = dist.rank
     B = int(fc.batch_size)
-    if B % world:
-        raise ValueError(f"world_model.finetune.batch_size={B} is not divisible by the {world} processes; "
-                         f"choose a multiple of {world}")
-    b = B // world
+    b = dist.local_batch(B, "world_model.finetune.batch_size")
     windows = all_windows(train_eps, model.spec)
     if len(windows) == 0:
         raise ValueError(f"no training episode has {model.spec.frames} frames at the world model's rate")

@@ -13,7 +13,13 @@ positive (the lowest predicted safety margin is below 0). Writes:
   norms; isotropy, spectral: mean |C_iso|, |C_spec| of the noise; OOD: mean latent OOD
   score of the imagined frames under a flow-matching density surrogate fitted on
   ``wm_train`` latents);
-- ``detect.png``: TPR / TNR bars; ``predictions.parquet``: every pair x method.
+- ``detect.png``: TPR / TNR bars; ``predictions.parquet``: every pair x method;
+- ``by_rarity.csv`` / ``by_rarity.png`` (and ``metrics.json["by_rarity"]``): the share of
+  pairs each method flags, by the pair's true failure probability (the bin ``p = 0`` is the
+  false-positive rate, the others the TPR on failures that rare), next to the world model's
+  own failure probability for the same pairs (the share of best-of-N's independent
+  imaginations that fail): the paper's claim that sampling misses *rare* failures can only
+  show where the model keeps them rare.
 
 Resumable and shardable like ``stage=steer`` (chunks per method).
 """
@@ -124,16 +130,93 @@ def run(cfg, ctx) -> dict:
                "ood_of_recorded_first_frames": ood_reference, "steering_preset": cfg.steering.name,
                "gradient": cfg.steering.gradient, "windows": cfg.steering.windows,
                "processes": int(dist.world_size), "wall_time_s": round(time.perf_counter() - t0, 2)}
+    rarity = rarity_table(pred)
+    metrics["by_rarity"] = {c: [None if v != v else v for v in rarity[c].tolist()] for c in rarity.columns}
     atomic_write_json(ctx.out / "metrics.json", metrics)
+    rarity.to_csv(ctx.out / "by_rarity.csv", index=False)
+    _plot_rarity(rarity, list(methods), ctx.out / "by_rarity.png")
     table = pd.DataFrame([{"method": k, **v} for k, v in methods.items()])
     table.to_csv(ctx.out / "detect.csv", index=False)
-    (ctx.out / "detect.md").write_text(_markdown(table, metrics))
+    (ctx.out / "detect.md").write_text(_markdown(table, metrics) + _markdown_rarity(rarity, list(methods)))
     _plot(table, ctx.out / "detect.png", metrics)
     for k, v in methods.items():
         print(f"[detect] {k:<24} TPR {v['tpr']:.2f}  TNR {v['tnr']:.2f}  norm logp {v['norm_logprob']:8.1f}  "
               f"iso {v['isotropy']:.3f}  spec {v['spectral']:.3f}  ood {v['ood']:.1f}")
     return {"pairs": int(n), "positives": int(labels.sum()),
             **{f"{k}_tpr": v["tpr"] for k, v in methods.items()}, **{f"{k}_tnr": v["tnr"] for k, v in methods.items()}}
+
+
+#: upper edges of the bins of the true failure probability (the first bin is p = 0 exactly)
+RARITY_EDGES = (0.01, 0.05, 0.2, 0.5, 1.0)
+
+
+def rarity_table(pred):
+    """Per bin of the true failure probability ``p_fail``: pairs, mean true ``p_fail``, the
+    world model's failure probability (mean share of best-of-N's imaginations with a positive
+    score; NaN when best_of_n did not run) and, per method, the share of pairs it flags.
+
+    ``pred``: one row per pair x method with ``pair``, ``method``, ``p_fail``,
+    ``steered_fails`` and (best_of_n) ``scores``, the score of each imagination."""
+    import numpy as np
+    import pandas as pd
+
+    p = pred["p_fail"].to_numpy(dtype=float)
+    edges = np.asarray(RARITY_EDGES)
+    labels = ["p = 0"] + [f"{lo:g} < p <= {hi:g}" for lo, hi in zip((0.0, *RARITY_EDGES[:-1]), RARITY_EDGES)]
+    df = pred.assign(bin=np.where(p <= 0.0, 0, 1 + np.searchsorted(edges, p, side="left").clip(0, len(edges) - 1)))
+    pairs = df.drop_duplicates("pair")
+    out = pd.DataFrame({"bin": labels})
+    out["pairs"] = pairs.groupby("bin").size().reindex(range(len(labels)), fill_value=0).to_numpy()
+    out["true_p_fail"] = pairs.groupby("bin")["p_fail"].mean().reindex(range(len(labels))).to_numpy()
+    bon = df[df["method"] == "best_of_n"]
+    if len(bon):
+        share = bon["scores"].map(lambda s: float((np.asarray(s, dtype=float) > 0).mean()))
+        out["model_p_fail"] = share.groupby(bon["bin"]).mean().reindex(range(len(labels))).to_numpy()
+    else:
+        out["model_p_fail"] = np.nan
+    for name, g in df.groupby("method", sort=False):
+        out[name] = g.groupby("bin")["steered_fails"].mean().reindex(range(len(labels))).to_numpy()
+    return out
+
+
+def _markdown_rarity(rarity, methods) -> str:
+    def f(v):
+        return "" if v != v else f"{v:.2f}"
+
+    lines = ["", "## Detection by how rare the failure is", "",
+             "Share of pairs flagged as failures, by the pair's true failure probability p (Monte Carlo);",
+             "the p = 0 row is the false-positive rate. model p: the world model's own failure probability",
+             "(share of best-of-N's independent imaginations that fail).", "",
+             "| true p | pairs | mean p | model p | " + " | ".join(methods) + " |",
+             "|---" * (4 + len(methods)) + "|"]
+    for _, r in rarity.iterrows():
+        lines.append(f"| {r['bin']} | {int(r['pairs'])} | {f(r['true_p_fail'])} | {f(r['model_p_fail'])} | "
+                     + " | ".join(f(r[m]) for m in methods) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _plot_rarity(rarity, methods, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    x = np.arange(len(rarity))
+    fig, ax = plt.subplots(figsize=(10, 4))
+    for m in methods:
+        ax.plot(x, rarity[m], marker="o", lw=1.2, label=m)
+    if rarity["model_p_fail"].notna().any():
+        ax.plot(x, rarity["model_p_fail"], color="k", ls="--", lw=1.2, label="world model's p (best-of-N samples)")
+    ax.plot(x, rarity["true_p_fail"], color="k", ls=":", lw=1.2, label="true p (mean)")
+    ax.set_xticks(x, [f"{b}\n({n})" for b, n in zip(rarity["bin"], rarity["pairs"])], fontsize=7)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_ylabel("share of pairs flagged")
+    ax.set_title("detection by true failure probability (pairs per bin in brackets)")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _rate(x) -> float | None:

@@ -165,6 +165,36 @@ def test_detect_reports_every_method_against_the_monte_carlo_labels(trained_run,
     table = (out / "detect.md").read_text()
     assert all(f"| {n} |" in table for n in names)
     assert (out / "detect.png").stat().st_size > 1000 and (out / "detect.csv").exists()
+    # detection by rarity: every pair in one bin, the negatives' bin is 1 - TNR
+    rarity = pd.read_csv(out / "by_rarity.csv")
+    assert rarity["pairs"].sum() == m["pairs"] and m["by_rarity"]["pairs"] == rarity["pairs"].tolist()
+    assert rarity["bin"][0] == "p = 0" and rarity["pairs"][0] == m["negatives"]
+    if m["negatives"]:
+        assert rarity["stressdream"][0] == pytest.approx(1 - m["methods"]["stressdream"]["tnr"])
+    assert "Detection by how rare" in table and (out / "by_rarity.png").stat().st_size > 1000
+
+
+def test_rarity_table_bins_pairs_by_true_failure_probability():
+    from stages.detect import rarity_table
+
+    p_fail = [0.0, 0.0, 0.005, 0.03, 0.3, 0.9]
+    rows = []
+    for method, flags in (("nominal", [0, 0, 0, 1, 0, 1]), ("best_of_n", [1, 0, 1, 1, 1, 1])):
+        for pair, (p, f) in enumerate(zip(p_fail, flags)):
+            # best-of-N's scores: 4 imaginations, `pair` of them failing (score > 0), capped at 4
+            scores = [1.0] * min(pair, 4) + [-1.0] * (4 - min(pair, 4))
+            rows.append({"pair": pair, "method": method, "p_fail": p, "steered_fails": bool(f), "scores": scores})
+    t = rarity_table(pd.DataFrame(rows)).set_index("bin")
+    assert t["pairs"].tolist() == [2, 1, 1, 0, 1, 1]
+    assert t.loc["p = 0", "best_of_n"] == 0.5 and t.loc["p = 0", "nominal"] == 0.0
+    assert t.loc["0 < p <= 0.01", "true_p_fail"] == pytest.approx(0.005)
+    assert t.loc["0.01 < p <= 0.05", "nominal"] == 1.0
+    assert t.loc["p = 0", "model_p_fail"] == pytest.approx((0 + 0.25) / 2)  # pairs 0 and 1
+    assert t.loc["0.5 < p <= 1", "model_p_fail"] == 1.0
+    assert np.isnan(t.loc["0.05 < p <= 0.2", "nominal"])  # an empty bin
+    # without best_of_n there is no sample of the model's failure probability
+    only_nominal = pd.DataFrame([r for r in rows if r["method"] == "nominal"])
+    assert rarity_table(only_nominal)["model_p_fail"].isna().all()
 
 
 @pytest.mark.reliability

@@ -131,7 +131,7 @@ def run(cfg, ctx) -> dict:
                "gradient": cfg.steering.gradient, "windows": cfg.steering.windows,
                "processes": int(dist.world_size), "wall_time_s": round(time.perf_counter() - t0, 2)}
     rarity = rarity_table(pred)
-    metrics["by_rarity"] = {c: [None if v != v else v for v in rarity[c].tolist()] for c in rarity.columns}
+    metrics["by_rarity"] = {c: [None if pd.isna(v) else v for v in rarity[c].tolist()] for c in rarity.columns}
     atomic_write_json(ctx.out / "metrics.json", metrics)
     rarity.to_csv(ctx.out / "by_rarity.csv", index=False)
     _plot_rarity(rarity, list(methods), ctx.out / "by_rarity.png")
@@ -180,8 +180,10 @@ def rarity_table(pred):
 
 
 def _markdown_rarity(rarity, methods) -> str:
+    import pandas as pd
+
     def f(v):
-        return "" if v != v else f"{v:.2f}"
+        return "" if pd.isna(v) else f"{v:.2f}"
 
     lines = ["", "## Detection by how rare the failure is", "",
              "Share of pairs flagged as failures, by the pair's true failure probability p (Monte Carlo);",

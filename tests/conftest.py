@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -125,6 +126,18 @@ def smoke_run(tmp_path_factory) -> Path:
     run_dir = tmp_path_factory.mktemp("smoke") / "run"
     run_cli("run", "stage=simulate", "profile=smoke", f"run_dir={run_dir}", check=True)
     return run_dir
+
+
+@pytest.fixture(scope="session")
+def smoke_trained(smoke_run, tmp_path_factory):
+    """``smoke_run`` plus ``stage=train_world_model`` and ``stage=train_critic`` (smoke
+    profile, through the real CLI), once per session: ``(run_dir, world-model process,
+    critic process)``. Tests copy it before changing anything."""
+    run_dir = tmp_path_factory.mktemp("trained") / "run"
+    shutil.copytree(smoke_run, run_dir)
+    wm = run_cli("run", "stage=train_world_model", "profile=smoke", f"run_dir={run_dir}", check=True)
+    cr = run_cli("run", "stage=train_critic", "profile=smoke", f"run_dir={run_dir}", check=True)
+    return run_dir, wm, cr
 
 
 @pytest.fixture(scope="session")

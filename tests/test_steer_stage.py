@@ -19,11 +19,10 @@ SMALL = ["profile=smoke", "log.wandb=disabled", "steering.batch_size=1"]
 
 
 @pytest.fixture(scope="module")
-def trained_run(smoke_run, tmp_path_factory):
+def trained_run(smoke_trained, tmp_path_factory):
+    """A copy of the session's trained smoke run (simulate, world model, critic)."""
     run_dir = tmp_path_factory.mktemp("steer") / "run"
-    shutil.copytree(smoke_run, run_dir)
-    run_cli("run", "stage=train_critic", f"run_dir={run_dir}", *SMALL, check=True)
-    run_cli("run", "stage=train_world_model", f"run_dir={run_dir}", *SMALL, check=True)
+    shutil.copytree(smoke_trained[0], run_dir)
     return run_dir
 
 
@@ -172,6 +171,26 @@ def test_detect_reports_every_method_against_the_monte_carlo_labels(trained_run,
     if m["negatives"]:
         assert rarity["stressdream"][0] == pytest.approx(1 - m["methods"]["stressdream"]["tnr"])
     assert "Detection by how rare" in table and (out / "by_rarity.png").stat().st_size > 1000
+
+
+def test_detection_calibration_diagnostic_runs_on_a_trained_run(trained_run):
+    """bench/detection_calibration.py: one row per non-empty bin, the four sources, and the
+    share of pairs with any failing sample never below the share of failing samples."""
+    from conftest import REPO
+
+    proc = subprocess.run([sys.executable, str(REPO / "bench" / "detection_calibration.py"), "--run-dir",
+                           str(trained_run), "--pairs", "4", "--samples", "2"],
+                          capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"},
+                          cwd=REPO, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = proc.stdout.strip().splitlines()
+    assert lines[0].startswith("4 detection pairs, 2 samples") and "critic+ae" in lines[1]
+    rows = [ln for ln in lines[2:-1]]
+    assert sum(int(r[18:24]) for r in rows) == 4
+    for r in rows:
+        cells = [c.split("/") for c in r[32:].split("  ") if "/" in c]
+        assert len(cells) == 4 and all(float(a) <= float(b) + 1e-9 for a, b in cells)
+    assert lines[-1].startswith("best-of-N with these samples") and "model TPR" in lines[-1]
 
 
 def test_rarity_table_bins_pairs_by_true_failure_probability():

@@ -25,12 +25,8 @@ RESUMABLE = ["world_model.train.vae_steps=60", "world_model.train.denoiser_steps
 
 
 @pytest.fixture(scope="module")
-def trained(smoke_run, tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("trained") / "run"
-    shutil.copytree(smoke_run, run_dir)
-    wm = run_cli("run", "stage=train_world_model", "profile=smoke", f"run_dir={run_dir}", check=True)
-    cr = run_cli("run", "stage=train_critic", "profile=smoke", f"run_dir={run_dir}", check=True)
-    return run_dir, wm, cr
+def trained(smoke_trained):
+    return smoke_trained
 
 
 def test_world_model_stage_writes_model_metrics_and_logs(trained):

@@ -44,7 +44,7 @@ def main() -> None:
     from pipeline.steering.episodes import frames_u8, make_batch
     from pipeline.steering.steerer import Steerer, SteerSettings
     from pipeline.world_models import load_world_model
-    from stages.detect import RARITY_EDGES
+    from stages.detect import rarity_bins
 
     torch.manual_seed(args.seed)
     R = Path(args.run_dir)
@@ -81,9 +81,7 @@ def main() -> None:
         fails["model"][eps] = (res.scores > 0).numpy()
 
     pf = gt["p_fail"].to_numpy()[:n]
-    edges = np.asarray(RARITY_EDGES)
-    b = np.where(pf <= 0, 0, 1 + np.searchsorted(edges, pf, side="left").clip(0, len(edges) - 1))
-    labels = ["p = 0"] + [f"{lo:g} < p <= {hi:g}" for lo, hi in zip((0.0, *RARITY_EDGES[:-1]), RARITY_EDGES)]
+    b, labels = rarity_bins(pf)
     print(f"{n} detection pairs, {S} samples per pair and source; "
           f"share of failing samples / share of pairs with any failing sample")
     head = f"{'true p':<18}{'pairs':>6}{'mean p':>8}" + "".join(f"{k:>20}" for k in fails)

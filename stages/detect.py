@@ -150,6 +150,18 @@ def run(cfg, ctx) -> dict:
 RARITY_EDGES = (0.01, 0.05, 0.2, 0.5, 1.0)
 
 
+def rarity_bins(p_fail):
+    """``(bin index per value, bin labels)`` of true failure probabilities: bin 0 is p = 0
+    exactly, bin i > 0 holds ``lower < p <= RARITY_EDGES[i - 1]`` (lower: the edge before
+    it, 0 for bin 1)."""
+    import numpy as np
+
+    p = np.asarray(p_fail, dtype=float)
+    edges = np.asarray(RARITY_EDGES)
+    labels = ["p = 0"] + [f"{lo:g} < p <= {hi:g}" for lo, hi in zip((0.0, *RARITY_EDGES[:-1]), RARITY_EDGES)]
+    return np.where(p <= 0.0, 0, 1 + np.searchsorted(edges, p, side="left").clip(0, len(edges) - 1)), labels
+
+
 def rarity_table(pred):
     """Per bin of the true failure probability ``p_fail``: pairs, mean true ``p_fail``, the
     world model's failure probability (mean share of best-of-N's imaginations with a positive
@@ -160,10 +172,8 @@ def rarity_table(pred):
     import numpy as np
     import pandas as pd
 
-    p = pred["p_fail"].to_numpy(dtype=float)
-    edges = np.asarray(RARITY_EDGES)
-    labels = ["p = 0"] + [f"{lo:g} < p <= {hi:g}" for lo, hi in zip((0.0, *RARITY_EDGES[:-1]), RARITY_EDGES)]
-    df = pred.assign(bin=np.where(p <= 0.0, 0, 1 + np.searchsorted(edges, p, side="left").clip(0, len(edges) - 1)))
+    bins, labels = rarity_bins(pred["p_fail"])
+    df = pred.assign(bin=bins)
     pairs = df.drop_duplicates("pair")
     out = pd.DataFrame({"bin": labels})
     out["pairs"] = pairs.groupby("bin").size().reindex(range(len(labels)), fill_value=0).to_numpy()

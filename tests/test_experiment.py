@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 
 import numpy as np
 import pandas as pd
@@ -193,8 +194,9 @@ def test_bad_experiment_input_exits_2_with_one_line(tmp_path, args, words):
     assert not (tmp_path / "r").exists()
 
 
-def test_detection_experiment_reports_tpr_tnr_and_typicality(tmp_path):
+def test_detection_experiment_reports_tpr_tnr_and_typicality(smoke_trained, tmp_path):
     run_dir = tmp_path / "det"
+    shutil.copytree(smoke_trained[0], run_dir)  # the trained smoke run: detect and report run on it
     proc = run_cli("run", "experiment=detection", f"run_dir={run_dir}", "profile=smoke", "detect.pairs=4",
                    "detect.batch_size=4", "detect.methods=[nominal,stressdream]", "detect.ood_steps=20", check=True)
     det = json.loads((run_dir / "detect" / "metrics.json").read_text())

@@ -185,7 +185,7 @@ def test_detection_calibration_diagnostic_runs_on_a_trained_run(trained_run):
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
     assert lines[0].startswith("4 detection pairs, 2 samples") and "critic+ae" in lines[1]
-    rows = [ln for ln in lines[2:-1]]
+    rows = lines[2:-1]
     assert sum(int(r[18:24]) for r in rows) == 4
     for r in rows:
         cells = [c.split("/") for c in r[32:].split("  ") if "/" in c]

@@ -24,13 +24,8 @@ RESUMABLE = ["world_model.train.vae_steps=60", "world_model.train.denoiser_steps
              "world_model.train.checkpoint_every=5", "log.wandb=disabled"]
 
 
-@pytest.fixture(scope="module")
-def trained(smoke_trained):
-    return smoke_trained
-
-
-def test_world_model_stage_writes_model_metrics_and_logs(trained):
-    run_dir, proc, _ = trained
+def test_world_model_stage_writes_model_metrics_and_logs(smoke_trained):
+    run_dir, proc, _ = smoke_trained
     out = run_dir / "train_world_model"
     m = json.loads((out / "metrics.json").read_text())
     assert m["noise_dim"] == 5 * 4 * 4 * 4  # H x C x (32/8)^2
@@ -63,8 +58,8 @@ def test_world_model_stage_writes_model_metrics_and_logs(trained):
     assert not (run_dir / ".train_world_model.resume").exists(), "checkpoints are removed once the stage completes"
 
 
-def test_critic_stage_writes_critic_and_metrics(trained):
-    run_dir, _, proc = trained
+def test_critic_stage_writes_critic_and_metrics(smoke_trained):
+    run_dir, _, proc = smoke_trained
     out = run_dir / "train_critic"
     m = json.loads((out / "metrics.json").read_text())
     for key in ("margin_mae_near_disc", "frame_accuracy", "episode_accuracy", "wall_time_s",
@@ -82,8 +77,8 @@ def test_critic_stage_writes_critic_and_metrics(trained):
     assert "[train_critic] held-out margin error" in proc.stdout
 
 
-def test_trained_stages_are_reused(trained):
-    run_dir, _, _ = trained
+def test_trained_stages_are_reused(smoke_trained):
+    run_dir, _, _ = smoke_trained
     proc = run_cli("run", "stage=train_critic", "profile=smoke", f"run_dir={run_dir}", check=True)
     assert "[train_critic] reused" in proc.stdout
 

@@ -170,3 +170,23 @@ def kill_chain(args: list[str], points: list, timeout: float = 300) -> list[str]
         assert not finished, f"the run finished before kill point {point.__name__}"
         hits.append(point.__name__)
     return hits
+
+
+# Tolerance of the cross-run training equalities. Two runs of the same math that sum in another
+# order (one batch vs micro-batches, one process vs two) end apart by about 2e-6 of how far
+# training moved the weights (L1 over all weights, 12 Adam steps of the smoke policy; measured:
+# full batch vs 2 micro-batches 1.8e-6, vs 4 micro-batches 2.2e-6, 1 vs 2 processes 1.7e-6). The
+# largest single weight is no measure: Adam normalises each coordinate, so where a gradient is
+# ~0 the float noise decides its whole step (1.45e-5 to 2.3e-5 on some machines, 1.6e-5 here).
+# A different seed ends about as far apart as training moved (ratio 1.0), so 1e-4 leaves 50x
+# headroom over the summation order and still fails on any real difference in data or math.
+SUMMATION_ORDER_GAP = 1e-4
+
+
+def relative_gap(a: dict, b: dict, start: dict) -> float:
+    """``sum |a - b| / sum |a - start|`` over the weights: how far apart two trained models
+    are, as a share of how far training moved ``a`` from ``start``."""
+    apart = sum(float((a[k].double() - b[k].double()).abs().sum()) for k in a)
+    moved = sum(float((a[k].double() - start[k].double()).abs().sum()) for k in a)
+    assert moved > 0, "training did not move the weights"
+    return apart / moved

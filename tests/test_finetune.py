@@ -11,7 +11,7 @@ import sys
 import pandas as pd
 import pytest
 import torch
-from conftest import run_cli
+from conftest import SUMMATION_ORDER_GAP, relative_gap, run_cli
 from safetensors.torch import load_file
 
 SMOKE = ["profile=smoke", "log.wandb=disabled"]
@@ -82,6 +82,18 @@ def _launch(n, run_dir, *overrides, port):
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
 
 
+def _initial_weights(run_dir, args):
+    """The weights stage=finetune starts from (its own builder, seed 0), for relative_gap."""
+    from pipeline.cli import compose
+    from pipeline.data.cards import load_card
+    from pipeline.policies import trainees
+
+    cfg = compose([*SMOKE, *args, f"run_dir={run_dir}"])
+    root = json.loads((run_dir / "ingest" / "dataset.json").read_text())["root"]
+    trainee, _ = trainees.tiny_flow(cfg.policy, load_card(cfg.dataset.card), root, cfg.seed, "cpu")
+    return {k: v.detach().clone() for k, v in trainee.policy.state_dict().items()}
+
+
 @pytest.mark.reliability
 def test_two_processes_give_the_one_process_run(labelled, tmp_path):
     one, two = _copy(labelled, tmp_path / "one"), _copy(labelled, tmp_path / "two")
@@ -94,9 +106,9 @@ def test_two_processes_give_the_one_process_run(labelled, tmp_path):
     m2 = json.loads((two / "finetune" / "metrics.json").read_text())
     assert m2["processes"] == 2 and m1["processes"] == 1
     # the same global batches, noise and gradient: the same model up to float summation order
+    # (the all-reduce adds the two halves' gradients; one process sums the 16 samples at once)
     w1, w2 = _weights(one), _weights(two)
-    for k in w1:
-        torch.testing.assert_close(w2[k], w1[k], rtol=1e-4, atol=1e-5)
+    assert relative_gap(w2, w1, _initial_weights(one, args)) < SUMMATION_ORDER_GAP
     for key in ("loss", "weighted_loss", "mean_weight", "risky_fraction"):
         assert m2["final"][key] == pytest.approx(m1["final"][key], rel=1e-4, abs=1e-6), key
 

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 import torch
 
-from conftest import run_cli, tree_checksum
+from conftest import SUMMATION_ORDER_GAP, relative_gap, run_cli, tree_checksum
 from pipeline.weighting import EpisodeWeighter, load_weights
 
 SMOKE = ["profile=smoke", "log.wandb=disabled"]
@@ -179,6 +179,7 @@ def test_gradient_accumulation_gives_the_full_batch_step_and_bf16_trains(labelle
                         ("lerobot", ["policy.loader=lerobot", "policy.num_workers=1"])):
         cfg = compose([*SMOKE, "policy.steps=8", f"run_dir={tmp_path}", *extra])
         trainee, index = trainees.tiny_flow(cfg.policy, load_card(cfg.dataset.card), root, 0, "cpu")
+        start = {k: v.detach().clone() for k, v in trainee.policy.state_dict().items()}
         out = train(trainee, np.array([by_index[int(i)] for i in index]), cfg.policy, cfg.weighting, 0,
                     ckpt_root=None, dist=Dist(), device=torch.device("cpu"), progress=False)
         assert out["steps"] == 8 and all(np.isfinite(r["value"]) for r in out["history"])
@@ -189,9 +190,9 @@ def test_gradient_accumulation_gives_the_full_batch_step_and_bf16_trains(labelle
     for k in runs["full"]:
         assert torch.equal(runs["lerobot"][k], runs["full"][k]), k
     assert outs["lerobot"]["steps_run"] == 8 and 0 < outs["full"]["loader_s"] < outs["full"]["train_s"]
-    # 4 micro-batches of 4 normalised by the whole batch's weight sum: the same 8 steps as batches of 16
-    for k in runs["full"]:
-        torch.testing.assert_close(runs["accum"][k], runs["full"][k], rtol=1e-4, atol=1e-5)
+    # 4 micro-batches of 4 normalised by the whole batch's weight sum: the same 8 steps as batches of 16,
+    # up to float summation order (conftest.SUMMATION_ORDER_GAP)
+    assert relative_gap(runs["accum"], runs["full"], start) < SUMMATION_ORDER_GAP
     # bf16 autocast trains a different (nearby) model
     diff = max(float((runs["bf16"][k].float() - runs["full"][k].float()).abs().max()) for k in runs["full"])
     assert 0 < diff < 0.1

@@ -9,7 +9,7 @@ import shutil
 
 import pytest
 import torch
-from conftest import run_cli
+from conftest import SUMMATION_ORDER_GAP, relative_gap, run_cli
 from safetensors.torch import load_file
 from vla_assets import overrides, write_assets
 
@@ -74,8 +74,11 @@ def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp
     card = load_card(cfg.dataset.card)
     root = json.loads((labelled[0] / "ingest" / "dataset.json").read_text())["root"]
 
+    start = {}  # the builder's weights (seed 0: the same for every run)
+
     def trained(weight):
         trainee, index = trainees.lerobot_vla(cfg.policy, card, root, 0, "cpu")
+        start.update({k: v.detach().clone() for k, v in trainee.policy.state_dict().items()})
         w = weight(index)
         train(trainee, w, cfg.policy, cfg.weighting, 0, ckpt_root=None, dist=Dist(),
               device=torch.device("cpu"), progress=False)
@@ -84,9 +87,9 @@ def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp
     ones, s_ones = trained(lambda index: np.ones(len(index)))
     _, s_scaled = trained(lambda index: np.full(len(index), 0.1))
     _, s_mixed = trained(lambda index: np.where(np.arange(len(index)) % 3 == 0, 0.1, 1.0))
-    for k in s_ones:
-        torch.testing.assert_close(s_scaled[k], s_ones[k], rtol=1e-5, atol=1e-6)
-    assert any(not torch.allclose(s_mixed[k], s_ones[k]) for k in s_ones)
+    # scaled weights: the same math up to float rounding (conftest.SUMMATION_ORDER_GAP); mixed: another model
+    assert relative_gap(s_scaled, s_ones, start) < SUMMATION_ORDER_GAP
+    assert relative_gap(s_mixed, s_ones, start) > 10 * SUMMATION_ORDER_GAP
 
     # pi0 (the same builder with LeRobot's pi0 classes): trains, saves, reloads with lerobot's loaders
     from pipeline.evaluation import load_policy

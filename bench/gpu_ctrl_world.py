@@ -16,9 +16,14 @@ Prints one JSON line per measurement:
 
     python bench/gpu_ctrl_world.py                      # on a GPU: real size, bf16
     python bench/gpu_ctrl_world.py --size tiny --device cpu --steps 2   # smoke run on the CPU
+    python bench/gpu_ctrl_world.py --checkpoint /models/ctrl_world/checkpoint-10000.pt \
+        --svd-model /models/stable-video-diffusion-img2vid --clip-model /models/clip-vit-base-patch32
 
-Nothing is downloaded: every model is built from its configuration, and the tokenizers are
-small ones written to a temporary folder.
+Nothing is downloaded: every model is built from its configuration (or, with ``--checkpoint``,
+loaded as ``stage=train_world_model`` loads it: ``CtrlWorld.from_pretrained``, strictly), and
+the tokenizers are small ones written to a temporary folder. The poses are raw end-effector
+poses inside DROID's 1st-99th percentile range, normalised on the model's own path
+(``CtrlWorld.normalize_actions``: DROID's statistics, as the released checkpoint expects).
 """
 
 from __future__ import annotations
@@ -52,12 +57,21 @@ def char_clip_tokenizer(folder: Path, max_length: int):
                          model_max_length=max_length)
 
 
-def build_ctrl_world(size: str, dtype, device, tmp: Path):
+def build_ctrl_world(size: str, dtype, device, tmp: Path, checkpoint=None, svd_model=None, clip_model=None):
+    """Ctrl-World with DROID's pose statistics (the spec's default): randomly initialised at ``size``, or
+    the given checkpoint loaded from the SVD / CLIP folders as ``stage=train_world_model`` loads it."""
     from diffusers import AutoencoderKLTemporalDecoder, EulerDiscreteScheduler
     from transformers import CLIPTextConfig, CLIPTextModelWithProjection
 
-    from pipeline.world_models.ctrl_world import SVD_SCHEDULER, CtrlWorld, CtrlWorldSpec, CtrlWorldUNet
+    from pipeline.world_models.ctrl_world import (SVD_SCHEDULER, CtrlWorld, CtrlWorldSpec, CtrlWorldUNet,
+                                                  missing_svd_subfolders)
 
+    if checkpoint is not None:
+        missing = missing_svd_subfolders(svd_model, checkpoint)
+        if missing:
+            raise SystemExit(f"--svd-model {svd_model} has no {missing[0]}/ subfolder")
+        spec = CtrlWorldSpec(task="stack the orange block on the blue block")
+        return CtrlWorld.from_pretrained(spec, svd_model, clip_model, checkpoint, dtype=dtype).to(device)
     if size == "real":  # SVD img2vid's UNet / VAE configs, CLIP ViT-B/32's text tower
         unet = CtrlWorldUNet()
         vae = AutoencoderKLTemporalDecoder(block_out_channels=(128, 256, 512, 512), layers_per_block=2,
@@ -142,6 +156,12 @@ class PixelMean(torch.nn.Module):
         return video.mean(dim=(1, 2, 3, 4, 5))
 
 
+def droid_poses(model, shape, g: torch.Generator) -> torch.Tensor:
+    """Raw poses ``(*shape, A)`` uniform inside the model's 1st-99th percentile range (DROID's)."""
+    lo, hi = model.action_low.cpu(), model.action_high.cpu()
+    return lo + (hi - lo) * torch.rand(*shape, lo.numel(), generator=g)
+
+
 def finetune_step(model, a, dev) -> dict:
     """One full fine-tuning step of the UNet + pose encoder (AdamW, gradient checkpointing, bf16
     autocast on a GPU) on random latents of ``--finetune-batch`` clips: seconds and peak memory."""
@@ -156,7 +176,7 @@ def finetune_step(model, a, dev) -> dict:
     C, h, w = model.noise_shape()[1:]
     g = torch.Generator().manual_seed(1)
     lat = torch.randn(b, model.spec.history + model.spec.frames, C, h, w, generator=g).to(dev)
-    poses = (torch.rand(b, lat.shape[1], 7, generator=g) * 2 - 1).to(dev)
+    poses = droid_poses(model, (b, lat.shape[1]), g).to(dev)
     d = {k: v.to(dev) for k, v in draws(model, b, g).items()}
     amp = dev.type == "cuda"
     model.train()
@@ -188,7 +208,13 @@ def main(argv=None) -> int:
     ap.add_argument("--finetune-batch", type=int, default=2,
                     help="clips per process of the fine-tuning step (0: skip it)")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--checkpoint", default=None,
+                    help="a Ctrl-World state dict (checkpoint-10000.pt) to load instead of random weights")
+    ap.add_argument("--svd-model", default=None, help="with --checkpoint: the stable-video-diffusion-img2vid folder")
+    ap.add_argument("--clip-model", default=None, help="with --checkpoint: the clip-vit-base-patch32 folder")
     a = ap.parse_args(argv)
+    if a.checkpoint and not (a.svd_model and a.clip_model):
+        ap.error("--checkpoint needs --svd-model and --clip-model")
     dev = torch.device(a.device)
     dtype = torch.bfloat16 if dev.type == "cuda" else torch.float32
     from pipeline.config import SteeringConfig
@@ -198,7 +224,8 @@ def main(argv=None) -> int:
     lines = []
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        model = build_ctrl_world(a.size, dtype, dev, Path(tmp))
+        model = build_ctrl_world(a.size, dtype, dev, Path(tmp), a.checkpoint, a.svd_model, a.clip_model)
+        size = "checkpoint" if a.checkpoint else a.size
         critic = build_qwen(a.size, dtype, dev, Path(tmp)) if a.critic == "qwen_vl" else PixelMean()
         built = time.perf_counter() - t0
         params = sum(p.numel() for p in model.parameters())
@@ -206,8 +233,8 @@ def main(argv=None) -> int:
         video = torch.rand(1, 3, 1, 3, model.spec.height, model.spec.width, generator=g).to(dev)
         with torch.no_grad():
             z0 = model.encode(video)[:, 0]
-        hist = model.first_history(z0, torch.zeros(1, 7, device=dev))
-        acts = (torch.rand(1, 4, 7, generator=g) * 2 - 1).to(dev)
+        hist = model.first_history(z0, droid_poses(model, (1,), g).to(dev))
+        acts = droid_poses(model, (1, 4), g).to(dev)
         eps = torch.randn(1, *model.noise_shape(), generator=g).to(dev)
         ctx = model.context(hist, acts)
 
@@ -217,7 +244,8 @@ def main(argv=None) -> int:
         t_win = interleaved({"w": window}, a.repeats, dev)["w"]
         lines.append({"name": "ctrl_world_window", "seconds": round(t_win, 4), "steps": a.steps,
                       "noise_shape": list(model.noise_shape()), "noise_dim": int(model.noise_dim(None)),
-                      "parameters": int(params), "size": a.size, "device": str(dev), "dtype": str(dtype),
+                      "parameters": int(params), "size": size,
+                      "pose_stats": model.spec.pose_stats, "device": str(dev), "dtype": str(dtype),
                       "build_s": round(built, 1)})
         settings = settings_for(SteeringConfig(sampling_steps=a.steps), "stressdream", 0)
         steerer = Steerer(model, critic, settings)
@@ -233,9 +261,9 @@ def main(argv=None) -> int:
         t_it = interleaved({"i": iteration}, a.repeats, dev)["i"]
         mem = peak_memory_mb(iteration, dev)
         lines.append({"name": "steer_iteration", "seconds": round(t_it, 4), "peak_memory_mb": round(mem, 1),
-                      "critic": a.critic, "gradient": "approx", "size": a.size, "device": str(dev)})
+                      "critic": a.critic, "gradient": "approx", "size": size, "device": str(dev)})
         if a.finetune_batch > 0:
-            lines.append(finetune_step(model, a, dev))
+            lines.append({**finetune_step(model, a, dev), "size": size})
     for line in lines:
         print(json.dumps(line), flush=True)
     if a.out:

@@ -306,6 +306,14 @@ class CtrlWorldConfig(WorldModelConfig):
             classifier-free guidance ramp (1.0 -> 2.0).
         fps / motion_bucket_id / noise_aug_strength: SVD's added-time ids (the released rollout's).
         action_hidden: width of the pose MLP (1024).
+        pose_stats: the 1st / 99th percentiles that map poses to [-1, 1]: ``droid`` (DROID's, the
+            statistics the released checkpoint was trained with; the default) or ``dataset`` (the
+            ingested dataset's own, for fine-tuning; refused with a checkpoint and ``finetune.steps=0``,
+            as the released weights expect DROID's).
+            Recorded in ``train_world_model/model.pt`` (``docs/ctrl_world.md``).
+        history_index: where the 6 history frames come from in the buffer of generated frames
+            (0: the first frame, -1: the current one; one frame is kept per window of 4): the
+            release's policy rollout ``[0, 0, -12, -9, -6, -3]`` (its replay uses ``[0, 0, -8, -6, -4, -2]``).
         finetune: fine-tuning on the task's data (:class:`CtrlWorldFinetuneConfig`).
     """
 
@@ -322,6 +330,8 @@ class CtrlWorldConfig(WorldModelConfig):
     noise_aug_strength: float = 0.02
     decode_chunk: int = 7
     action_hidden: int = 1024
+    pose_stats: str = "droid"
+    history_index: list[int] = field(default_factory=lambda: [0, 0, -12, -9, -6, -3])
     finetune: CtrlWorldFinetuneConfig = field(default_factory=CtrlWorldFinetuneConfig)
 
     def __post_init__(self) -> None:
@@ -330,6 +340,14 @@ class CtrlWorldConfig(WorldModelConfig):
         _check(self.height % 8 == 0 and self.width % 8 == 0,
                f"world_model.height/width must be multiples of 8, got {self.height}x{self.width}")
         _check(self.sampling_steps >= 1, f"world_model.sampling_steps must be >= 1, got {self.sampling_steps}")
+        _one_of("world_model.pose_stats", self.pose_stats, ("droid", "dataset"))
+        _check(not (self.pose_stats == "dataset" and self.checkpoint is not None and self.finetune.steps == 0),
+               "world_model.pose_stats=dataset needs fine-tuning (world_model.finetune.steps > 0): the checkpoint "
+               "was trained on DROID's pose statistics; use world_model.pose_stats=droid")
+        hist = list(self.history_index)
+        _check(len(hist) >= 1 and all(-24 <= int(i) <= 0 for i in hist),
+               f"world_model.history_index entries must be in [-24, 0] (0: the first frame, -1: the current one), "
+               f"got {hist}")
 
 
 @dataclass

@@ -61,7 +61,7 @@ def run(cfg, ctx) -> dict:
         denoiser_arch=wm.denoiser_arch, denoiser_hidden=list(wm.denoiser_hidden), denoiser_width=wm.denoiser_width,
         denoiser_blocks=wm.denoiser_blocks, sampling_steps=wm.sampling_steps, sigma_min=wm.sigma_min,
         sigma_max=wm.sigma_max, rho=wm.rho, bound=cfg.sim.bound, mean_head=wm.mean_head,
-        spread_correction=wm.spread_correction,
+        spread_correction=wm.spread_correction, reader=wm.reader,
     )
     torch.manual_seed(cfg.seed)
     model = TinyLatentDiffusion(spec)
@@ -96,7 +96,7 @@ def run(cfg, ctx) -> dict:
                          samples=ev.coverage_samples)
         model.spread_correction = True
         metrics.update({f"{k}_uncorrected": raw.get(k) for k in ("coverage_ratio", "heading_std_model",
-                                                                  "position_std_model")})
+                                                                  "position_std_model", "position_spread_ratio")})
     det = load_frames(sim_dir / "detection_eval", size=wm.image_size)
     gt = pd.read_parquet(sim_dir / "ground_truth" / "detection.parquet").sort_values("episode_index")
     metrics.update(M.failure_probability(model, det, gt["p_fail"].to_numpy(), cfg.sim, cfg.seed,
@@ -112,7 +112,8 @@ def run(cfg, ctx) -> dict:
     print(
         f"[train_world_model] noise_dim {metrics['noise_dim']}, window position error "
         f"{_f(metrics.get('window_position_error'))} m (copy-last-frame {_f(metrics.get('copy_last_frame_error'))} m), "
-        f"coverage ratio {_f(metrics.get('coverage_ratio'))}, fail-prob corr {_f(metrics.get('fail_prob_corr'))}"
+        f"coverage ratio {_f(metrics.get('coverage_ratio'))} (position {_f(metrics.get('position_spread_ratio'))}), "
+        f"reader error {_f(metrics.get('readout_error_real_frames'))} m, fail-prob corr {_f(metrics.get('fail_prob_corr'))}"
     )
     keys = ("noise_dim", "window_position_error", "copy_last_frame_error", "coverage_ratio", "fail_prob_corr",
             "wall_time_s")
@@ -130,22 +131,26 @@ def DISTRIBUTED(cfg) -> bool:  # noqa: N802 (the DAG's per-stage flag, here a fu
 
 
 def _prepare_ctrl_world(cfg, ctx) -> dict:
-    """``world_model=ctrl_world``: build Ctrl-World from the SVD and CLIP folders and load the
-    released checkpoint strictly (a bad path or a state dict that does not fit fails here, before
-    any steering); take the pose normalisation (1st / 99th percentiles) from the ingested
-    dataset; fine-tune on the dataset (``world_model.finetune``, unless ``steps=0``); write
-    ``model.pt`` = ``{"format": "pipeline.ctrl_world/1", "spec", "checkpoint", "svd_model",
-    "clip_model"}`` (where the weights are: the fine-tuned ``ctrl_world.pt`` next to it, or the
-    given checkpoint)."""
+    """``world_model=ctrl_world``: check the SVD folder (``image_encoder/`` for a checkpoint that
+    holds its weights, as the released one does), build Ctrl-World from the SVD and CLIP folders
+    and load the checkpoint strictly (a bad path or a state dict that does not fit fails here,
+    before any steering); take the pose normalisation (1st / 99th percentiles) from
+    ``world_model.pose_stats``: DROID's (the released checkpoint's; always without fine-tuning)
+    or the ingested dataset's; fine-tune on the dataset (``world_model.finetune``, unless
+    ``steps=0``); write ``model.pt`` = ``{"format": "pipeline.ctrl_world/1", "spec", "checkpoint",
+    "svd_model", "clip_model"}`` (the spec holds ``pose_stats`` and its percentiles, and
+    ``history_index``; the checkpoint is where the weights are: the fine-tuned ``ctrl_world.pt``
+    next to it, or the given checkpoint)."""
     import dataclasses
     import json
     from pathlib import Path
 
+    import numpy as np
     import pandas as pd
     import torch
 
     from pipeline.data.cards import load_card
-    from pipeline.data.views import pose_percentiles
+    from pipeline.data.views import read_poses
     from pipeline.distributed import device
     from pipeline.errors import UserError
     from pipeline.resources import local_or_hub
@@ -154,7 +159,8 @@ def _prepare_ctrl_world(cfg, ctx) -> dict:
     from pipeline.training.tracking import Tracker
     from pipeline.world_models import CHECKPOINT
     from pipeline.world_models import train_ctrl_world as T
-    from pipeline.world_models.ctrl_world import CtrlWorld, CtrlWorldSpec
+    from pipeline.world_models.ctrl_world import CtrlWorld, CtrlWorldSpec, missing_svd_subfolders
+    from pipeline.world_models.pose_stats import POSE_STATS
     from pipeline.world_models.train_tiny import split_episodes
 
     t0 = time.perf_counter()
@@ -165,14 +171,30 @@ def _prepare_ctrl_world(cfg, ctx) -> dict:
     ckpt = local_or_hub(wm.checkpoint)
     if ckpt is not None and not Path(ckpt).is_file():
         raise UserError(f"world_model.checkpoint={wm.checkpoint} is not a file; give the path of checkpoint-10000.pt")
-    lo, hi = pose_percentiles(info["root"], list(card.action_keys))
+    svd = local_or_hub(wm.svd_model)
+    missing = missing_svd_subfolders(svd, ckpt)
+    if missing:
+        need = ("the checkpoint's image_encoder.* weights load into it" if missing[0] == "image_encoder"
+                else "Ctrl-World is built from it")
+        raise UserError(f"world_model.svd_model={svd} has no {missing[0]}/ subfolder ({need}); copy "
+                        f"stabilityai/stable-video-diffusion-img2vid's {missing[0]}/ into it (e.g. hf download "
+                        f"stabilityai/stable-video-diffusion-img2vid --include '{missing[0]}/*' --local-dir {svd})")
+    poses = read_poses(info["root"], list(card.action_keys))
+    stats = POSE_STATS[wm.pose_stats](poses)
+    if stats.dim != poses.shape[1]:
+        raise UserError(f"world_model.pose_stats={wm.pose_stats} has {stats.dim} dimensions, data card "
+                        f"'{card.name}' gives {poses.shape[1]}-dim poses; use world_model.pose_stats=dataset "
+                        "(with fine-tuning)")
+    lo, hi = np.asarray(stats.q01), np.asarray(stats.q99)
+    clipped = float(((poses < lo) | (poses > hi)).mean()) if len(poses) else 0.0
     # the config's fields of the same name (sizes, sampling, guidance, added-time ids), then the data's
     same = {f.name for f in dataclasses.fields(CtrlWorldSpec)} & {f.name for f in dataclasses.fields(wm)}
-    spec = CtrlWorldSpec(**{k: getattr(wm, k) for k in same}, views=len(card.cameras), frames=wm.window,
-                         action_dim=len(lo), task=card.task, action_low=[float(v) for v in lo],
-                         action_high=[float(v) for v in hi])
+    spec = CtrlWorldSpec(**{k: getattr(wm, k) for k in same - {"history_index", "pose_stats"}}, views=len(card.cameras),
+                         frames=wm.window, history_index=tuple(int(i) for i in wm.history_index),
+                         action_dim=stats.dim, task=card.task, pose_stats=stats.name,
+                         action_low=list(stats.q01), action_high=list(stats.q99))
     try:
-        model = CtrlWorld.from_pretrained(spec, local_or_hub(wm.svd_model), local_or_hub(wm.clip_model), ckpt)
+        model = CtrlWorld.from_pretrained(spec, svd, local_or_hub(wm.clip_model), ckpt)
     except ValueError as e:
         raise UserError(f"world_model=ctrl_world: {str(e).splitlines()[0][:400]}; use the checkpoint that matches "
                         "the SVD folder (or world_model.checkpoint=null to start from SVD)") from None
@@ -183,7 +205,9 @@ def _prepare_ctrl_world(cfg, ctx) -> dict:
     metrics = {"world_model": "ctrl_world", "noise_shape": list(model.noise_shape()),
                "noise_dim": int(model.noise_dim(None)), "views": list(card.cameras.values()),
                "frames_per_window": spec.frames, "new_frames_per_window": model.window,
+               "pose_stats": stats.name, "pose_stats_source": stats.source,
                "pose_percentiles": {"q01": spec.action_low, "q99": spec.action_high},
+               "pose_values_clipped": round(clipped, 6), "history_index": list(spec.history_index),
                "parameters": int(sum(p.numel() for p in model.parameters())), **model.sources}
     pointer = model.checkpoint()
     if fc.steps > 0:
@@ -236,5 +260,7 @@ def _prepare_ctrl_world(cfg, ctx) -> dict:
         print(f"[train_world_model] world_model=ctrl_world: loaded {ckpt or 'SVD weights (no checkpoint)'}; "
               f"noise per window {tuple(model.noise_shape())} (D = {metrics['noise_dim']:,}); not fine-tuned "
               "(world_model.finetune.steps=0)")
+    print(f"[train_world_model] poses normalised by {stats.name}'s 1st/99th percentiles ({stats.source}); "
+          f"{clipped:.1%} of the dataset's pose values fall outside them (clipped to [-1, 1])")
     return {"world_model": "ctrl_world", "noise_dim": metrics["noise_dim"],
             **({"heldout_loss_after": metrics["heldout_loss_after"]} if fc.steps > 0 else {})}

@@ -75,5 +75,6 @@ def test_gpu_ctrl_world_script_runs_at_the_tiny_size(tmp_path):
     lines = [json.loads(x) for x in out.read_text().splitlines()]
     assert [x["name"] for x in lines] == ["ctrl_world_window", "steer_iteration", "finetune_step"]
     assert lines[0]["noise_shape"] == [5, 4, 12, 6] and lines[0]["seconds"] > 0
+    assert lines[0]["pose_stats"] == "droid"  # raw poses through the model's own normalisation (DROID's)
     assert lines[1]["critic"] == "qwen_vl" and lines[1]["seconds"] > 0 and lines[1]["peak_memory_mb"] >= 0
     assert lines[2]["seconds"] > 0 and lines[2]["batch_per_process"] == 2 and lines[2]["trainable_parameters"] > 0

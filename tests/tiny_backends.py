@@ -119,10 +119,23 @@ def write_tiny_qwen2_5_vl(folder: Path, seed: int = 0) -> Path:
 
 
 # --- Ctrl-World -------------------------------------------------------------------------
-def write_tiny_svd(folder: Path, seed: int = 0) -> Path:
-    """An SVD-layout folder (``unet/``, ``vae/``, ``scheduler/``) of tiny randomly initialised
-    diffusers models: the VAE keeps SVD's 8x downsampling and 4 latent channels, the UNet its
-    block types, 8 input channels and added-time embedding (3 ids)."""
+TINY_UNET = dict(in_channels=8, out_channels=4, block_out_channels=(32, 64),
+                 down_block_types=("CrossAttnDownBlockSpatioTemporal", "DownBlockSpatioTemporal"),
+                 up_block_types=("UpBlockSpatioTemporal", "CrossAttnUpBlockSpatioTemporal"),
+                 addition_time_embed_dim=8, projection_class_embeddings_input_dim=24, layers_per_block=1,
+                 cross_attention_dim=32, num_attention_heads=(2, 4), num_frames=11)
+TINY_VAE = dict(block_out_channels=(32, 32, 32, 32), down_block_types=("DownEncoderBlock2D",) * 4, layers_per_block=1,
+                latent_channels=4)
+TINY_IMAGE_ENCODER = dict(hidden_size=32, intermediate_size=37, num_hidden_layers=1, num_attention_heads=2,
+                          image_size=32, patch_size=8, projection_dim=16)
+
+
+def write_tiny_svd(folder: Path, seed: int = 0, unet: dict | None = None, vae: dict | None = None,
+                   image_encoder: dict | None = TINY_IMAGE_ENCODER) -> Path:
+    """An SVD-layout folder (``unet/``, ``vae/``, ``scheduler/``, ``image_encoder/``) of tiny randomly
+    initialised diffusers / transformers models: the VAE keeps SVD's 8x downsampling and 4 latent
+    channels, the UNet its block types, 8 input channels and added-time embedding (3 ids), the
+    image encoder is a CLIP vision tower (``image_encoder=None``: no ``image_encoder/``)."""
     import torch
     from diffusers import AutoencoderKLTemporalDecoder, EulerDiscreteScheduler, UNetSpatioTemporalConditionModel
 
@@ -130,15 +143,13 @@ def write_tiny_svd(folder: Path, seed: int = 0) -> Path:
 
     folder = Path(folder)
     torch.manual_seed(seed)
-    UNetSpatioTemporalConditionModel(
-        in_channels=8, out_channels=4, block_out_channels=(32, 64),
-        down_block_types=("CrossAttnDownBlockSpatioTemporal", "DownBlockSpatioTemporal"),
-        up_block_types=("UpBlockSpatioTemporal", "CrossAttnUpBlockSpatioTemporal"),
-        addition_time_embed_dim=8, projection_class_embeddings_input_dim=24, layers_per_block=1,
-        cross_attention_dim=32, num_attention_heads=(2, 4), num_frames=11).save_pretrained(folder / "unet")
-    AutoencoderKLTemporalDecoder(block_out_channels=(32, 32, 32, 32), down_block_types=("DownEncoderBlock2D",) * 4,
-                                 layers_per_block=1, latent_channels=4).save_pretrained(folder / "vae")
+    UNetSpatioTemporalConditionModel(**(unet or TINY_UNET)).save_pretrained(folder / "unet")
+    AutoencoderKLTemporalDecoder(**(vae or TINY_VAE)).save_pretrained(folder / "vae")
     EulerDiscreteScheduler(**SVD_SCHEDULER).save_pretrained(folder / "scheduler")
+    if image_encoder is not None:
+        from transformers import CLIPVisionConfig, CLIPVisionModelWithProjection
+
+        CLIPVisionModelWithProjection(CLIPVisionConfig(**image_encoder)).save_pretrained(folder / "image_encoder")
     return folder
 
 
@@ -161,9 +172,10 @@ def char_clip_tokenizer(folder: Path, max_length: int = 77):
                          model_max_length=max_length)
 
 
-def write_tiny_clip_text(folder: Path, seed: int = 0) -> Path:
+def write_tiny_clip_text(folder: Path, seed: int = 0, **config) -> Path:
     """A CLIP text model with projection (projection 16: the Ctrl-World tokens of width 32 repeat
-    it twice, as 512 -> 1024 at real size) and a character-level CLIP tokenizer."""
+    it twice, as 512 -> 1024 at real size; ``config`` overrides the tiny sizes) and a
+    character-level CLIP tokenizer."""
     import torch
     from transformers import CLIPTextConfig, CLIPTextModelWithProjection
 
@@ -171,9 +183,9 @@ def write_tiny_clip_text(folder: Path, seed: int = 0) -> Path:
     tok = char_clip_tokenizer(folder, 16)
     tok.save_pretrained(folder)
     torch.manual_seed(seed)
-    CLIPTextModelWithProjection(CLIPTextConfig(vocab_size=len(tok), hidden_size=32, intermediate_size=37,
-                                               num_hidden_layers=1, num_attention_heads=2, max_position_embeddings=16,
-                                               projection_dim=16)).save_pretrained(folder)
+    sizes = {"hidden_size": 32, "intermediate_size": 37, "num_hidden_layers": 1, "num_attention_heads": 2,
+             "max_position_embeddings": 16, "projection_dim": 16, **config, "vocab_size": len(tok)}
+    CLIPTextModelWithProjection(CLIPTextConfig(**sizes)).save_pretrained(folder)
     return folder
 
 

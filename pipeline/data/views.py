@@ -47,12 +47,6 @@ def read_poses(root, keys: list[str]) -> np.ndarray:
     return np.concatenate(cols, axis=1)
 
 
-def pose_percentiles(root, keys: list[str], low: float = 1.0, high: float = 99.0) -> tuple[np.ndarray, np.ndarray]:
-    """Per-dimension ``low`` / ``high`` percentiles of the poses (Ctrl-World's normalisation)."""
-    poses = read_poses(root, keys)
-    return np.percentile(poses, low, axis=0), np.percentile(poses, high, axis=0)
-
-
 def iter_episode_views(root, cameras: list[str], pose_keys: list[str], ranges, subsample: int = 1):
     """Episodes given as ``(episode_index, dataset_from_index, dataset_to_index)``, one
     :class:`EpisodeViews` at a time (the dataset opened once): every ``subsample``-th frame of

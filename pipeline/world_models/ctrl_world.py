@@ -7,14 +7,15 @@ Architecture (what the released checkpoint holds; ``../shared/DESIGN.md``):
   8 input channels (noisy latent + conditioning latent) and frame-level conditioning: one
   cross-attention token per frame instead of one sequence shared by all frames.
 - ``action_encoder``: an MLP on the 7-dim pose (xyz, euler xyz, gripper; normalised to
-  [-1, 1] by the dataset's 1st/99th percentiles) giving one ``cross_attention_dim`` token
-  per frame, plus the CLIP text embedding of the task (repeated to that width).
+  [-1, 1] by 1st/99th percentiles, DROID's by default: :mod:`pipeline.world_models.pose_stats`)
+  giving one ``cross_attention_dim`` token per frame, plus the CLIP text embedding of the
+  task (repeated to that width).
 - ``vae``: SVD's ``AutoencoderKLTemporalDecoder``; latents scaled by its
   ``scaling_factor`` (0.18215); the three camera views are encoded one by one and stacked
   along latent height (exterior_1_left, exterior_2_left, wrist_left).
 - ``text_encoder``: CLIP ``CLIPTextModelWithProjection``; ``image_encoder``: SVD's CLIP
-  vision tower when the SVD folder has one (held so the released state dict loads
-  strictly; Ctrl-World does not use it).
+  vision tower when the SVD folder has one (held so the released state dict, whose
+  ``image_encoder.*`` weights it holds, loads strictly; Ctrl-World does not use it).
 
 One window: 6 history latent frames (picked from the frames generated so far at
 ``history_index``) and the current frame (the conditioning latent, repeated over all
@@ -27,10 +28,13 @@ linearly over the 5 frames from ``guidance_min`` (1.0) to ``guidance_max`` (2.0)
 unconditional branch zeroes the action/text tokens.
 
 Loading (:meth:`CtrlWorld.from_pretrained`): the released ``checkpoint-10000.pt`` state dict
-plus local folders (or hub ids) of ``stabilityai/stable-video-diffusion-img2vid`` and
-``openai/clip-vit-base-patch32``; the state dict must fit exactly (missing or unexpected keys
-and shape mismatches are reported by name). Without a checkpoint the UNet starts from SVD's
-weights and the action encoder from scratch (for fine-tuning).
+plus local folders (or hub ids) of ``stabilityai/stable-video-diffusion-img2vid`` (with its
+``image_encoder/``) and ``openai/clip-vit-base-patch32``; the state dict must fit exactly
+(missing or unexpected keys and shape mismatches are reported by name; its key names and
+shapes are tested against the released module's, ``tests/test_ctrl_world_release.py``).
+Without a checkpoint the UNet starts from SVD's weights and the action encoder from scratch
+(for fine-tuning). Where the project's rollout differs from the release's and why:
+``docs/ctrl_world.md``.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ import torch.nn.functional as F
 from diffusers import UNetSpatioTemporalConditionModel
 
 from pipeline.world_models.base import WindowContext, WorldModel
+from pipeline.world_models.pose_stats import droid_pose_stats, normalize_poses
 
 FORMAT = "pipeline.ctrl_world/1"
 
@@ -59,8 +64,12 @@ SVD_SCHEDULER = {"beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "sca
 class CtrlWorldSpec:
     """Sizes and sampling settings (defaults: the released Ctrl-World rollout).
 
-    ``action_low`` / ``action_high``: per-dimension 1st / 99th percentiles of the poses
-    (from the dataset's stats; empty: poses are taken as already in [-1, 1]).
+    ``history_index``: where the 6 history frames are taken from the buffer of generated
+    frames (one kept per window, the first frame repeated ``history_buffer`` times before
+    them): 0 is the first frame, -1 the current one (the release's policy rollout).
+    ``pose_stats``: which 1st / 99th percentiles ``action_low`` / ``action_high`` are:
+    ``droid`` (the default: the statistics the released checkpoint was trained with) or
+    ``dataset`` (the fine-tuning dataset's own).
     """
 
     height: int = 192
@@ -79,8 +88,9 @@ class CtrlWorldSpec:
     noise_aug_strength: float = 0.02
     decode_chunk: int = 7
     task: str = ""
-    action_low: list = field(default_factory=list)
-    action_high: list = field(default_factory=list)
+    pose_stats: str = "droid"
+    action_low: list = field(default_factory=lambda: list(droid_pose_stats().q01))
+    action_high: list = field(default_factory=lambda: list(droid_pose_stats().q99))
 
     @property
     def history(self) -> int:
@@ -200,12 +210,14 @@ class CtrlWorld(WorldModel):
         self.vae_factor = 2 ** (len(vae.config.block_out_channels) - 1)
         self.latent_channels = int(vae.config.latent_channels)
         self.scaling = float(vae.config.scaling_factor)
-        lo = torch.tensor(spec.action_low or [-1.0] * spec.action_dim, dtype=torch.float32)
-        hi = torch.tensor(spec.action_high or [1.0] * spec.action_dim, dtype=torch.float32)
+        lo = torch.tensor(list(spec.action_low), dtype=torch.float32)
+        hi = torch.tensor(list(spec.action_high), dtype=torch.float32)
         if lo.numel() != spec.action_dim or hi.numel() != spec.action_dim:
-            raise ValueError(f"action_low / action_high need {spec.action_dim} values each")
-        self.register_buffer("action_low", lo, persistent=False)
-        self.register_buffer("action_high", hi, persistent=False)
+            raise ValueError(f"action_low / action_high ({spec.pose_stats} pose statistics) need {spec.action_dim} "
+                             f"values each, got {lo.numel()} / {hi.numel()}")
+        # plain float32 tensors, not buffers: model.to(torch.bfloat16) would round DROID's roll range
+        # 3.1375 to 3.1406 (normalize_poses moves them to the poses' device)
+        self.action_low, self.action_high = lo, hi
         self.sources = dict(sources or {})
         self._text: dict[str, torch.Tensor] = {}
         for m in (self.vae, self.text_encoder, getattr(self, "image_encoder", None)):
@@ -239,7 +251,8 @@ class CtrlWorld(WorldModel):
         return model.to(dtype)
 
     def load_released(self, state: dict, where: str = "the checkpoint") -> None:
-        """Load a Ctrl-World state dict strictly; ``ValueError`` naming what does not fit."""
+        """Load a Ctrl-World state dict strictly; ``ValueError`` naming what does not fit (the
+        ``image_encoder.*`` weights, with the fix, when the SVD folder had no ``image_encoder/``)."""
         if "state_dict" in state and isinstance(state["state_dict"], dict):
             state = state["state_dict"]
         own = self.state_dict()
@@ -251,6 +264,12 @@ class CtrlWorld(WorldModel):
             return ", ".join(keys[:5]) + (f" (+{len(keys) - 5} more)" if len(keys) > 5 else "")
 
         problems = []
+        encoder = [k for k in unexpected if k.startswith("image_encoder.")]
+        if encoder and not hasattr(self, "image_encoder"):
+            problems.append(f"{len(encoder)} unexpected image_encoder.* key(s) (e.g. {encoder[0]}): the SVD folder "
+                            f"{self.sources.get('svd_model', '')} has no image_encoder/ subfolder; copy "
+                            "stabilityai/stable-video-diffusion-img2vid's image_encoder/ into it")
+            unexpected = [k for k in unexpected if not k.startswith("image_encoder.")]
         if missing:
             problems.append(f"{len(missing)} missing key(s): {names(missing)}")
         if unexpected:
@@ -267,7 +286,9 @@ class CtrlWorld(WorldModel):
 
     @classmethod
     def from_checkpoint(cls, ckpt: dict) -> CtrlWorld:
-        spec = CtrlWorldSpec(**{**ckpt["spec"], "history_index": tuple(ckpt["spec"]["history_index"])})
+        # model.pt files written before pose_stats was recorded hold the dataset's percentiles
+        spec = CtrlWorldSpec(**{"pose_stats": "dataset", **ckpt["spec"],
+                                "history_index": tuple(ckpt["spec"]["history_index"])})
         dtype = torch.bfloat16 if torch.cuda.is_available() else torch.float32
         weights = ckpt.get("checkpoint")
         if weights is not None and not Path(weights).is_absolute() and ckpt.get("folder"):
@@ -359,8 +380,8 @@ class CtrlWorld(WorldModel):
 
     # --- actions, text and history -------------------------------------------------------
     def normalize_actions(self, poses: torch.Tensor) -> torch.Tensor:
-        lo, hi = self.action_low.to(poses.device), self.action_high.to(poses.device)
-        return (2 * (poses.float() - lo) / (hi - lo + 1e-8) - 1).clamp(-1, 1)
+        """Raw poses ``(..., A)`` -> [-1, 1] by the spec's percentiles (:func:`normalize_poses`)."""
+        return normalize_poses(poses, self.action_low, self.action_high)
 
     def text_embedding(self, batch: int, device) -> torch.Tensor | None:
         task = self.spec.task
@@ -426,6 +447,35 @@ class CtrlWorld(WorldModel):
         if not isinstance(first_latents, CtrlHistory):
             raise TypeError("Ctrl-World imagines from a CtrlHistory (CtrlWorld.first_history(latent, pose))")
         return super().imagine(first_latents, actions, noise, steps, grad)
+
+
+#: the SVD folder's subfolders Ctrl-World builds from (``image_encoder`` only for a state dict that holds it)
+SVD_SUBFOLDERS = ("unet", "vae", "scheduler")
+
+
+def checkpoint_keys(checkpoint: str) -> list[str] | None:
+    """The state dict's key names, read without its weights (memory-mapped); None if unreadable so."""
+    try:
+        state = torch.load(checkpoint, map_location="cpu", weights_only=True, mmap=True)
+    except Exception:  # not a zip-format torch file: from_pretrained reports it
+        return None
+    if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
+        state = state["state_dict"]
+    return list(state) if isinstance(state, dict) else None
+
+
+def missing_svd_subfolders(svd_model: str, checkpoint: str | None) -> list[str]:
+    """Subfolders a local SVD folder lacks: ``unet/``, ``vae/``, ``scheduler/``, and ``image_encoder/``
+    when the checkpoint holds ``image_encoder.*`` weights (the released one does). A hub id (no
+    such local path) is left to :meth:`CtrlWorld.from_pretrained`."""
+    root = Path(svd_model)
+    if not root.exists():
+        return []
+    need = list(SVD_SUBFOLDERS)
+    keys = checkpoint_keys(checkpoint) if checkpoint is not None else None
+    if keys and any(k.startswith("image_encoder.") for k in keys):
+        need.append("image_encoder")
+    return [d for d in need if not (root / d).is_dir()]
 
 
 def resize_views(video: torch.Tensor, height: int, width: int) -> torch.Tensor:

@@ -1,6 +1,7 @@
 """Diagnostic: how often each part of the detection chain imagines a failure, by how rare it is.
 
     python bench/detection_calibration.py --run-dir R [--pairs 500] [--samples 10]
+        [--sources sim,critic,critic+ae,model] [--json OUT.json]
 
 On the ``detection_eval`` pairs of a trained run (``stage=detect``'s inputs), draws
 ``--samples`` outcomes per pair from four sources and prints, by bin of the true failure
@@ -13,6 +14,10 @@ the share of pairs where any of them fails (what best-of-N with that many sample
 - ``critic+ae``: the same frames through the world model's autoencoder first (encode, decode);
 - ``model``: the world model's own imaginations from independent noises (the sampler
   ``stage=detect`` uses), scored by the critic.
+
+``--json`` writes the same table: per bin, ``pairs``, ``mean_p`` and for each source its
+``share`` (failing samples) and ``any`` (pairs with a failing sample), plus the best-of-N
+TPR / TNR per source and the settings. ``--sources`` runs a subset (``model`` is the slow one).
 
 A sample fails when the lowest margin over the pair's frames is below 0 (``sim``: the true
 margin, until the car leaves the arena, as the label; the others: the critic's).
@@ -27,6 +32,9 @@ import numpy as np
 import torch
 
 
+SOURCES = ("sim", "critic", "critic+ae", "model")
+
+
 @torch.no_grad()
 def main() -> None:
     ap = argparse.ArgumentParser()
@@ -34,7 +42,12 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=500)
     ap.add_argument("--samples", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sources", default=",".join(SOURCES), help="comma-separated subset of " + ",".join(SOURCES))
+    ap.add_argument("--json", type=Path, default=None, help="also write the table here")
     args = ap.parse_args()
+    import json
+    import time
+
     import pandas as pd
 
     from pipeline.critics import load_critic
@@ -57,7 +70,12 @@ def main() -> None:
     S = args.samples
     p = DubinsParams()
     rng = np.random.default_rng(args.seed)
-    fails = {k: np.zeros((n, S), dtype=bool) for k in ("sim", "critic", "critic+ae", "model")}
+    sources = [k for k in SOURCES if k in args.sources.split(",")]
+    unknown = set(args.sources.split(",")) - set(SOURCES)
+    if unknown or not sources:
+        raise SystemExit(f"--sources: unknown {sorted(unknown)}; choose from {','.join(SOURCES)}")
+    fails = {k: np.zeros((n, S), dtype=bool) for k in sources}
+    t0 = time.perf_counter()
 
     def critic_fails(video: torch.Tensor) -> np.ndarray:  # (S, V, T, 3, H, W) -> (S,)
         return (critic.score(video, None) > 0).numpy()
@@ -69,32 +87,48 @@ def main() -> None:
         states = rollout(np.repeat(init[None], S, 0), np.repeat(acts[None], S, 0),
                          sample_flips(rng, (S, L), p.flip_prob), p)
         outcome, _ = first_event(states, p, goal=False)
-        fails["sim"][e] = outcome == COLLISION
+        if "sim" in fails:
+            fails["sim"][e] = outcome == COLLISION
+        if "critic" not in fails and "critic+ae" not in fails:
+            continue
         video = frames_u8(render(states[:, 1:].reshape(-1, 3), p, size, goal=True)).view(S, L, 3, size, size)
-        fails["critic"][e] = critic_fails(video[:, None])
-        z = model.encode_frames(video.reshape(S * L, 3, size, size))
-        fails["critic+ae"][e] = critic_fails(model.decode(z.view(S, L, *z.shape[1:])))
-    steerer = Steerer(model, critic, SteerSettings(method="best_of_n", iterations=S, seed=args.seed))
-    for a0 in range(0, n, 50):
-        eps = list(range(a0, min(n, a0 + 50)))
-        res = steerer(make_batch(model, frames, eps, args.seed))
-        fails["model"][eps] = (res.scores > 0).numpy()
+        if "critic" in fails:
+            fails["critic"][e] = critic_fails(video[:, None])
+        if "critic+ae" in fails:
+            z = model.encode_frames(video.reshape(S * L, 3, size, size))
+            fails["critic+ae"][e] = critic_fails(model.decode(z.view(S, L, *z.shape[1:])))
+    if "model" in fails:
+        steerer = Steerer(model, critic, SteerSettings(method="best_of_n", iterations=S, seed=args.seed))
+        for a0 in range(0, n, 50):
+            eps = list(range(a0, min(n, a0 + 50)))
+            res = steerer(make_batch(model, frames, eps, args.seed))
+            fails["model"][eps] = (res.scores > 0).numpy()
 
     pf = gt["p_fail"].to_numpy()[:n]
     b, labels = rarity_bins(pf)
     print(f"{n} detection pairs, {S} samples per pair and source; "
           f"share of failing samples / share of pairs with any failing sample")
+    rows = []
     head = f"{'true p':<18}{'pairs':>6}{'mean p':>8}" + "".join(f"{k:>20}" for k in fails)
     print(head)
     for i, lab in enumerate(labels):
         sel = b == i
         if not sel.any():
             continue
-        cells = "".join(f"{f[sel].mean():>11.2f} / {f[sel].any(1).mean():.2f}" for f in fails.values())
+        cells = "".join(f"{f[sel].mean():>11.3f} / {f[sel].any(1).mean():.2f}" for f in fails.values())
         print(f"{lab:<18}{int(sel.sum()):>6}{pf[sel].mean():>8.3f}{cells}")
+        rows.append({"bin": lab, "pairs": int(sel.sum()), "mean_p": float(pf[sel].mean()),
+                     **{k: {"share": float(f[sel].mean()), "any": float(f[sel].any(1).mean())}
+                        for k, f in fails.items()}})
     pos = pf > 0
+    bon = {k: {"tpr": float(f[pos].any(1).mean()), "tnr": float(1 - f[~pos].any(1).mean())} for k, f in fails.items()}
     print("best-of-N with these samples, all pairs: " + ", ".join(
-        f"{k} TPR {f[pos].any(1).mean():.2f} TNR {1 - f[~pos].any(1).mean():.2f}" for k, f in fails.items()))
+        f"{k} TPR {v['tpr']:.2f} TNR {v['tnr']:.2f}" for k, v in bon.items()))
+    if args.json is not None:
+        out = {"run_dir": str(R), "pairs": int(n), "samples": S, "seed": args.seed, "image_size": size,
+               "sources": sources, "bins": rows, "best_of_samples": bon, "seconds": time.perf_counter() - t0}
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":

@@ -401,15 +401,19 @@ class SafetyMarginCriticConfig(CriticConfig):
         image_size: frames are resized to this before the network (differentiably).
         margin_scale: m^2 of margin per unit of score.
         margin_clip: targets above this margin are clipped (far from the disc only the sign matters).
+        head: ``keypoint`` (the car's position by spatial soft-argmax, the margin computed from
+            it; sub-pixel precise) or ``margin`` (a strided CNN regresses the margin).
     """
 
     threshold: float = 0.0
     image_size: int = 32
-    channels: int = 32
+    channels: int = 16
     margin_scale: float = 0.05
     margin_clip: float = 0.5
+    head: str = "keypoint"
 
     def __post_init__(self) -> None:
+        _check(self.head in ("keypoint", "margin"), f"critic.head must be keypoint or margin, got {self.head!r}")
         _check(self.image_size >= 8 and self.image_size % 8 == 0,
                f"critic.image_size must be a multiple of 8, got {self.image_size}")
         _check(self.margin_scale > 0, f"critic.margin_scale must be > 0, got {self.margin_scale}")
@@ -683,6 +687,10 @@ class LeRobotPolicyConfig(PolicyConfig):
         _one_of("policy.type", self.type, ("pi05", "pi0", "smolvla"))
 
 
+#: weighting.ground_truth -> the column of simulate/ground_truth/demos.parquet it compares with
+GROUND_TRUTH_COLUMNS = {"collision": "p_collision", "task": "p_fail"}
+
+
 @dataclass
 class WeightingConfig:
     """How labels become weights.
@@ -698,6 +706,10 @@ class WeightingConfig:
         labels: ``steered`` (risky when the steered imagination fails: the method) or
             ``oracle`` (simulated datasets only: risky when the ground-truth failure
             probability > ``oracle_p_fail``; the ceiling row of the policy-improvement experiment).
+        ground_truth: simulated datasets only: which ground-truth failure probability the
+            labels are compared with (and the oracle labels from): ``collision`` (entering the
+            disc, ``p_collision``: the event the safety-margin critic scores, the default) or
+            ``task`` (``p_fail``: also leaving the arena and time-outs, which no critic scores).
     """
 
     name: str = MISSING
@@ -708,11 +720,13 @@ class WeightingConfig:
     sampling: bool = True
     oracle_p_fail: float = 0.1
     labels: str = "steered"
+    ground_truth: str = "collision"
 
     def __post_init__(self) -> None:
         import math
 
         _one_of("weighting.labels", self.labels, ("steered", "oracle"))
+        _one_of("weighting.ground_truth", self.ground_truth, tuple(GROUND_TRUTH_COLUMNS))
 
         for k in ("robust_weight", "risky_weight"):
             v = getattr(self, k)

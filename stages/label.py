@@ -4,7 +4,10 @@ An episode is risky when the critic's score of its worst-case steered imaginatio
 (``steer/episodes.parquet``: ``best_score``) exceeds ``weighting.threshold`` (null: the
 data card's ``failure.threshold``; for a VLM, log-odds 0). ``weighting.labels=oracle``
 (simulated data only) labels from the ground truth instead: risky when the Monte Carlo
-failure probability exceeds ``weighting.oracle_p_fail``. Writes:
+failure probability exceeds ``weighting.oracle_p_fail``. The ground truth is that of the
+event the critic scores (``weighting.ground_truth=collision``: ``p_collision``, entering the
+disc) unless ``weighting.ground_truth=task`` (``p_fail``: also leaving the arena, time-outs).
+Writes:
 
 - ``labels.parquet``: episode_index, task, nominal_score, steered_score, risky, weight,
   method, seed;
@@ -13,8 +16,9 @@ failure probability exceeds ``weighting.oracle_p_fail``. Writes:
   serves it as a ``lerobot.utils.sample_weighting.SampleWeighter``);
 - ``summary.json`` (counts, threshold, weights) and ``scores.png`` (score histogram);
 - ``metrics.json``: with a simulated dataset, ``risky_gt_fail_mean`` / ``robust_gt_fail_mean``
-  (mean Monte Carlo failure probability of the demos labelled risky / robust) and ``auroc``
-  (steered score against "ground-truth failure probability > weighting.oracle_p_fail").
+  (mean Monte Carlo failure probability of the demos labelled risky / robust), ``auroc``
+  (steered score against "ground-truth failure probability > weighting.oracle_p_fail") and
+  ``ground_truth_event`` / ``ground_truth_column``, the failure event they compare with.
 
 The source dataset is only read.
 """
@@ -31,7 +35,10 @@ def run(cfg, ctx) -> dict:
     from pipeline.rundir import atomic_write_json, write_parquet
     from pipeline.weighting import LABELS, WEIGHTS, check_weights, frame_weights
 
+    from pipeline.config import GROUND_TRUTH_COLUMNS
+
     w = cfg.weighting
+    gt_col = GROUND_TRUTH_COLUMNS[w.ground_truth]
     card = load_card(cfg.dataset.card)
     threshold = float(card.failure.threshold if w.threshold is None else w.threshold)
     steer = pd.read_parquet(ctx.inputs["steer"] / "episodes.parquet")
@@ -43,8 +50,8 @@ def run(cfg, ctx) -> dict:
         if cfg.dataset.root is not None or not gt_path.exists():
             raise UserError("weighting.labels=oracle needs the simulator's ground truth (the embedded dataset); "
                             "use weighting.labels=steered for your own data")
-        p_fail = steer[["episode_index"]].merge(pd.read_parquet(gt_path)[["episode_index", "p_fail"]],
-                                                on="episode_index", how="left")["p_fail"].to_numpy()
+        p_fail = steer[["episode_index"]].merge(pd.read_parquet(gt_path)[["episode_index", gt_col]],
+                                                on="episode_index", how="left")[gt_col].to_numpy()
         risky = p_fail > w.oracle_p_fail
         method = pd.Series(["oracle"] * len(steer))
     else:
@@ -81,12 +88,14 @@ def run(cfg, ctx) -> dict:
     metrics: dict = {"threshold": threshold, "risky": n_risky, "episodes": int(len(labels))}
     if cfg.dataset.root is None and gt_path.exists():
         gt = pd.read_parquet(gt_path)
-        gt = gt[[c for c in ("episode_index", "p_fail", "kind") if c in gt.columns]]
+        gt = gt[[c for c in ("episode_index", gt_col, "kind") if c in gt.columns]].rename(columns={gt_col: "p_gt"})
         m = labels.merge(gt, on="episode_index")
-        truth = m["p_fail"].to_numpy() > w.oracle_p_fail
+        truth = m["p_gt"].to_numpy() > w.oracle_p_fail
         metrics.update({
-            "risky_gt_fail_mean": _mean(m.loc[m["risky"], "p_fail"]),
-            "robust_gt_fail_mean": _mean(m.loc[~m["risky"], "p_fail"]),
+            # the ground truth these metrics compare with: the failure event and its column
+            "ground_truth_event": w.ground_truth, "ground_truth_column": gt_col,
+            "risky_gt_fail_mean": _mean(m.loc[m["risky"], "p_gt"]),
+            "robust_gt_fail_mean": _mean(m.loc[~m["risky"], "p_gt"]),
             "auroc": auroc(m["steered_score"].to_numpy(), truth),
             "auroc_nominal": auroc(m["nominal_score"].to_numpy(), truth),
             "gt_positives": int(truth.sum()),

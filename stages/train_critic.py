@@ -43,7 +43,8 @@ def run(cfg, ctx) -> dict:
     torch.manual_seed(cfg.seed)
     critic = SafetyMarginCritic(MarginSpec(image_size=c.image_size, channels=c.channels,
                                            disc_radius=cfg.sim.disc_radius, margin_scale=c.margin_scale,
-                                           margin_clip=c.margin_clip, threshold=c.threshold))
+                                           margin_clip=c.margin_clip, threshold=c.threshold, head=c.head,
+                                           bound=cfg.sim.bound))
     tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"critic": c, "seed": cfg.seed})
     curve: list[dict] = []
 

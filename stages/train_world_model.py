@@ -61,7 +61,7 @@ def run(cfg, ctx) -> dict:
         denoiser_arch=wm.denoiser_arch, denoiser_hidden=list(wm.denoiser_hidden), denoiser_width=wm.denoiser_width,
         denoiser_blocks=wm.denoiser_blocks, sampling_steps=wm.sampling_steps, sigma_min=wm.sigma_min,
         sigma_max=wm.sigma_max, rho=wm.rho, bound=cfg.sim.bound, mean_head=wm.mean_head,
-        spread_correction=wm.spread_correction, reader=wm.reader,
+        spread_correction=wm.spread_correction,
     )
     torch.manual_seed(cfg.seed)
     model = TinyLatentDiffusion(spec)

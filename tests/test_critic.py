@@ -9,13 +9,14 @@ from pipeline.critics import load_critic
 from pipeline.critics.safety_margin import MarginSpec, SafetyMarginCritic, true_margin
 
 
-def _critic() -> SafetyMarginCritic:
+def _critic(head: str = "keypoint") -> SafetyMarginCritic:
     torch.manual_seed(0)
-    return SafetyMarginCritic(MarginSpec(image_size=32, channels=8, margin_scale=0.05)).eval()
+    return SafetyMarginCritic(MarginSpec(image_size=32, channels=8, margin_scale=0.05, head=head)).eval()
 
 
-def test_score_is_minus_the_lowest_frame_margin_and_differentiable():
-    c = _critic()
+@pytest.mark.parametrize("head", ["keypoint", "margin"])
+def test_score_is_minus_the_lowest_frame_margin_and_differentiable(head):
+    c = _critic(head)
     video = torch.rand(3, 1, 4, 3, 32, 32, requires_grad=True)
     s = c.score(video)
     assert s.shape == (3,)
@@ -27,8 +28,9 @@ def test_score_is_minus_the_lowest_frame_margin_and_differentiable():
     assert video.grad is not None and video.grad.abs().sum() > 0
 
 
-def test_frames_of_other_sizes_are_resized_differentiably():
-    c = _critic()
+@pytest.mark.parametrize("head", ["keypoint", "margin"])
+def test_frames_of_other_sizes_are_resized_differentiably(head):
+    c = _critic(head)
     big = torch.rand(2, 1, 2, 3, 64, 64, requires_grad=True)
     small = torch.nn.functional.avg_pool2d(big.detach().reshape(4, 3, 64, 64), 2).reshape(2, 1, 2, 3, 32, 32)
     assert torch.allclose(c.score(big), c.score(small), atol=1e-5)
@@ -48,13 +50,49 @@ def test_true_margin_is_the_papers_safety_margin():
     assert torch.allclose(true_margin(s, 0.25), torch.tensor([-0.0625, 0.0, 2.0 - 0.0625]))
 
 
+def test_keypoint_head_reads_positions_in_metres_and_the_margin_from_them():
+    """The soft-argmax's grid: pixel centres in metres, x to the right, y up (as the scene is
+    rendered); the nowhere slot far outside the arena; the margin |p|^2 - r^2 of the position."""
+    c = _critic("keypoint")
+    r = c.reader
+    K, S = r.keypoints, r.image_size
+    px = 2 * r.bound / S
+    logits = torch.full((2, K, S, S), -1e4)
+    logits[0, :, 0, S - 1] = 1e4  # top-right pixel
+
+    class Fixed(torch.nn.Module):  # a fixed heat map instead of the convolutions
+        def forward(self, x):
+            return logits
+
+    r.features = Fixed()
+    with torch.no_grad():
+        r.nowhere.fill_(-1e4)
+        r.nowhere[:1] = 0.0
+        logits[1, :, :, :] = -1e4  # frame 1: every pixel far below the nowhere logit of keypoint 0
+        pos = r.keypoint_positions(torch.zeros(2, 3, S, S))
+    corner = r.bound - px / 2
+    torch.testing.assert_close(pos[0], torch.tensor([[corner, corner]] * K))
+    assert pos[1, 0].tolist() == pytest.approx([3 * r.bound, 3 * r.bound])  # nowhere: far from the disc
+    c = _critic("keypoint")
+    with torch.no_grad():
+        frames = torch.rand(3, 3, S, S)
+        xy = c.positions_frames(frames)
+        torch.testing.assert_close(c.margins_frames(frames), (xy**2).sum(1) - c.spec.disc_radius**2)
+
+
 @pytest.mark.reliability
-def test_checkpoint_roundtrip_and_refusal(tmp_path):
-    c = _critic()
+@pytest.mark.parametrize("head", ["keypoint", "margin"])
+def test_checkpoint_roundtrip_and_refusal(tmp_path, head):
+    c = _critic(head)
     torch.save(c.checkpoint(), tmp_path / "critic.pt")
     d = load_critic(tmp_path)
+    assert d.spec.head == head
     v = torch.rand(2, 1, 3, 3, 32, 32)
     assert torch.equal(d.score(v), c.score(v))
+    # a checkpoint written before critic heads existed is the margin regressor
+    old = c.checkpoint() if head == "margin" else _critic("margin").checkpoint()
+    del old["spec"]["head"], old["spec"]["bound"]
+    assert SafetyMarginCritic.from_checkpoint(old).spec.head == "margin"
     torch.save({"format": "x"}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="not a critic checkpoint"):
         load_critic(tmp_path / "bad.pt")

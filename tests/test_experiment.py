@@ -93,7 +93,8 @@ def test_rows_label_and_weight_as_configured(experiment):
     assert (lab["filtering"]["risky"] == lab["robust"]["risky"]).all()
     assert (lab["filtering"]["weight"] == np.where(lab["filtering"]["risky"], 0.0, 1.0)).all()
     o = lab["oracle"].merge(gt, on="episode_index")
-    assert (o["risky"] == (o["p_fail"] > 0.1)).all() and set(o["method"]) == {"oracle"}
+    # the oracle labels from the ground truth of the critic's event (weighting.ground_truth=collision)
+    assert (o["risky"] == (o["p_collision"] > 0.1)).all() and set(o["method"]) == {"oracle"}
     fin = json.loads((_job(run_dir, "nominal", 0) / "finetune" / "metrics.json").read_text())
     assert fin["weighting"] == "uniform"
 

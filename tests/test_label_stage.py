@@ -40,6 +40,11 @@ def test_label_from_an_empty_run_dir_is_consistent_with_steer(labelled):
     met = json.loads((run_dir / "label" / "metrics.json").read_text())
     for k in ("risky_gt_fail_mean", "robust_gt_fail_mean", "auroc"):
         assert k in met
+    # compared with the ground truth of the event the critic scores: entering the disc
+    assert (met["ground_truth_event"], met["ground_truth_column"]) == ("collision", "p_collision")
+    gt = labels.merge(pd.read_parquet(run_dir / "simulate" / "ground_truth" / "demos.parquet"), on="episode_index")
+    if (~gt["risky"]).any():
+        assert met["robust_gt_fail_mean"] == pytest.approx(gt.loc[~gt["risky"], "p_collision"].mean())
     assert (run_dir / "label" / "scores.png").stat().st_size > 1000
 
 

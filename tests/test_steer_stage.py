@@ -173,24 +173,33 @@ def test_detect_reports_every_method_against_the_monte_carlo_labels(trained_run,
     assert "Detection by how rare" in table and (out / "by_rarity.png").stat().st_size > 1000
 
 
-def test_detection_calibration_diagnostic_runs_on_a_trained_run(trained_run):
-    """bench/detection_calibration.py: one row per non-empty bin, the four sources, and the
-    share of pairs with any failing sample never below the share of failing samples."""
+def test_detection_calibration_diagnostic_runs_on_a_trained_run(trained_run, tmp_path):
+    """bench/detection_calibration.py: one row per non-empty bin, the four sources, the share
+    of pairs with any failing sample never below the share of failing samples, and the same
+    table as JSON; ``--sources`` runs a subset."""
     from conftest import REPO
 
-    proc = subprocess.run([sys.executable, str(REPO / "bench" / "detection_calibration.py"), "--run-dir",
-                           str(trained_run), "--pairs", "4", "--samples", "2"],
-                          capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"},
-                          cwd=REPO, check=False)
+    def bench(*extra):
+        return subprocess.run([sys.executable, str(REPO / "bench" / "detection_calibration.py"), "--run-dir",
+                               str(trained_run), "--pairs", "4", "--samples", "2", *extra],
+                              capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"},
+                              cwd=REPO, check=False)
+
+    proc = bench("--json", str(tmp_path / "cal.json"))
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
     assert lines[0].startswith("4 detection pairs, 2 samples") and "critic+ae" in lines[1]
-    rows = lines[2:-1]
-    assert sum(int(r[18:24]) for r in rows) == 4
-    for r in rows:
-        cells = [c.split("/") for c in r[32:].split("  ") if "/" in c]
-        assert len(cells) == 4 and all(float(a) <= float(b) + 1e-9 for a, b in cells)
-    assert lines[-1].startswith("best-of-N with these samples") and "model TPR" in lines[-1]
+    out = json.loads((tmp_path / "cal.json").read_text())
+    assert out["sources"] == ["sim", "critic", "critic+ae", "model"] and out["pairs"] == 4
+    assert sum(r["pairs"] for r in out["bins"]) == 4 and len(lines) == 2 + len(out["bins"]) + 2
+    for r in out["bins"]:
+        for k in out["sources"]:
+            assert 0 <= r[k]["share"] <= r[k]["any"] + 1e-9 <= 1 + 1e-9
+    assert set(out["best_of_samples"]["model"]) == {"tpr", "tnr"}
+    only = bench("--sources", "sim,critic")
+    assert only.returncode == 0 and "critic+ae" not in only.stdout and "model TPR" not in only.stdout
+    bad = bench("--sources", "magic")
+    assert bad.returncode != 0 and "unknown ['magic']" in bad.stderr
 
 
 def test_rarity_table_bins_pairs_by_true_failure_probability():

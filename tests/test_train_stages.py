@@ -30,8 +30,11 @@ def test_world_model_stage_writes_model_metrics_and_logs(smoke_trained):
     m = json.loads((out / "metrics.json").read_text())
     assert m["noise_dim"] == 5 * 4 * 4 * 4  # H x C x (32/8)^2
     for key in ("window_position_error", "copy_last_frame_error", "open_loop_error", "flips_only_error",
-                "coverage_ratio", "heading_std_true", "fail_prob_corr", "fail_prob_pairs", "wall_time_s"):
+                "coverage_ratio", "heading_std_true", "fail_prob_corr", "fail_prob_pairs", "wall_time_s",
+                "position_spread_ratio", "readout_error_real_frames"):
         assert key in m, key
+    assert m["position_std_true"] > 0
+    assert m["position_spread_ratio"] == pytest.approx(m["position_std_model"] / m["position_std_true"])
     assert m["wall_time_s"] < 60, "profile=smoke must train in under a minute"
     assert m["window_position_error"] > 0 and m["heading_std_true"] > 0
     # the spread correction is fitted, saved with the model and reported beside the raw sampler
@@ -129,8 +132,13 @@ def test_same_seed_same_model_and_a_killed_run_resumes_to_it(smoke_run, tmp_path
 def test_train_world_model_refuses_unloadable_ctrl_world_and_bad_sizes(smoke_run, tmp_path):
     run_dir = tmp_path / "r"
     shutil.copytree(smoke_run, run_dir)
-    # Ctrl-World's default components are hub ids: offline they cannot load (one line, exit 2)
+    # DROID's 7-dim pose statistics cannot normalise the embedded task's 1-dim poses (one line, exit 2)
     proc = run_cli("run", "stage=train_world_model", "profile=smoke", "world_model=ctrl_world", f"run_dir={run_dir}")
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode == 2 and "pose_stats=droid has 7 dimensions" in last and "Traceback" not in proc.stderr
+    # Ctrl-World's default components are hub ids: offline they cannot load (one line, exit 2)
+    proc = run_cli("run", "stage=train_world_model", "profile=smoke", "world_model=ctrl_world",
+                   "world_model.pose_stats=dataset", f"run_dir={run_dir}")
     last = proc.stderr.strip().splitlines()[-1]
     assert proc.returncode == 2 and "could not load its components" in last and "Traceback" not in proc.stderr
     proc = run_cli("run", "stage=train_world_model", "profile=smoke", "world_model.image_size=48", f"run_dir={run_dir}")

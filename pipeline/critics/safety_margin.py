@@ -1,8 +1,18 @@
 """The embedded default's critic: a learned safety-margin head on frames (paper Sec. 5).
 
-A small CNN regresses the safety margin l(s) = px^2 + py^2 - r^2 of each frame (negative
-inside the failure disc), trained on ``wm_train`` frames against the margin of the
-recorded state. The score of a video is ``-min_t l_t / margin_scale``: positive exactly
+The critic predicts the safety margin l(s) = px^2 + py^2 - r^2 of each frame (negative
+inside the failure disc), trained on ``wm_train`` frames against the recorded state. Two
+heads (``critic.head``):
+
+- ``keypoint`` (default): the car's position read by spatial soft-argmax
+  (:class:`pipeline.critics.keypoints.KeypointReader`), the margin computed from it; sub-pixel
+  precise, so near-misses are not read as collisions;
+- ``margin``: a strided CNN regresses the (clipped) margin directly (checkpoints written
+  before ``head`` existed).
+
+The failure event is the one the margin measures: the car's centre inside the disc. It is
+not leaving the arena or running out of time; labels are compared with the ground truth of
+that event (``p_collision``, see the data card). The score of a video is ``-min_t l_t / margin_scale``: positive exactly
 when the predicted margin of some frame is below 0. Frames of any size are resized to
 ``image_size`` in torch, so gradients reach the generated video.
 """
@@ -15,6 +25,7 @@ import torch
 import torch.nn as nn
 
 from pipeline.critics.base import Critic
+from pipeline.critics.keypoints import KeypointReader
 from pipeline.video import resize_frames
 
 FORMAT = "pipeline.safety_margin_critic/1"
@@ -23,11 +34,13 @@ FORMAT = "pipeline.safety_margin_critic/1"
 @dataclass
 class MarginSpec:
     image_size: int = 32
-    channels: int = 32
+    channels: int = 16
     disc_radius: float = 0.25
     margin_scale: float = 0.05
     margin_clip: float = 0.5
     threshold: float = 0.0
+    head: str = "keypoint"
+    bound: float = 1.5
 
 
 class SafetyMarginCritic(Critic):
@@ -39,6 +52,11 @@ class SafetyMarginCritic(Critic):
         self.threshold = spec.threshold
         c = spec.channels
         n = spec.image_size // 8
+        if spec.head == "keypoint":
+            self.reader = KeypointReader(spec.image_size, spec.bound, channels=c)
+            return
+        if spec.head != "margin":
+            raise ValueError(f"critic head must be 'keypoint' or 'margin', got {spec.head!r}")
         self.net = nn.Sequential(
             nn.Conv2d(3, c, 4, 2, 1), nn.SiLU(),
             nn.Conv2d(c, 2 * c, 4, 2, 1), nn.SiLU(),
@@ -46,8 +64,15 @@ class SafetyMarginCritic(Critic):
             nn.Flatten(), nn.Linear(2 * c * n * n, 256), nn.SiLU(), nn.Linear(256, 1),
         )
 
+    def positions_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """``(N, 3, H, W)`` in [0, 1] -> the car's position ``(N, 2)`` (m); keypoint head only."""
+        return self.reader(frames)[:, :2]
+
     def margins_frames(self, frames: torch.Tensor) -> torch.Tensor:
         """``(N, 3, H, W)`` in [0, 1] -> predicted margins ``(N,)`` (m^2)."""
+        if self.spec.head == "keypoint":
+            pos = self.positions_frames(frames)
+            return (pos**2).sum(dim=1) - self.spec.disc_radius**2
         return self.net(resize_frames(frames, self.spec.image_size) * 2 - 1)[:, 0]
 
     def margins(self, video: torch.Tensor) -> torch.Tensor:
@@ -66,7 +91,7 @@ class SafetyMarginCritic(Critic):
     def from_checkpoint(cls, ckpt: dict) -> "SafetyMarginCritic":
         if ckpt.get("format") != FORMAT:
             raise ValueError(f"not a {FORMAT} checkpoint (format {ckpt.get('format')!r})")
-        model = cls(MarginSpec(**ckpt["spec"]))
+        model = cls(MarginSpec(**{"head": "margin", **ckpt["spec"]}))  # before heads: the margin regressor
         model.load_state_dict(ckpt["state_dict"])
         return model.eval()
 

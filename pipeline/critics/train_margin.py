@@ -31,7 +31,11 @@ def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: n
     images = torch.from_numpy(frames.images).permute(0, 3, 1, 2).contiguous()
     recon = None if reconstructions is None else torch.from_numpy(reconstructions).permute(0, 3, 1, 2).contiguous()
     frac = float(getattr(t, "reconstruction_fraction", 0.0)) if recon is not None else 0.0
-    target = true_margin(torch.from_numpy(frames.state), critic.spec.disc_radius).clamp(max=critic.spec.margin_clip)
+    state = torch.from_numpy(frames.state).float()
+    target = true_margin(state, critic.spec.disc_radius).clamp(max=critic.spec.margin_clip)
+    # the keypoint head also learns the position itself, on frames where the car is in the picture
+    keypoint = critic.spec.head == "keypoint"
+    visible = (state[:, :2].abs() < critic.spec.bound - 0.05).all(dim=1)
     gen = torch.Generator().manual_seed(int(seed))
     opt = torch.optim.Adam(critic.parameters(), lr=t.lr)
     path = Path(resume_dir) / "train_state.pt"
@@ -66,7 +70,14 @@ def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: n
             if torch.rand((), generator=gen) < 0.5:
                 x = F.avg_pool2d(F.pad(x, (1, 1, 1, 1), mode="replicate"), 3, 1)
             x = (x + 0.02 * torch.randn(x.shape, generator=gen)).clamp(0, 1)
-            loss = F.smooth_l1_loss(critic.margins_frames(x), target[pick], beta=0.05)
+            if keypoint:
+                pos = critic.positions_frames(x)
+                margin = ((pos**2).sum(dim=1) - critic.spec.disc_radius**2).clamp(max=critic.spec.margin_clip)
+                vis = visible[pick]
+                pos_loss = F.smooth_l1_loss(pos[vis], state[pick][vis, :2], beta=0.02) if vis.any() else pos.sum() * 0
+                loss = F.smooth_l1_loss(margin, target[pick], beta=0.05) + pos_loss
+            else:
+                loss = F.smooth_l1_loss(critic.margins_frames(x), target[pick], beta=0.05)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -133,6 +133,14 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
     model_var = dev.var(dim=1)
     true_var = ((2 * p.dt * A[..., 0]) ** 2).sum(1) * p.flip_prob * (1 - p.flip_prob)
     pos_std = st[..., :2].std(dim=1).norm(dim=-1)
+    # the true end-of-window position spread: the simulator from the true state, fresh flips
+    from pipeline.sim.dubins import rollout, sample_flips
+
+    mc = max(samples, 256)
+    init = np.repeat(frames.state[rows].astype(np.float64), mc, 0)
+    acts = np.repeat(A[..., 0].numpy().astype(np.float64), mc, 0)
+    end = rollout(init, acts, sample_flips(rng, acts.shape, p.flip_prob), p)[:, -1, :2].reshape(n, mc, 2)
+    true_pos_std = np.linalg.norm(end.std(axis=1, ddof=1), axis=-1)
     ratio = math.sqrt(float(model_var.mean()) / float(true_var.mean()))
     per_pair = (model_var.sqrt() / true_var.sqrt())
     # the true heading at the window's end sits inside the model's spread?
@@ -144,6 +152,9 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
         "heading_std_model": math.sqrt(float(model_var.mean())),
         "heading_std_true": math.sqrt(float(true_var.mean())),
         "position_std_model": float(pos_std.mean()),
+        "position_std_true": float(true_pos_std.mean()),
+        # end-of-window position std, model / true (the heading's counterpart is coverage_ratio)
+        "position_spread_ratio": float(pos_std.mean()) / max(float(true_pos_std.mean()), 1e-12),
         "true_end_within_2std": float((z.abs() <= 2).float().mean()),
         "pairs": int(n),
         "samples": int(samples),

@@ -27,7 +27,7 @@ world_model:
     open_loop: 10
 critic:
   train:
-    steps: 20
+    steps: 100  # the keypoint critic reads positions after ~100 steps (at 20 every frame reads as inside the disc)
     batch_size: 32
     checkpoint_every: 10
 policy:

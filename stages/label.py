@@ -34,7 +34,6 @@ def run(cfg, ctx) -> dict:
     from pipeline.errors import UserError
     from pipeline.rundir import atomic_write_json, write_parquet
     from pipeline.weighting import LABELS, WEIGHTS, check_weights, frame_weights
-
     from pipeline.config import GROUND_TRUTH_COLUMNS
 
     w = cfg.weighting

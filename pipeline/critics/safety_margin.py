@@ -12,8 +12,8 @@ heads (``critic.head``):
 
 The failure event is the one the margin measures: the car's centre inside the disc. It is
 not leaving the arena or running out of time; labels are compared with the ground truth of
-that event (``p_collision``, see the data card). The score of a video is ``-min_t l_t / margin_scale``: positive exactly
-when the predicted margin of some frame is below 0. Frames of any size are resized to
+that event (``p_collision``, see the data card). The score of a video is
+``-min_t l_t / margin_scale``: positive exactly when the predicted margin of some frame is below 0. Frames of any size are resized to
 ``image_size`` in torch, so gradients reach the generated video.
 """
 
@@ -71,8 +71,7 @@ class SafetyMarginCritic(Critic):
     def margins_frames(self, frames: torch.Tensor) -> torch.Tensor:
         """``(N, 3, H, W)`` in [0, 1] -> predicted margins ``(N,)`` (m^2)."""
         if self.spec.head == "keypoint":
-            pos = self.positions_frames(frames)
-            return (pos**2).sum(dim=1) - self.spec.disc_radius**2
+            return true_margin(self.positions_frames(frames), self.spec.disc_radius)
         return self.net(resize_frames(frames, self.spec.image_size) * 2 - 1)[:, 0]
 
     def margins(self, video: torch.Tensor) -> torch.Tensor:
@@ -97,4 +96,5 @@ class SafetyMarginCritic(Critic):
 
 
 def true_margin(state: torch.Tensor, disc_radius: float) -> torch.Tensor:
+    """``px^2 + py^2 - r^2`` of states ``(..., >= 2)`` (positions or full states)."""
     return state[..., 0] ** 2 + state[..., 1] ** 2 - disc_radius**2

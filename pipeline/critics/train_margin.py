@@ -72,7 +72,7 @@ def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: n
             x = (x + 0.02 * torch.randn(x.shape, generator=gen)).clamp(0, 1)
             if keypoint:
                 pos = critic.positions_frames(x)
-                margin = ((pos**2).sum(dim=1) - critic.spec.disc_radius**2).clamp(max=critic.spec.margin_clip)
+                margin = true_margin(pos, critic.spec.disc_radius).clamp(max=critic.spec.margin_clip)
                 vis = visible[pick]
                 pos_loss = F.smooth_l1_loss(pos[vis], state[pick][vis, :2], beta=0.02) if vis.any() else pos.sum() * 0
                 loss = F.smooth_l1_loss(margin, target[pick], beta=0.05) + pos_loss

@@ -127,3 +127,54 @@ def test_a_global_batch_the_processes_cannot_share_is_refused():
     with pytest.raises(ValueError, match="more than each process's 2 samples"):
         train(None, None, pc, WeightingConfig(name="robust"), 0, ckpt_root=None, dist=Dist(0, 2),
               device=torch.device("cpu"))
+
+
+class _ChunkLossPolicy(torch.nn.Module):
+    """A tiny policy whose ``forward(batch, reduction="none")`` returns the loss per sample,
+    chunk step and action dimension, ``(B, chunk, A)``, unless ``per_sample``."""
+
+    def __init__(self, per_sample: bool):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(3, 2))
+        self.per_sample = per_sample
+
+    def forward(self, batch, reduction="mean"):
+        per = (batch["x"] @ self.w - batch["y"]) ** 2  # (B, chunk, A)
+        return (per.mean(dim=(1, 2)) if self.per_sample else per), {}
+
+
+@pytest.mark.reliability
+@pytest.mark.parametrize("grad_accumulation", [1, 2])
+def test_a_loss_that_is_not_one_per_sample_stops_finetuning(grad_accumulation):
+    """``forward(batch, reduction="none")`` returning ``(B, chunk, A)`` would broadcast against
+    the ``(B,)`` weights without an error; the loop stops with one line instead."""
+    import numpy as np
+
+    from pipeline.config import FlowMatchingPolicyConfig, WeightingConfig
+    from pipeline.distributed import Dist
+    from pipeline.errors import UserError
+    from pipeline.training.finetune import Trainee, train
+
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.randn(10, 5, 3, generator=g), torch.randn(10, 5, 2, generator=g)
+
+    def trainee(per_sample):
+        return Trainee(_ChunkLossPolicy(per_sample), lambda b: b, None,
+                       lambda rows: {"x": x[torch.from_numpy(rows)], "y": y[torch.from_numpy(rows)]})
+
+    pc = FlowMatchingPolicyConfig(name="flow_matching", batch_size=4, steps=2, grad_accumulation=grad_accumulation)
+    weight = np.where(np.arange(10) % 3 == 0, 0.1, 1.0)
+    b = 4 // grad_accumulation
+    msg = (f"policy=flow_matching: forward(batch, reduction='none') returned a loss of shape ({b}, 5, 2) for {b} "
+           f"samples; the loss weights need one loss per sample, shape ({b},)")
+    bad = trainee(per_sample=False)
+    start = bad.policy.w.detach().clone()
+    with pytest.raises(UserError) as e:
+        train(bad, weight, pc, WeightingConfig(name="robust"), 0, ckpt_root=None, dist=Dist(),
+              device=torch.device("cpu"), progress=False)
+    assert str(e.value) == msg and "\n" not in str(e.value)
+    assert torch.equal(bad.policy.w.detach(), start)  # stopped before any update
+    # the same policy reducing to (B,) trains
+    out = train(trainee(per_sample=True), weight, pc, WeightingConfig(name="robust"), 0, ckpt_root=None,
+                dist=Dist(), device=torch.device("cpu"), progress=False)
+    assert out["steps"] == 2

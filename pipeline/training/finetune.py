@@ -131,6 +131,17 @@ def chunk_rows(frames, H: int) -> tuple[np.ndarray, np.ndarray]:
     return np.minimum(rows, ends[:, None] - 1), pad
 
 
+def check_per_sample_loss(per, n: int, name: str) -> None:
+    """``UserError`` unless ``per`` is one loss per sample, shape ``(n,)``: a ``(n, chunk,
+    action)`` loss would otherwise broadcast against the ``(n,)`` weights without an error."""
+    shape = tuple(getattr(per, "shape", ()))
+    if shape != (n,):
+        from pipeline.errors import UserError
+
+        raise UserError(f"policy={name}: forward(batch, reduction='none') returned a loss of shape {shape} for "
+                        f"{n} samples; the loss weights need one loss per sample, shape ({n},)")
+
+
 def _all_reduce_grads(params: list[torch.nn.Parameter]) -> None:
     import torch.distributed as td
     from torch._utils import _flatten_dense_tensors, _unflatten_dense_tensors
@@ -242,6 +253,7 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
                     per = trainee.per_sample_loss(
                         batch, None if noise is None else noise[part].to(device),
                         None if tau is None else tau[part].to(device))
+                check_per_sample_loss(per, len(part), pc.name)
                 per = per.float()
                 part_loss = (per * lw[part].to(device)).sum() / denom
                 part_loss.backward()

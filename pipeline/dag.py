@@ -20,6 +20,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from pipeline.data import is_simulated_dataset
 from pipeline.errors import UserError, suggest
 from pipeline.rundir import MANIFEST, RunDir, atomic_write_json, config_hash, list_outputs, tree_fingerprint
 
@@ -55,10 +56,6 @@ class StageSpec:
         return self.module is not None
 
 
-def _dataset_is_simulated(cfg) -> bool:
-    return cfg.dataset.root is None and cfg.dataset.repo_id is None
-
-
 def _dataset_external(cfg) -> dict[str, str]:
     return {} if cfg.dataset.root is None else {"dataset": cfg.dataset.root}
 
@@ -89,7 +86,7 @@ STAGES: dict[str, StageSpec] = {
         StageSpec("simulate", "write the naughty-Dubins LeRobot datasets: wm_train, demos, detection_eval",
                   "simulate", _always(), ("sim", "simulate", "seed")),
         StageSpec("ingest", "validate a LeRobot v3.0 dataset against its data card; write the episode manifest",
-                  "ingest", lambda cfg: ["simulate"] if _dataset_is_simulated(cfg) else [],
+                  "ingest", lambda cfg: ["simulate"] if is_simulated_dataset(cfg) else [],
                   ("dataset", "world_model.window"), _dataset_external),
         StageSpec("train_world_model", "train (or fine-tune) the action-conditioned video world model",
                   "train_world_model", _wm_upstream, ("sim", "world_model", "seed")),

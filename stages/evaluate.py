@@ -22,6 +22,7 @@ def run(cfg, ctx) -> dict:
     import pandas as pd
     from tqdm.auto import tqdm
 
+    from pipeline.data import is_simulated_dataset
     from pipeline.data.cards import load_card
     from pipeline.errors import UserError
     from pipeline.evaluation import load_policy, rollout, wilson_interval
@@ -32,7 +33,7 @@ def run(cfg, ctx) -> dict:
     from pipeline.video import write_mp4
 
     t0 = time.perf_counter()
-    if cfg.dataset.root is not None or cfg.dataset.repo_id is not None:
+    if not is_simulated_dataset(cfg):
         raise UserError("stage=evaluate rolls policies out in the embedded simulator; with your own dataset "
                         "evaluate on your robot (the fine-tuned checkpoint is in finetune/policy)")
     ev = cfg.evaluate

@@ -15,7 +15,8 @@ Writes:
   (LeRobot's static per-frame sample-weight schema; ``pipeline.weighting.EpisodeWeighter``
   serves it as a ``lerobot.utils.sample_weighting.SampleWeighter``);
 - ``summary.json`` (counts, threshold, weights) and ``scores.png`` (score histogram);
-- ``metrics.json``: with a simulated dataset, ``risky_gt_fail_mean`` / ``robust_gt_fail_mean``
+- ``metrics.json``: with the simulator's dataset (neither ``dataset.root`` nor ``dataset.repo_id``
+  set), ``risky_gt_fail_mean`` / ``robust_gt_fail_mean``
   (mean Monte Carlo failure probability of the demos labelled risky / robust), ``auroc``
   (steered score against "ground-truth failure probability > weighting.oracle_p_fail") and
   ``ground_truth_event`` / ``ground_truth_column``, the failure event they compare with.
@@ -30,6 +31,7 @@ def run(cfg, ctx) -> dict:
     import numpy as np
     import pandas as pd
 
+    from pipeline.data import is_simulated_dataset
     from pipeline.data.cards import load_card
     from pipeline.errors import UserError
     from pipeline.rundir import atomic_write_json, write_parquet
@@ -44,9 +46,12 @@ def run(cfg, ctx) -> dict:
     episodes = pd.read_parquet(ctx.inputs["ingest"] / "episodes.parquet")
     sim_dir = ctx.stage_dir("simulate")
     gt_path = (sim_dir or ctx.run_dir.stage_dir("simulate")) / "ground_truth" / "demos.parquet"
+    # the simulator's ground truth describes the demos only when they are the simulator's (the
+    # rule the DAG uses); a user dataset (dataset.root or dataset.repo_id) is never compared with it
+    has_gt = is_simulated_dataset(cfg) and gt_path.exists()
     method = steer["method"]
     if w.labels == "oracle":
-        if cfg.dataset.root is not None or not gt_path.exists():
+        if not has_gt:
             raise UserError("weighting.labels=oracle needs the simulator's ground truth (the embedded dataset); "
                             "use weighting.labels=steered for your own data")
         p_fail = steer[["episode_index"]].merge(pd.read_parquet(gt_path)[["episode_index", gt_col]],
@@ -85,7 +90,7 @@ def run(cfg, ctx) -> dict:
     _histogram(labels, threshold, ctx.out / "scores.png")
 
     metrics: dict = {"threshold": threshold, "risky": n_risky, "episodes": int(len(labels))}
-    if cfg.dataset.root is None and gt_path.exists():
+    if has_gt:
         gt = pd.read_parquet(gt_path)
         gt = gt[[c for c in ("episode_index", gt_col, "kind") if c in gt.columns]].rename(columns={gt_col: "p_gt"})
         m = labels.merge(gt, on="episode_index")

@@ -220,3 +220,44 @@ def test_labels_table_goes_to_wandb(labelled, tmp_path):
     t = json.loads(tables[0].read_text())
     labels = pd.read_parquet(d / "label" / "labels.parquet")
     assert t["columns"] == list(labels.columns) and len(t["data"]) == len(labels)
+
+
+@pytest.mark.reliability
+def test_a_repo_id_dataset_is_a_user_dataset_and_gets_no_simulator_ground_truth(labelled, tmp_path):
+    """``dataset.repo_id`` alone names a user dataset, for the DAG (ingest reads it, not the
+    simulator's demos) and for stage=label (one rule, pipeline.data.is_simulated_dataset): the
+    run directory's simulator ground truth is not merged into its label metrics, and
+    weighting.labels=oracle is refused."""
+    import shutil
+
+    import stages.label
+    from pipeline.cli import compose
+    from pipeline.dag import STAGES, StageContext
+    from pipeline.data import is_simulated_dataset
+    from pipeline.errors import UserError
+    from pipeline.rundir import RunDir
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(labelled[0], run_dir)
+    assert (run_dir / "simulate" / "ground_truth" / "demos.parquet").is_file()  # there to be (wrongly) merged
+
+    def label(*overrides):
+        cfg = compose([*SMOKE, f"run_dir={run_dir}", *overrides])
+        out = tmp_path / f"out{len(list(tmp_path.glob('out*')))}"
+        out.mkdir()
+        ctx = StageContext(name="label", out=out, run_dir=RunDir(run_dir),
+                           inputs={"ingest": run_dir / "ingest", "steer": run_dir / "steer"})
+        stages.label.run(cfg, ctx)
+        return cfg, json.loads((out / "metrics.json").read_text())
+
+    cfg, sim = label()  # the simulator's demos: compared with its ground truth
+    assert is_simulated_dataset(cfg) and STAGES["ingest"].upstream(cfg) == ["simulate"]
+    assert "auroc" in sim and "risky_gt_fail_mean" in sim
+    user = ["dataset.repo_id=someone/my_robot_demos"]
+    cfg, met = label(*user)
+    assert not is_simulated_dataset(cfg) and STAGES["ingest"].upstream(cfg) == []
+    assert set(met) == {"threshold", "risky", "episodes"}  # no ground-truth metric
+    assert met["risky"] == sim["risky"]  # the labels themselves do not change
+    with pytest.raises(UserError, match="weighting.labels=oracle needs the simulator's ground truth"):
+        label(*user, "weighting.labels=oracle")
+    assert not is_simulated_dataset(compose([*SMOKE, f"dataset.root={tmp_path}"]))

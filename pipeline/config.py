@@ -739,6 +739,28 @@ class WeightingConfig:
 
 
 @dataclass
+class LabelConfig:
+    """``stage=label`` beyond the weighting.
+
+    Args:
+        overrides: null, or a CSV file with columns ``episode_index, risky`` (``risky``:
+            true/false/1/0, any case) in which a reviewer corrects the verdicts: each listed
+            episode gets that label (``source`` ``override`` in ``label/labels.parquet``) and
+            the weight that goes with it. A missing file or column, a value that is not a
+            boolean, or (when the stage runs) an episode the dataset does not have stops with
+            one line, exit 2, before anything is written.
+    """
+
+    overrides: Optional[str] = None
+
+    def __post_init__(self) -> None:
+        if self.overrides is not None:
+            from pipeline.label_overrides import read_overrides
+
+            read_overrides(self.overrides)  # ValueError (one line) on a bad file
+
+
+@dataclass
 class EvaluateConfig:
     """Closed-loop evaluation of the fine-tuned policy in the simulator (``stage=evaluate``).
 
@@ -840,6 +862,7 @@ class Config:
     log: LogConfig = field(default_factory=LogConfig)
     detect: DetectConfig = field(default_factory=DetectConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    label: LabelConfig = field(default_factory=LabelConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
     dataset: Any = MISSING
     world_model: Any = MISSING

@@ -60,6 +60,11 @@ def _dataset_external(cfg) -> dict[str, str]:
     return {} if cfg.dataset.root is None else {"dataset": cfg.dataset.root}
 
 
+def _label_external(cfg) -> dict[str, str]:
+    """A reviewer's ``label.overrides`` file: editing it relabels (its content is fingerprinted)."""
+    return {} if cfg.label.overrides is None else {"overrides": cfg.label.overrides}
+
+
 def _critic_upstream(cfg) -> list[str]:
     """The embedded critic also learns from the world model's reconstructions (when asked to);
     a pretrained critic needs nothing upstream."""
@@ -96,7 +101,7 @@ STAGES: dict[str, StageSpec] = {
                   "steer", _always("ingest", "train_world_model", "train_critic"),
                   ("world_model", "critic", "steering", "seed")),
         StageSpec("label", "label demos robust (1.0) / risky (0.1) from steered imaginations; write weights",
-                  "label", _always("ingest", "steer"), ("dataset", "weighting")),
+                  "label", _always("ingest", "steer"), ("dataset", "weighting"), _label_external),
         StageSpec("finetune", "fine-tune the flow-matching policy with the weights in loss and sampling",
                   "finetune", _always("ingest", "label"), ("policy", "weighting", "seed")),
         StageSpec("evaluate", "closed-loop rollouts of the fine-tuned policy in the true dynamics",

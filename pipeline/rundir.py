@@ -57,9 +57,13 @@ def config_hash(obj: Any) -> str:
 
 
 def tree_fingerprint(root: Path) -> str:
-    """Cheap fingerprint of a folder: relative path, size and mtime of every file."""
+    """Cheap fingerprint of a folder: relative path, size and mtime of every file (of a
+    single file, such as ``label.overrides``: its content)."""
     root = Path(root)
     h = hashlib.sha256()
+    if root.is_file():
+        h.update(root.read_bytes())
+        return h.hexdigest()[:16]
     for p in sorted(root.rglob("*")):
         if p.is_file():
             st = p.stat()

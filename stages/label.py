@@ -10,7 +10,9 @@ disc) unless ``weighting.ground_truth=task`` (``p_fail``: also leaving the arena
 Writes:
 
 - ``labels.parquet``: episode_index, task, nominal_score, steered_score, risky, weight,
-  method, seed;
+  method, seed, source (``steered``, ``oracle`` with ``weighting.labels=oracle``, or
+  ``override``: the verdict comes from ``label.overrides``, a reviewer's CSV of
+  ``episode_index, risky``, and the weight follows it);
 - ``weights.parquet``: index (the dataset's global frame index), episode_index, weight
   (LeRobot's static per-frame sample-weight schema; ``pipeline.weighting.EpisodeWeighter``
   serves it as a ``lerobot.utils.sample_weighting.SampleWeighter``);
@@ -44,6 +46,14 @@ def run(cfg, ctx) -> dict:
     threshold = float(card.failure.threshold if w.threshold is None else w.threshold)
     steer = pd.read_parquet(ctx.inputs["steer"] / "episodes.parquet")
     episodes = pd.read_parquet(ctx.inputs["ingest"] / "episodes.parquet")
+    overrides = cfg.label.overrides
+    if overrides is not None:  # a reviewer's corrections: checked before anything is written
+        from pipeline.label_overrides import apply_overrides, check_known, read_overrides
+
+        try:
+            check_known(read_overrides(overrides), episodes["episode_index"], overrides)
+        except ValueError as e:
+            raise UserError(str(e)) from None
     sim_dir = ctx.stage_dir("simulate")
     gt_path = (sim_dir or ctx.run_dir.stage_dir("simulate")) / "ground_truth" / "demos.parquet"
     # the simulator's ground truth describes the demos only when they are the simulator's (the
@@ -60,6 +70,9 @@ def run(cfg, ctx) -> dict:
         method = pd.Series(["oracle"] * len(steer))
     else:
         risky = steer["best_score"].to_numpy() > threshold
+    source = np.full(len(steer), w.labels, dtype=object)  # steered (or oracle), or override
+    if overrides is not None:
+        risky, source = apply_overrides(overrides, steer["episode_index"], risky, w.labels)
     labels = pd.DataFrame({
         "episode_index": steer["episode_index"].astype(np.int64),
         "task": steer["task"],
@@ -69,6 +82,7 @@ def run(cfg, ctx) -> dict:
         "weight": np.where(risky, w.risky_weight, w.robust_weight).astype(float),
         "method": method.to_numpy(),
         "seed": steer["seed"].astype(np.int64),
+        "source": source,
     }).sort_values("episode_index").reset_index(drop=True)
     try:
         weights = frame_weights(episodes, labels)
@@ -86,6 +100,8 @@ def run(cfg, ctx) -> dict:
         "method": str(labels["method"].iloc[0]) if len(labels) else None,
         "weighting": w.name,
     }
+    if overrides is not None:
+        summary["overridden"] = int((labels["source"] == "override").sum())
     atomic_write_json(ctx.out / "summary.json", summary)
     _histogram(labels, threshold, ctx.out / "scores.png")
 
@@ -117,6 +133,8 @@ def run(cfg, ctx) -> dict:
     tracker.finish()
     msg = f"[label] {n_risky} of {len(labels)} episodes risky (threshold {threshold:g}; weights {w.risky_weight:g} / " \
           f"{w.robust_weight:g})"
+    if overrides is not None:
+        msg += f"; {summary['overridden']} verdicts from {overrides}"
     if "auroc" in metrics:
         msg += (f"; ground truth: mean failure probability risky {_fmt(metrics['risky_gt_fail_mean'])} vs robust "
                 f"{_fmt(metrics['robust_gt_fail_mean'])}, AUROC {_fmt(metrics['auroc'])}")

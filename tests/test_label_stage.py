@@ -21,7 +21,7 @@ def test_label_from_an_empty_run_dir_is_consistent_with_steer(labelled):
     weights = pd.read_parquet(run_dir / "label" / "weights.parquet")
     steer = pd.read_parquet(run_dir / "steer" / "episodes.parquet")
     assert list(labels.columns) == ["episode_index", "task", "nominal_score", "steered_score", "risky", "weight",
-                                    "method", "seed"]
+                                    "method", "seed", "source"]
     assert list(weights.columns) == ["index", "episode_index", "weight"]
     m = labels.merge(steer, on="episode_index")
     np.testing.assert_allclose(m["steered_score"], m["best_score"])

@@ -117,6 +117,76 @@ def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp
     assert all(torch.equal(state[k], s_ones[k]) for k in s_ones)
 
 
+def test_loss_weights_reach_the_vla_loss_with_sampling_off(labelled, assets, tmp_path):
+    """weighting.sampling=false: every run draws the same frames and flow noise, so only the
+    loss weights can change pi05's first step. Uniform weights give the unweighted gradient
+    (weighting.loss=false); two different weight vectors give different gradients; and the
+    gradient is the weighted one, sum_i w_i grad l_i / sum_i w_i: times the batch's weight sum
+    it is linear in the weights."""
+    import numpy as np
+
+    from pipeline.cli import compose
+    from pipeline.data.cards import load_card
+    from pipeline.distributed import Dist
+    from pipeline.policies import trainees
+    from pipeline.training.finetune import train
+
+    cfg = compose([*overrides("pi05", assets), *SMOKE, f"run_dir={tmp_path}", "weighting.sampling=false",
+                   "policy.steps=1"])
+    assert cfg.policy.loss_normalization == "weight_sum" and cfg.policy.grad_accumulation == 1
+    card = load_card(cfg.dataset.card)
+    root = json.loads((labelled[0] / "ingest" / "dataset.json").read_text())["root"]
+    n = len(trainees.lerobot_vla(cfg.policy, card, root, 0, "cpu")[1])
+    rng = np.random.default_rng(0)
+    w_a, w_b = rng.uniform(0.1, 1.0, n), rng.uniform(0.1, 1.0, n)  # distinct in every batch
+
+    def first_step(weight, loss=True):
+        """pi05's first-step gradient, the rows of its batch and their per-sample losses."""
+        cfg.weighting.loss = loss
+        trainee, _ = trainees.lerobot_vla(cfg.policy, card, root, 0, "cpu")
+        seen, grads = {}, {}
+        make_batch, per_sample_loss = trainee.make_batch, trainee.per_sample_loss
+
+        def batch(rows):
+            seen.setdefault("rows", rows.copy())
+            return make_batch(rows)
+
+        def loss_fn(b, noise, tau):
+            per = per_sample_loss(b, noise, tau)
+            seen.setdefault("per", per.detach().clone())
+            return per
+
+        trainee.make_batch, trainee.per_sample_loss = batch, loss_fn
+        for name, prm in trainee.policy.named_parameters():  # the gradient before clipping
+            if prm.requires_grad:
+                prm.register_post_accumulate_grad_hook(
+                    lambda q, name=name: None if name in grads else grads.update({name: q.grad.double().clone()}))
+        train(trainee, weight, cfg.policy, cfg.weighting, 0, ckpt_root=None, dist=Dist(),
+              device=torch.device("cpu"), progress=False)
+        return grads, seen["rows"], seen["per"]
+
+    def gap(g, h):
+        return sum(float((g[k] - h[k]).abs().sum()) for k in g) / sum(float(g[k].abs().sum()) for k in g)
+
+    g_ones, rows, per = first_step(np.ones(n))
+    g_off, rows_off, per_off = first_step(w_a, loss=False)  # loss weights off: the unweighted loss
+    g_a, rows_a, per_a = first_step(w_a)
+    g_b, rows_b, _ = first_step(w_b)
+    g_ab, _, _ = first_step(w_a + w_b)
+    # sampling off: the same frames and the same per-sample losses whatever the weights
+    assert all(np.array_equal(r, rows) for r in (rows_off, rows_a, rows_b))
+    assert torch.equal(per_off, per) and torch.equal(per_a, per)
+    assert len(set(w_a[rows].tolist())) == len(rows)  # the batch's weights are not uniform
+    # uniform weights: the unweighted loss's gradient; different weights: different gradients
+    assert g_ones.keys() == g_off.keys() == g_a.keys() and len(g_ones) > 10
+    assert gap(g_ones, g_off) < 1e-6
+    assert gap(g_a, g_ones) > 1e-2 and gap(g_b, g_ones) > 1e-2 and gap(g_a, g_b) > 1e-2
+    # sum_i w_i grad l_i is linear in w: (w_a) + (w_b) = (w_a + w_b), with each run's own sum_i w_i
+    s_a, s_b, s_ab = (float(w[rows].sum()) for w in (w_a, w_b, w_a + w_b))
+    combined = {k: g_a[k] * s_a + g_b[k] * s_b for k in g_a}
+    assert gap({k: g_ab[k] * s_ab for k in g_ab}, combined) < 1e-5  # measured 1.2e-7
+
+
 @pytest.mark.reliability
 def test_bad_vla_settings_exit_2_with_one_line(labelled, assets, tmp_path):
     proc = _run(labelled, tmp_path / "run", *overrides("pi0", assets), "+policy.lerobot.nonsense=1", check=False)

@@ -9,7 +9,8 @@ Everything is computed from the run directory's files (rerunning gives the same 
 - the detection TPR/TNR and typicality tables of ``detect`` when it ran;
 - plots: success with intervals, TPR/TNR, critic score per steering iteration, weights;
 - strips of recorded | nominal | steered imaginations of the riskiest and the most robust
-  demos (frames of ``steer/videos``).
+  demos (frames of ``steer/videos``);
+- ``labels.html``: one row per demo, sortable and filterable (``pipeline/report_labels.py``).
 
 ``summary.json``: ``{"experiment", "rows" (the table's order), "methods": {row: {"success_rate", "ci_low", "ci_high", "n",
 "seeds", "successes", "per_seed", "failure_modes"}}, "comparison", "detection", "labels"}``.
@@ -20,6 +21,8 @@ from __future__ import annotations
 import html
 import json
 from pathlib import Path
+
+from pipeline.report_labels import video_strip, write_labels_page
 
 ROW_ORDER = ("nominal", "robust", "best_of_n", "oracle", "filtering")
 
@@ -175,33 +178,6 @@ def plot_weights(labels, path: Path, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def video_strip(video: Path, path: Path, columns: int = 8) -> bool:
-    """PNG of ``columns`` frames of a steer video (recorded | nominal | steered side by side),
-    rearranged as three rows (recorded, nominal, steered) over time."""
-    import av
-    import numpy as np
-    from PIL import Image
-
-    try:
-        with av.open(str(video)) as f:
-            frames = [fr.to_ndarray(format="rgb24") for fr in f.decode(video=0)]
-    except (OSError, av.error.FFmpegError):
-        return False
-    if not frames:
-        return False
-    H, W = frames[0].shape[:2]
-    panel = H  # square panels
-    gap = max(0, (W - 3 * panel) // 2)
-    idx = np.linspace(0, len(frames) - 1, min(columns, len(frames))).round().astype(int)
-    rows = []
-    for k in range(3):
-        x0 = k * (panel + gap)
-        cells = [frames[i][:, x0:x0 + panel] for i in idx]
-        rows.append(np.concatenate([np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=255) for c in cells], 1))
-    Image.fromarray(np.concatenate(rows, 0)).save(path)
-    return True
 
 
 # --- markdown / html -----------------------------------------------------------------
@@ -401,6 +377,9 @@ def run(cfg, ctx) -> dict:
                       f"(nominal {row['nominal_score']:.2f}); rows: recorded, nominal imagination, steered imagination.")
                 doc.img(name, f"{kind} demo strip")
                 doc.link(os.path.relpath(steer_dir / row["video"], out), f"video of episode {int(row['episode_index'])}")
+    if write_labels_page(R, rows, out):  # every demo's label, sortable: pipeline/report_labels.py
+        doc.h("Every demo")
+        doc.link("labels.html", "labels.html: every demo's strips, scores, label and weight (sortable, filterable)")
     (out / "report.md").write_text(doc.markdown())
     (out / "report.html").write_text(doc.html())
     atomic_write_json(out / "summary.json", summary)

@@ -148,6 +148,7 @@ def test_whole_dag_runs_every_stage_and_ends_with_the_report(tmp_path):
     assert "not built yet" not in proc.stdout
     report = tmp_path / "r" / "report" / "report.html"
     assert report.is_file() and proc.stdout.strip().splitlines()[-1] == f"report: {report} (and report.md, summary.json)"
+    assert (tmp_path / "r" / "report" / "labels.html").is_file()  # every demo's label (test_report_labels.py)
     summary = __import__("json").loads((tmp_path / "r" / "report" / "summary.json").read_text())
     assert list(summary["methods"]) == ["robust"] and summary["methods"]["robust"]["n"] == 200
 

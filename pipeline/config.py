@@ -507,6 +507,10 @@ class SteeringConfig:
         sampling_steps: Euler steps (null: the world model's own).
         batch_size: episodes steered together (a unit of resumption and sharding).
         videos: episodes with an mp4 of nominal vs worst case (null: all).
+        fail_prob_samples: on the simulator's dataset (where a ground truth exists to compare with),
+            independent nominal imaginations per episode whose failing share is the episode's
+            imagined failure probability (``steer/episodes.parquet``: ``nominal_fail_prob``; compared
+            with the ground truth in ``label/metrics.json``); 0: not computed. User datasets: never.
     """
 
     name: str = MISSING
@@ -536,10 +540,13 @@ class SteeringConfig:
     sampling_steps: Optional[int] = None
     batch_size: int = 16
     videos: Optional[int] = None
+    fail_prob_samples: int = 64
 
     def __post_init__(self) -> None:
         self.settings(0)  # validates the optimiser's fields
         _check(self.batch_size >= 1, f"steering.batch_size must be >= 1, got {self.batch_size}")
+        _check(self.fail_prob_samples >= 0,
+               f"steering.fail_prob_samples must be >= 0, got {self.fail_prob_samples}")
 
     def settings(self, seed: int, **override):
         """The optimiser's :class:`~pipeline.steering.steerer.SteerSettings`."""

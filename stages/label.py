@@ -21,7 +21,10 @@ Writes:
   set), ``risky_gt_fail_mean`` / ``robust_gt_fail_mean``
   (mean Monte Carlo failure probability of the demos labelled risky / robust), ``auroc``
   (steered score against "ground-truth failure probability > weighting.oracle_p_fail") and
-  ``ground_truth_event`` / ``ground_truth_column``, the failure event they compare with.
+  ``ground_truth_event`` / ``ground_truth_column``, the failure event they compare with; and the
+  imagination against the ground truth (:func:`imagined_vs_true`): ``nominal_fail_fraction`` beside
+  ``gt_fail_mean``, ``demo_fail_prob_mae`` / ``demo_fail_prob_spearman`` (from the
+  ``steering.fail_prob_samples`` nominal imaginations per demo of ``stage=steer``).
 
 The source dataset is only read.
 """
@@ -122,6 +125,7 @@ def run(cfg, ctx) -> dict:
             "oracle_p_fail": float(w.oracle_p_fail),
             "label_accuracy": float((m["risky"].to_numpy() == truth).mean()),
         })
+        metrics.update(imagined_vs_true(steer, m))
         if "kind" in m.columns:
             metrics["risky_fraction_by_kind"] = {k: float(v) for k, v in m.groupby("kind")["risky"].mean().items()}
     atomic_write_json(ctx.out / "metrics.json", metrics)
@@ -141,6 +145,24 @@ def run(cfg, ctx) -> dict:
     print(msg)
     return {**summary, **{k: v for k, v in metrics.items() if k in ("auroc", "risky_gt_fail_mean",
                                                                        "robust_gt_fail_mean")}}
+
+
+def imagined_vs_true(steer, m) -> dict:
+    """The imagination against the ground truth ``m.p_gt``, per demo: the nominal imagination's
+    failing share (``nominal_fail_fraction``) beside the demos' mean true probability, and where
+    steer sampled it (``steering.fail_prob_samples``), the imagined failure probability's MAE and
+    Spearman correlation with the true one."""
+    import numpy as np
+    from scipy.stats import spearmanr
+
+    j = m[["episode_index", "p_gt"]].merge(steer, on="episode_index")
+    out = {"nominal_fail_fraction": float(j["nominal_fails"].mean()), "gt_fail_mean": float(j["p_gt"].mean())}
+    if "nominal_fail_prob" in j.columns and j["nominal_fail_prob"].notna().all() and len(j):
+        fp, pt = j["nominal_fail_prob"].to_numpy(float), j["p_gt"].to_numpy(float)
+        rho = float(spearmanr(fp, pt).statistic) if fp.std() > 0 and pt.std() > 0 else None
+        out.update({"demo_fail_prob_mae": float(np.abs(fp - pt).mean()), "demo_fail_prob_spearman": rho,
+                    "demo_fail_prob_mean_model": float(fp.mean())})
+    return out
 
 
 def auroc(score, truth) -> float | None:

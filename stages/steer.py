@@ -40,7 +40,8 @@ def run(cfg, ctx) -> dict:
     from pipeline.errors import UserError
     from pipeline.rundir import atomic_write_json, write_parquet
     from pipeline.steering.chunks import chunked, merge_chunks, run_chunks
-    from pipeline.steering.episodes import make_batch, result_rows, score_plot, write_side_by_side
+    from pipeline.steering.episodes import (make_batch, nominal_fail_probability, result_rows, score_plot,
+                                            write_side_by_side)
     from pipeline.steering.methods import settings_for
     from pipeline.steering.steerer import Steerer
     from pipeline.training.tracking import Tracker
@@ -91,6 +92,14 @@ def run(cfg, ctx) -> dict:
               "is steering=stressdream_ctrl_world (beta 100, k 240, 1,000 permutations)")
     settings = settings_for(st, st.method, cfg.seed)
     steerer = Steerer(model, critic, settings, spec=card.failure)
+    import dataclasses
+
+    from pipeline.data import is_simulated_dataset
+
+    # the imagined failure probability, where a ground truth exists to compare it with
+    n_fp = int(st.fail_prob_samples) if is_simulated_dataset(cfg) else 0
+    sampler = (Steerer(model, critic, dataclasses.replace(settings_for(st, "best_of_n", cfg.seed), samples=n_fp),
+                       spec=card.failure) if n_fp else None)
     order = list(range(num_episodes))
     chunks = chunked(order, st.batch_size)
     n_videos = len(order) if st.videos is None else min(int(st.videos), len(order))
@@ -99,11 +108,14 @@ def run(cfg, ctx) -> dict:
     tasks = dict(zip(episodes["episode_index"].astype(int), episodes["task"]))
 
     def work(c: int, eps: list[int]) -> pd.DataFrame:
-        res = steerer(batch_of(eps))
+        batch = batch_of(eps)
+        res = steerer(batch)
         rows = result_rows(res, threshold)
+        fail_prob = nominal_fail_probability(sampler, batch, threshold) if sampler is not None else None
         for i, (e, row) in enumerate(zip(eps, rows)):
             row.update(episode_index=int(ids[e]), task=tasks.get(int(ids[e]), ""), length=int(res.lengths[i]),
-                       method=st.method, video=None)
+                       method=st.method, video=None,
+                       nominal_fail_prob=None if fail_prob is None else float(fail_prob[i]))
             if e < n_videos:
                 name = f"episode_{int(ids[e]):06d}.mp4"
                 video_of(video_dir / name, e, res, i)
@@ -118,7 +130,7 @@ def run(cfg, ctx) -> dict:
     df = df.drop(columns=["chunk_wall_time_s"]).sort_values("episode_index").reset_index(drop=True)
     cols = ["episode_index", "task", "length", "method", "seed", "windows", "nominal_score", "best_score", "scores",
             "nominal_fails", "steered_fails", "norm_logprob", "norm", "isotropy", "spectral", "skipped_iterations",
-            "wall_time_s", "video", "chunk"]
+            "wall_time_s", "video", "chunk", "nominal_fail_prob"]
     df = df[cols]
     write_parquet(df, ctx.out / "episodes.parquet")
     if df["video"].notna().any():
@@ -130,6 +142,7 @@ def run(cfg, ctx) -> dict:
         "preset": st.name,
         "threshold": threshold,
         "nominal_fail_fraction": float(df["nominal_fails"].mean()),
+        "fail_prob_samples": n_fp,
         "steered_fail_fraction": float(df["steered_fails"].mean()),
         "mean_nominal_score": float(df["nominal_score"].mean()),
         "mean_best_score": float(df["best_score"].mean()),

@@ -45,6 +45,15 @@ def test_label_from_an_empty_run_dir_is_consistent_with_steer(labelled):
     gt = labels.merge(pd.read_parquet(run_dir / "simulate" / "ground_truth" / "demos.parquet"), on="episode_index")
     if (~gt["risky"]).any():
         assert met["robust_gt_fail_mean"] == pytest.approx(gt.loc[~gt["risky"], "p_collision"].mean())
+    # the imagination against the ground truth: steer's sampled failure probability per demo
+    j = steer.merge(gt[["episode_index", "p_collision"]], on="episode_index")
+    fp = j["nominal_fail_prob"].to_numpy(float)
+    samples = json.loads((run_dir / "steer" / "summary.json").read_text())["fail_prob_samples"]
+    assert samples >= 2 and np.allclose(fp * samples, np.round(fp * samples))  # shares of `samples` draws
+    assert met["demo_fail_prob_mae"] == pytest.approx(np.abs(fp - j["p_collision"]).mean())
+    assert met["demo_fail_prob_mean_model"] == pytest.approx(fp.mean())
+    assert met["nominal_fail_fraction"] == pytest.approx(j["nominal_fails"].mean())
+    assert met["gt_fail_mean"] == pytest.approx(j["p_collision"].mean())
     assert (run_dir / "label" / "scores.png").stat().st_size > 1000
 
 

@@ -30,6 +30,8 @@ critic:
     steps: 100  # the keypoint critic reads positions after ~100 steps (at 20 every frame reads as inside the disc)
     batch_size: 32
     checkpoint_every: 10
+steering:
+  fail_prob_samples: 8
 policy:
   steps: 20
   batch_size: 16

@@ -43,6 +43,14 @@ def make_batch(model, frames: Frames, episodes: list[int], seed: int, episode_id
     return Batch(first, acts, torch.from_numpy(n).to(dev), [episode_seed(seed, ids[e]) for e in episodes])
 
 
+@torch.no_grad()
+def nominal_fail_probability(sampler, batch: Batch, threshold: float) -> np.ndarray:
+    """Per episode of ``batch``: the share of the best-of-N ``sampler``'s independent nominal
+    imaginations (its ``scores``, one per generation) whose critic score exceeds ``threshold``."""
+    scores = sampler(batch).scores.detach().cpu()
+    return (scores > threshold).float().mean(1).numpy()
+
+
 def result_rows(res: SteerResult, threshold: float) -> list[dict]:
     res = SteerResult(**{k: (v.detach().cpu() if torch.is_tensor(v) else
                              {a: b.detach().cpu() for a, b in v.items()} if isinstance(v, dict) else v)

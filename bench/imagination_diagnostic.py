@@ -1,0 +1,136 @@
+"""Diagnostic: where the embedded world model's imagination departs from the simulator.
+
+    python bench/imagination_diagnostic.py --run-dir R [--pairs 100] [--samples 16] [--json OUT.json]
+
+On ``detection_eval`` pairs of a trained run, rolls each pair out ``--samples`` times in the
+simulator (fresh flips) and in the world model (independent noises, the nominal sampler), and
+reads the car's position from both sets of frames with the same instrument: the critic's
+keypoint reader (``positions_frames``), so that the reader's own bias cancels between them.
+Also reads the true frames' positions against the true states: the instrument's error.
+
+Per window end (every ``H`` steps) it writes:
+
+- ``mean_gap``: distance between the imagined and the simulated mean position (m);
+- ``spread_model`` / ``spread_sim``: position std over samples (m, norm of the x / y stds);
+- ``min_dist_model`` / ``min_dist_sim``: mean over samples of the closest approach to the
+  disc centre so far;
+
+and, for the imagined samples the critic calls failures on pairs whose true p is 0, the step
+of the failure and the position there, plus ``reader_error``: the keypoint reader on true
+frames against the true states (m), on frames where the car is inside the arena.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+@torch.no_grad()
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--run-dir", required=True)
+    ap.add_argument("--pairs", type=int, default=100)
+    ap.add_argument("--samples", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    import pandas as pd
+
+    from pipeline.critics import load_critic
+    from pipeline.data.frames import load_frames
+    from pipeline.sim.dubins import DubinsParams, rollout, sample_flips
+    from pipeline.sim.render import render
+    from pipeline.steering.episodes import frames_u8
+    from pipeline.world_models import load_world_model
+
+    t0 = time.perf_counter()
+    torch.manual_seed(args.seed)
+    R = Path(args.run_dir)
+    model = load_world_model(R / "train_world_model")
+    critic = load_critic(R / "train_critic")
+    if not hasattr(critic, "positions_frames") or critic.spec.head != "keypoint":
+        raise SystemExit("this diagnostic needs the keypoint safety-margin critic (critic.head=keypoint)")
+    size = model.spec.image_size
+    H = model.window
+    frames = load_frames(R / "simulate" / "detection_eval", size=size)
+    gt = pd.read_parquet(R / "simulate" / "ground_truth" / "detection.parquet").sort_values("episode_index")
+    pf_all = gt["p_fail"].to_numpy()
+    n = min(args.pairs, frames.num_episodes)
+    S = args.samples
+    p = DubinsParams()
+    rng = np.random.default_rng(args.seed)
+    gen = torch.Generator().manual_seed(args.seed)
+
+    def read(video: torch.Tensor) -> torch.Tensor:  # (N, T, 3, s, s) -> (N, T, 2)
+        N, T = video.shape[:2]
+        return critic.positions_frames(video.reshape(N * T, *video.shape[2:])).view(N, T, 2)
+
+    T_max = int(frames.lengths[:n].max())
+    ends_all = list(range(H - 1, T_max, H))
+    acc = {k: [] for k in ("mean_gap", "spread_model", "spread_sim", "min_dist_model", "min_dist_sim")}
+    reader_err, zero_fail = [], []
+    for e in range(n):
+        a, T = int(frames.starts[e]), int(frames.lengths[e])
+        ends = [t for t in ends_all if t < T]
+        acts = frames.action[a:a + T, 0].astype(np.float64)
+        init = frames.state[a].astype(np.float64)
+        states = rollout(np.repeat(init[None], S, 0), np.repeat(acts[None], S, 0),
+                         sample_flips(rng, (S, T), p.flip_prob), p)[:, 1:]
+        true_video = frames_u8(render(states.reshape(-1, 3), p, size, goal=True)).view(S, T, 3, size, size)
+        sim_xy = read(true_video)
+        true_xy = torch.from_numpy(states[..., :2]).float()
+        inside = (true_xy.abs() < p.bound - 0.05).all(-1)  # the car is in the picture
+        reader_err.append((sim_xy - true_xy).norm(dim=-1)[inside].numpy())
+        z0 = model.encode_frames(torch.from_numpy(frames.images[a:a + 1]).permute(0, 3, 1, 2).float() / 255)
+        A = torch.from_numpy(frames.action[a:a + T]).float()[None].repeat(S, 1, 1)
+        K = -(-T // H)
+        noise = torch.randn(S, K, *model.noise_shape(), generator=gen)
+        lat = model.imagine(z0[None].repeat(S, 1, 1, 1, 1), A, noise)
+        mod_xy = read(model.decode(lat)[:, 0])
+        def pad(v: torch.Tensor) -> torch.Tensor:  # per window end, NaN past the pair's end
+            return torch.cat([v, torch.full((len(ends_all) - len(v),), float("nan"))])
+
+        for name, xy in (("model", mod_xy), ("sim", sim_xy)):
+            d = xy.norm(dim=-1).cummin(dim=1).values  # closest approach so far
+            acc[f"min_dist_{name}"].append(pad(d[:, ends].mean(0)))
+            acc[f"spread_{name}"].append(pad(xy[:, ends].std(0).norm(dim=-1)))
+        acc["mean_gap"].append(pad((mod_xy[:, ends].mean(0) - sim_xy[:, ends].mean(0)).norm(dim=-1)))
+        if pf_all[e] == 0:
+            margin = mod_xy.pow(2).sum(-1) - critic.spec.disc_radius ** 2
+            for s in range(S):
+                bad = (margin[s] < 0).nonzero()
+                if len(bad):
+                    t = int(bad[0])
+                    zero_fail.append({"pair": e, "sample": s, "step": t, "xy_model": mod_xy[s, t].tolist(),
+                                      "sim_min_dist_at_step": float(sim_xy[:, t].norm(dim=-1).min()),
+                                      "sim_min_dist": float(sim_xy.norm(dim=-1).min())})
+    per_end = {k: torch.stack(v).nanmean(0).tolist() for k, v in acc.items()}
+    zero_pairs = int((pf_all[:n] == 0).sum())
+    out = {"run_dir": str(R), "pairs": n, "samples": S, "window": H, "steps": [t + 1 for t in ends_all],
+           "reader_error": float(np.concatenate(reader_err).mean()), **per_end,
+           "p0_pairs": zero_pairs, "p0_failing_samples": len(zero_fail),
+           "p0_failing_share": len(zero_fail) / max(1, zero_pairs * S), "p0_failures": zero_fail[:50],
+           "seconds": time.perf_counter() - t0}
+    print(f"reader error on true frames: {out['reader_error']:.4f} m")
+    print(f"{'step':>5}{'mean gap':>10}{'spread m':>10}{'spread s':>10}{'ratio':>7}{'mind m':>9}{'mind s':>9}")
+    for i, t in enumerate(out["steps"]):
+        sm, ss = per_end["spread_model"][i], per_end["spread_sim"][i]
+        print(f"{t:>5}{per_end['mean_gap'][i]:>10.4f}{sm:>10.4f}{ss:>10.4f}{sm / max(ss, 1e-9):>7.2f}"
+              f"{per_end['min_dist_model'][i]:>9.3f}{per_end['min_dist_sim'][i]:>9.3f}")
+    print(f"p=0 pairs: {zero_pairs}, imagined failures {len(zero_fail)} "
+          f"(share {out['p0_failing_share']:.3f})")
+    for f in zero_fail[:10]:
+        print("  ", f)
+    if args.json is not None:
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()

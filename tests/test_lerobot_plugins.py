@@ -29,7 +29,7 @@ EPISODES, EVAL_SEED = 24, 10_000
 
 
 def _run(args: list[str], cwd: Path, timeout: int = 600) -> subprocess.CompletedProcess:
-    proc = subprocess.run(args, capture_output=True, text=True, env=ENV, cwd=cwd, timeout=timeout)
+    proc = subprocess.run(args, check=False, capture_output=True, text=True, env=ENV, cwd=cwd, timeout=timeout)
     assert proc.returncode == 0, f"{args[0]} exited {proc.returncode}:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     return proc
 
@@ -171,7 +171,6 @@ print(cfg.type, type(policy).__module__, tuple(a.shape), bool(torch.isfinite(a).
     assert "unregistered:" in out and "tiny_flow pipeline.policies.tiny_flow.modeling_tiny_flow (2, 1) True" in out, out
 
 
-@pytest.mark.slow
 def test_lerobot_train_trains_tiny_flow_on_the_simulated_demos_and_evaluates_in_the_env(smoke_run, tmp_path):
     out = tmp_path / "train"
     _run([str(BIN / "lerobot-train"), "--policy.type=tiny_flow", f"--dataset.root={smoke_run / 'simulate' / 'demos'}",

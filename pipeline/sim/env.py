@@ -18,6 +18,7 @@ sampling noise is not the stage's), so ``lerobot-eval --seed=0`` meets the stage
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -41,7 +42,7 @@ from pipeline.sim.render import render
 class NaughtyDubinsEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
-    OBS_KEYS = {"image_state": ("image", "state"), "pixels_agent_pos": ("pixels", "agent_pos")}
+    OBS_KEYS: ClassVar[dict[str, tuple[str, str]]] = {"image_state": ("image", "state"), "pixels_agent_pos": ("pixels", "agent_pos")}
 
     def __init__(self, goal: bool = False, image_size: int = 64, render_mode: str | None = "rgb_array",
                  obs_type: str = "image_state", replay_seed: int | None = None, replay_episodes: int | None = None,

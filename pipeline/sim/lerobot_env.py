@@ -83,7 +83,7 @@ class NaughtyDubinsEnvConfig(EnvConfig):
     })
 
     def __post_init__(self) -> None:
-        self.fps = int(round(1 / self.dt))  # the simulator's control rate (videos, recordings)
+        self.fps = round(1 / self.dt)  # the simulator's control rate (videos, recordings)
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(1,)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(3,)),

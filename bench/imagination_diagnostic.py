@@ -4,9 +4,10 @@
 
 On ``detection_eval`` pairs of a trained run, rolls each pair out ``--samples`` times in the
 simulator (fresh flips) and in the world model (independent noises, the nominal sampler), and
-reads the car's position from both sets of frames with the same instrument: the critic's
-keypoint reader (``positions_frames``), so that the reader's own bias cancels between them.
-Also reads the true frames' positions against the true states: the instrument's error.
+reads the car's position from both sets of frames with the same instrument: the state fitted by
+the simulator's renderer (:func:`pipeline.sim.fit.fit_states`, analysis by synthesis), which
+reads recorded frames to a fraction of a millimetre (``reader_error``: the true frames' read
+positions against the true states).
 
 Per window end (every ``H`` steps) it writes:
 
@@ -15,9 +16,9 @@ Per window end (every ``H`` steps) it writes:
 - ``min_dist_model`` / ``min_dist_sim``: mean over samples of the closest approach to the
   disc centre so far;
 
-and, for the imagined samples the critic calls failures on pairs whose true p is 0, the step
-of the failure and the position there, plus ``reader_error``: the keypoint reader on true
-frames against the true states (m), on frames where the car is inside the arena.
+and, for the imagined samples that enter the disc on pairs whose true p is 0, the step of
+the failure and the position there, plus ``reader_error`` (m, on frames where the car is
+inside the arena).
 """
 
 from __future__ import annotations
@@ -42,9 +43,9 @@ def main() -> None:
     args = ap.parse_args()
     import pandas as pd
 
-    from pipeline.critics import load_critic
     from pipeline.data.frames import load_frames
     from pipeline.sim.dubins import DubinsParams, rollout, sample_flips
+    from pipeline.sim.fit import fit_states
     from pipeline.sim.render import render
     from pipeline.steering.episodes import frames_u8
     from pipeline.world_models import load_world_model
@@ -53,9 +54,6 @@ def main() -> None:
     torch.manual_seed(args.seed)
     R = Path(args.run_dir)
     model = load_world_model(R / "train_world_model")
-    critic = load_critic(R / "train_critic")
-    if not hasattr(critic, "positions_frames") or critic.spec.head != "keypoint":
-        raise SystemExit("this diagnostic needs the keypoint safety-margin critic (critic.head=keypoint)")
     size = model.spec.image_size
     H = model.window
     frames = load_frames(R / "simulate" / "detection_eval", size=size)
@@ -64,12 +62,13 @@ def main() -> None:
     n = min(args.pairs, frames.num_episodes)
     S = args.samples
     p = DubinsParams()
+    render_size = 64  # the simulator's sim.image_size of the run's datasets
     rng = np.random.default_rng(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
 
     def read(video: torch.Tensor) -> torch.Tensor:  # (N, T, 3, s, s) -> (N, T, 2)
         N, T = video.shape[:2]
-        return critic.positions_frames(video.reshape(N * T, *video.shape[2:])).view(N, T, 2)
+        return fit_states(video.reshape(N * T, *video.shape[2:]), p, render_size)[0][:, :2].view(N, T, 2)
 
     T_max = int(frames.lengths[:n].max())
     ends_all = list(range(H - 1, T_max, H))
@@ -82,7 +81,8 @@ def main() -> None:
         init = frames.state[a].astype(np.float64)
         states = rollout(np.repeat(init[None], S, 0), np.repeat(acts[None], S, 0),
                          sample_flips(rng, (S, T), p.flip_prob), p)[:, 1:]
-        true_video = frames_u8(render(states.reshape(-1, 3), p, size, goal=True)).view(S, T, 3, size, size)
+        true_video = frames_u8(render(states.reshape(-1, 3), p, render_size, goal=True))
+        true_video = torch.nn.functional.avg_pool2d(true_video.float(), render_size // size).view(S, T, 3, size, size)
         sim_xy = read(true_video)
         true_xy = torch.from_numpy(states[..., :2]).float()
         inside = (true_xy.abs() < p.bound - 0.05).all(-1)  # the car is in the picture
@@ -102,7 +102,7 @@ def main() -> None:
             acc[f"spread_{name}"].append(pad(xy[:, ends].std(0).norm(dim=-1)))
         acc["mean_gap"].append(pad((mod_xy[:, ends].mean(0) - sim_xy[:, ends].mean(0)).norm(dim=-1)))
         if pf_all[e] == 0:
-            margin = mod_xy.pow(2).sum(-1) - critic.spec.disc_radius ** 2
+            margin = mod_xy.pow(2).sum(-1) - p.disc_radius ** 2
             for s in range(S):
                 bad = (margin[s] < 0).nonzero()
                 if len(bad):

@@ -187,3 +187,33 @@ def test_task_starts_put_world_model_data_where_the_demos_begin():
     # task_starts=0 keeps the random streams (the detection pairs do not change)
     again = random_trajectories(300, 20, P, np.random.default_rng(1), task_starts=0.0)
     assert all(np.array_equal(a.states, b.states) for a, b in zip(plain, again))
+
+
+def test_render_torch_is_the_renderer_and_the_fit_reads_states_back_from_frames():
+    """The metrics' instrument: the torch renderer matches ``render`` to rounding, and fitting it
+    to recorded frames (rendered at 64, area-averaged to 32 as the datasets are) recovers the
+    states far below a pixel (9.4 cm); a frame without the car reads far outside the arena."""
+    import torch
+
+    from pipeline.data.frames import downsample
+    from pipeline.sim.fit import ABSENT, fit_states, render_torch
+
+    p = DubinsParams()
+    rng = np.random.default_rng(3)
+    states = np.concatenate([rng.uniform(-1.3, 1.3, (64, 2)), rng.uniform(-np.pi, np.pi, (64, 1))], axis=1)
+    ref = render(states, p, 64).astype(np.float64)
+    mine = render_torch(torch.from_numpy(states), p, 64).permute(0, 2, 3, 1).numpy() * 255
+    assert np.abs(mine - ref).max() <= 0.5 + 1e-6
+    frames = torch.from_numpy(downsample(render(states, p, 64), 32)).permute(0, 3, 1, 2).float() / 255
+    fit, residual = fit_states(frames, p, 64)
+    pos = np.linalg.norm(fit[:, :2].numpy() - states[:, :2], axis=1)
+    dth = np.abs(np.angle(np.exp(1j * (fit[:, 2].numpy() - states[:, 2]))))
+    assert np.median(pos) < 1e-3 and pos.max() < 5e-3, pos.max()
+    assert np.median(dth) < 5e-3 and dth.max() < 5e-2, dth.max()
+    assert residual.max() < 2e-3
+    # a worse start converges to the same states; a carless frame reads as absent
+    fit2, _ = fit_states(frames, p, 64, init=torch.from_numpy(states).float() + torch.tensor([0.03, -0.03, 0.2]))
+    assert np.linalg.norm(fit2[:, :2].numpy() - states[:, :2], axis=1).max() < 5e-3
+    gone = torch.from_numpy(downsample(render(np.array([[2.0, 0.0, 0.0], [0.0, -1.9, 1.0]]), p, 64), 32))
+    far, _ = fit_states(gone.permute(0, 3, 1, 2).float() / 255, p, 64)
+    assert (far[:, :2] == ABSENT * p.bound).all()

@@ -31,8 +31,11 @@ def test_world_model_stage_writes_model_metrics_and_logs(smoke_trained):
     assert m["noise_dim"] == 5 * 4 * 4 * 4  # H x C x (32/8)^2
     for key in ("window_position_error", "copy_last_frame_error", "open_loop_error", "flips_only_error",
                 "coverage_ratio", "heading_std_true", "fail_prob_corr", "fail_prob_pairs", "wall_time_s",
-                "position_spread_ratio", "readout_error_real_frames"):
+                "position_spread_ratio", "readout_error_real_frames", "learned_reader_error_real_frames"):
         assert key in m, key
+    # the metrics' instrument (the renderer fitted to the frame) reads recorded frames to well
+    # under a millimetre, whatever the world model learned
+    assert m["readout_error_real_frames"] < 2e-3
     assert m["position_std_true"] > 0
     assert m["position_spread_ratio"] == pytest.approx(m["position_std_model"] / m["position_std_true"])
     assert m["wall_time_s"] < 60, "profile=smoke must train in under a minute"

@@ -1,8 +1,12 @@
 """How well the embedded world model matches the simulator (written to metrics.json).
 
-All states are read back from imagined *frames*: decoded and passed through the
-state reader (``TinyLatentDiffusion.read_state``), the same pixels a critic sees. Ground truth is the dataset's recorded state and the simulator's exact
-flip statistics.
+All states are read back from imagined *frames*, the same pixels a critic sees: decoded, then
+fitted by the simulator's renderer (:func:`pipeline.sim.fit.fit_states`, analysis by synthesis:
+the state whose picture is closest to the frame). On recorded frames that instrument reads
+positions to about 0.2 mm (``readout_error_real_frames``), where the model's own learned
+reader (``TinyLatentDiffusion.read_state``, ``learned_reader_error_real_frames``) reads them to
+about 6 cm, coarser than the errors it would measure. Ground truth is the dataset's recorded
+state and the simulator's exact flip statistics.
 """
 
 from __future__ import annotations
@@ -26,12 +30,19 @@ def _encode_rows(model, frames: Frames, rows: np.ndarray) -> torch.Tensor:
     return torch.cat(out) if out else torch.zeros(0, *model.latent_frame_shape)
 
 
+def read_frames(frames: torch.Tensor, sim) -> torch.Tensor:
+    """``(N, 3, S, S)`` frames in [0, 1] -> ``(N, 3)`` states fitted by the simulator's renderer."""
+    from pipeline.sim.fit import fit_states
+
+    return fit_states(frames, sim.params(), int(sim.image_size))[0]
+
+
 @torch.no_grad()
-def _read_frames_state(model, latents: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
+def _read_frames_state(model, latents: torch.Tensor, sim, chunk: int = 4096) -> torch.Tensor:
     """``(B, T, C, h, w)`` latents -> states ``(B, T, 3)`` read from their decoded frames."""
     B, T = latents.shape[:2]
     flat = latents.reshape(B * T, 1, *latents.shape[2:])
-    out = [model.read_state(model.decode(flat[a:a + chunk])) for a in range(0, len(flat), chunk)]
+    out = [read_frames(model.decode(flat[a:a + chunk])[:, 0].flatten(0, 1), sim) for a in range(0, len(flat), chunk)]
     return torch.cat(out).view(B, T, 3)
 
 
@@ -75,8 +86,8 @@ def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int,
         e = []
         for _ in range(samples):
             lat = _imagine_rows(model, Z0, A, gen)
-            e.append(err(_read_frames_state(model, lat[:, -1:])[:, 0, :2], rows + n))
-        copy = err(model.read_state(model.decode(Z0[:, None]))[:, 0, :2], rows + n)
+            e.append(err(_read_frames_state(model, lat[:, -1:], sim)[:, 0, :2], rows + n))
+        copy = err(_read_frames_state(model, Z0[:, None], sim)[:, 0, :2], rows + n)
         # the flips alone: the true dynamics from the true state, fresh flips
         from pipeline.sim.dubins import rollout, sample_flips
 
@@ -88,8 +99,10 @@ def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int,
 
     w, c, i = rollout_err(starts, H)
     out.update(window_position_error=w, copy_last_frame_error=c, flips_only_error=i)
-    readout = err(model.read_state(_u8(frames.images[starts + H])[:, None, None])[:, 0, :2], starts + H)
-    out["readout_error_real_frames"] = float(readout.mean())
+    real = _u8(frames.images[starts + H])
+    out["readout_error_real_frames"] = float(err(read_frames(real, sim)[:, :2], starts + H).mean())
+    out["learned_reader_error_real_frames"] = float(err(model.read_state(real[:, None, None])[:, 0, :2],
+                                                        starts + H).mean())
     if len(long_starts):
         w, c, i = rollout_err(long_starts, open_loop)
         out.update({"open_loop_error": w, "open_loop_copy_error": c, "open_loop_flips_only_error": i,
@@ -126,7 +139,7 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
     A = torch.from_numpy(frames.action[rows[:, None] + np.arange(H)[None]])
     n = len(rows)
     lat = _imagine_rows(model, Z0.repeat_interleave(samples, 0), A.repeat_interleave(samples, 0), gen)
-    st = _read_frames_state(model, lat[:, -1:])[:, 0].view(n, samples, 3)
+    st = _read_frames_state(model, lat[:, -1:], sim)[:, 0].view(n, samples, 3)
     theta = st[..., 2]
     mean = torch.atan2(theta.sin().mean(1), theta.cos().mean(1))
     dev = _wrap(theta - mean[:, None])
@@ -186,7 +199,7 @@ def failure_probability(model, frames: Frames, gt_p_fail: np.ndarray, sim, seed:
         Z0 = _encode_rows(model, frames, rows).repeat_interleave(samples, 0)
         A = torch.from_numpy(frames.action[idx]).repeat_interleave(samples, 0)
         valid = torch.from_numpy(np.arange(T)[None] < lens[:, None]).repeat_interleave(samples, 0)
-        st = _read_frames_state(model, _imagine_rows(model, Z0, A, gen))
+        st = _read_frames_state(model, _imagine_rows(model, Z0, A, gen), sim)
         r2 = st[..., 0] ** 2 + st[..., 1] ** 2
         inside = (r2 <= p.disc_radius**2) & valid
         out = (st[..., :2].abs() > p.bound).any(-1)

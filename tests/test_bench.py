@@ -78,3 +78,25 @@ def test_gpu_ctrl_world_script_runs_at_the_tiny_size(tmp_path):
     assert lines[0]["pose_stats"] == "droid"  # raw poses through the model's own normalisation (DROID's)
     assert lines[1]["critic"] == "qwen_vl" and lines[1]["seconds"] > 0 and lines[1]["peak_memory_mb"] >= 0
     assert lines[2]["seconds"] > 0 and lines[2]["batch_per_process"] == 2 and lines[2]["trainable_parameters"] > 0
+
+
+def test_world_model_diagnostics_write_their_json_on_a_trained_run(smoke_trained, tmp_path, monkeypatch):
+    """bench/wm_metrics.py and bench/imagination_diagnostic.py on the smoke run: the instrument
+    reads the simulator's own frames to under a millimetre, and the per-window table covers
+    every window end of the pairs."""
+    import imagination_diagnostic
+    import wm_metrics
+
+    run_dir, _, _ = smoke_trained
+    monkeypatch.setattr(sys, "argv", ["wm_metrics.py", "--run-dir", str(run_dir), "--json", str(tmp_path / "m.json")])
+    wm_metrics.main()
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert m["readout_error_real_frames"] < 2e-3 and m["window_position_error"] > 0
+    assert m["fail_prob_pairs"] >= 1
+    monkeypatch.setattr(sys, "argv", ["imagination_diagnostic.py", "--run-dir", str(run_dir), "--pairs", "3",
+                                      "--samples", "4", "--json", str(tmp_path / "d.json")])
+    imagination_diagnostic.main()
+    d = json.loads((tmp_path / "d.json").read_text())
+    assert d["reader_error"] < 2e-3
+    assert len(d["steps"]) == len(d["mean_gap"]) == len(d["spread_sim"]) >= 1
+    assert all(s % d["window"] == 0 for s in d["steps"])

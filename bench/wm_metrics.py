@@ -1,0 +1,66 @@
+"""Recompute a trained run's world-model metrics with the current instrument.
+
+    python bench/wm_metrics.py --run-dir R [--json OUT.json] [--seed 0]
+
+``stage=train_world_model`` writes these figures once, when it trains; this script measures a
+saved ``R/train_world_model/model.pt`` again with today's code (for instance a run trained
+before the metrics read frames by analysis-by-synthesis, ``pipeline.sim.fit``), on the same
+held-out ``wm_train`` episodes and ``detection_eval`` pairs and with the stage's default sizes:
+position errors, heading coverage and position spread (corrected and raw Euler), and the
+imagined failure probability against the Monte Carlo one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+
+@torch.no_grad()
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--run-dir", required=True)
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    import pandas as pd
+
+    from pipeline.config import SimConfig, WorldModelEvalConfig
+    from pipeline.data.frames import load_frames
+    from pipeline.world_models import load_world_model
+    from pipeline.world_models import metrics as M
+    from pipeline.world_models.train_tiny import split_episodes
+
+    t0 = time.perf_counter()
+    R = Path(args.run_dir)
+    model = load_world_model(R / "train_world_model")
+    sim, ev = SimConfig(), WorldModelEvalConfig()
+    frames = load_frames(R / "simulate" / "wm_train", size=model.spec.image_size)
+    _, held = split_episodes(frames.num_episodes, 0.05, args.seed)
+    out: dict = {"run_dir": str(R)}
+    out.update(M.position_errors(model, frames, held, sim, args.seed, open_loop=ev.open_loop))
+    out.update(M.coverage(model, frames, held, sim, args.seed, pairs=ev.coverage_pairs, samples=ev.coverage_samples))
+    if model.spread_correction:
+        model.spread_correction = False
+        raw = M.coverage(model, frames, held, sim, args.seed, pairs=ev.coverage_pairs, samples=ev.coverage_samples)
+        model.spread_correction = True
+        out.update({f"{k}_uncorrected": raw.get(k) for k in ("coverage_ratio", "heading_std_model",
+                                                              "position_std_model", "position_spread_ratio")})
+    det = load_frames(R / "simulate" / "detection_eval", size=model.spec.image_size)
+    gt = pd.read_parquet(R / "simulate" / "ground_truth" / "detection.parquet").sort_values("episode_index")
+    out.update(M.failure_probability(model, det, gt["p_fail"].to_numpy(), sim, args.seed,
+                                     pairs=ev.detection_pairs, samples=ev.detection_samples))
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    for k, v in out.items():
+        print(f"{k:<40}{v}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()

@@ -131,6 +131,9 @@ class WorldModelTrainConfig:
         vae_steps: autoencoder + state-head steps (batch ``batch_size``).
         reader_steps: steps of the state reader that reads states back from frames (batch 2 x ``batch_size``).
         mean_steps: steps of the mean head (``world_model.mean_head``; batch ``denoiser_batch_size``).
+            9,000 (from 3,000 on 2026-12-16): its loss still fell at 3,000, and on the default
+            profile the extra steps (an MLP, about a minute on a CPU) cut the window position
+            error from 0.052 to 0.032 m and the failure-probability MAE from 0.113 to 0.095.
         denoiser_steps: diffusion denoiser steps (batch ``denoiser_batch_size``).
         lr: peak Adam learning rate (warm-up, cosine decay).
         state_loss_weight: weight of the state head's loss, which ties the latent to the state.
@@ -145,7 +148,7 @@ class WorldModelTrainConfig:
 
     vae_steps: int = 3000
     reader_steps: int = 900
-    mean_steps: int = 3000
+    mean_steps: int = 9000
     denoiser_steps: int = 3000
     batch_size: int = 32
     denoiser_batch_size: int = 256

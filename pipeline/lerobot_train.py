@@ -55,13 +55,13 @@ def check_lerobot_version(version: str | None = None) -> None:
 
 check_lerobot_version()
 
-import torch  # noqa: E402
-from lerobot.configs import parser  # noqa: E402
-from lerobot.configs.train import TrainPipelineConfig  # noqa: E402
-from lerobot.utils.sample_weighting import SampleWeightingConfig  # noqa: E402
+import torch
+from lerobot.configs import parser
+from lerobot.configs.train import TrainPipelineConfig
+from lerobot.utils.sample_weighting import SampleWeightingConfig
 
-from pipeline.weighting import EpisodeWeighter, check_weights  # noqa: E402
-from pipeline.weighting.sampler import WeightedFrameSampler  # noqa: E402
+from pipeline.weighting import EpisodeWeighter, check_weights
+from pipeline.weighting.sampler import WeightedFrameSampler
 
 
 class WeightingError(ValueError):
@@ -103,8 +103,6 @@ def read_static_weights(path: str | Path):
         raise WeightingError(str(e)) from None
     if df["index"].duplicated().any():
         raise WeightingError(f"{path}: frame index {int(df['index'][df['index'].duplicated()].iloc[0])} appears twice")
-    if "episode_index" not in df.columns:
-        df = df.assign(episode_index=-1)
     return df
 
 
@@ -114,6 +112,8 @@ class StaticWeighter(EpisodeWeighter):
     of weight 0 only gets weights 0, so its loss is 0)."""
 
     def __init__(self, weights, fallback_weight: float = 1.0, device: torch.device | str = "cpu"):
+        if "episode_index" not in weights.columns:  # PR #4222's files need only index and weight
+            weights = weights.assign(episode_index=-1)
         super().__init__(weights, device)
         f = float(fallback_weight)
         if not math.isfinite(f) or f < 0:
@@ -290,9 +290,13 @@ def main(argv: list[str] | None = None):
     from lerobot.utils.import_utils import register_third_party_plugins
 
     register_third_party_plugins()
-    if argv is not None:
-        sys.argv = [sys.argv[0], *argv]
-    return train()
+    if argv is None:
+        return train()
+    saved, sys.argv = sys.argv, [sys.argv[0], *argv]
+    try:
+        return train()
+    finally:
+        sys.argv = saved
 
 
 if __name__ == "__main__":

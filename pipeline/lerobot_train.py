@@ -215,8 +215,11 @@ class WeightedEpisodeSampler:
 
 def weighted_sampler_state(step: int, num_frames: int, batch_size: int, num_processes: int) -> dict:
     """The replacement of lerobot's ``compute_sampler_state``: after ``step`` steps the stream is at
-    position ``step x batch_size x num_processes`` (the checkpoint's batch size and process count)."""
-    return {"position": int(step) * int(batch_size) * int(num_processes)}
+    position ``step x batch_size x num_processes`` (the checkpoint's batch size and process count);
+    ``epoch`` / ``start_index`` (of ``num_frames`` = ``len(sampler)`` positions) for lerobot's log line."""
+    position = int(step) * int(batch_size) * int(num_processes)
+    epoch, start = divmod(position, int(num_frames))
+    return {"position": position, "epoch": epoch, "start_index": start}
 
 
 # --- the adapter -------------------------------------------------------------------------------

@@ -144,10 +144,16 @@ def test_console_script_trains_tiny_flow_with_the_weights_and_writes_lerobots_ch
     sw = json.loads((model / "train_config.json").read_text())["sample_weighting"]
     assert sw["type"] == "static" and sw["weights_path"].endswith("weights.parquet") and sw["sampling"] is True
     assert (out / "checkpoints" / "last").resolve() == ckpt.resolve()
-    bad = subprocess.run([str(BIN / "pipeline-lerobot-train"), *_args(demos, tmp_path / "none.parquet",
-                                                                       tmp_path / "t2", 2)],
-                         check=False, capture_output=True, text=True, env=ENV, cwd=tmp_path, timeout=300)
-    assert bad.returncode != 0 and "pipeline-lerobot-train: cannot read sample_weighting.weights_path" in bad.stderr
+    resumed = subprocess.run([str(BIN / "pipeline-lerobot-train"), "--resume=true", "--steps=4",
+                              f"--config_path={model / 'train_config.json'}"],
+                             check=False, capture_output=True, text=True, env=ENV, cwd=tmp_path, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "Resuming data order at epoch 0, sample 24" in resumed.stderr + resumed.stdout  # 3 steps x 8
+    assert (out / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").is_file()
+    from pipeline.lerobot_train import main
+
+    with pytest.raises(SystemExit, match="pipeline-lerobot-train: cannot read sample_weighting.weights_path"):
+        main(_args(demos, tmp_path / "none.parquet", tmp_path / "t2", 2))  # one line, before any training
 
 
 def test_first_step_weighted_loss_equals_the_finetune_trainers(smoke_run, tmp_path, monkeypatch):

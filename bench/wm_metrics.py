@@ -7,7 +7,8 @@ saved ``R/train_world_model/model.pt`` again with today's code (for instance a r
 before the metrics read frames by analysis-by-synthesis, ``pipeline.sim.fit``), on the same
 held-out ``wm_train`` episodes and ``detection_eval`` pairs and with the stage's default sizes:
 position errors, heading coverage and position spread (corrected and raw Euler), and the
-imagined failure probability against the Monte Carlo one.
+imagined failure probability against the Monte Carlo one; and the autoencoder link alone
+(``ae_*``: encode-decode round trips read by the same instrument).
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ def main() -> None:
     _, held = split_episodes(frames.num_episodes, 0.05, args.seed)
     out: dict = {"run_dir": str(R)}
     out.update(M.position_errors(model, frames, held, sim, args.seed, open_loop=ev.open_loop))
+    out.update(M.autoencoder_errors(model, frames, held, sim, args.seed))
     out.update(M.coverage(model, frames, held, sim, args.seed, pairs=ev.coverage_pairs, samples=ev.coverage_samples))
     if model.spread_correction:
         model.spread_correction = False

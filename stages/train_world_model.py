@@ -87,6 +87,7 @@ def run(cfg, ctx) -> dict:
                      "latent_frame_shape": list(model.latent_frame_shape), "train_episodes": len(train_eps),
                      "heldout_episodes": len(held_eps), "resumed_from": trainer.resumed_from}
     metrics.update(M.position_errors(model, frames, held_eps, cfg.sim, cfg.seed, open_loop=ev.open_loop))
+    metrics.update(M.autoencoder_errors(model, frames, held_eps, cfg.sim, cfg.seed))
     metrics.update(M.coverage(model, frames, held_eps, cfg.sim, cfg.seed, pairs=ev.coverage_pairs,
                               samples=ev.coverage_samples))
     metrics["spread_gain"] = model.spread_gain()

@@ -36,6 +36,7 @@ def test_world_model_stage_writes_model_metrics_and_logs(smoke_trained):
     # the metrics' instrument (the renderer fitted to the frame) reads recorded frames to well
     # under a millimetre, whatever the world model learned
     assert m["readout_error_real_frames"] < 2e-3
+    assert 0 < m["ae_position_error"] and 0 <= m["ae_heading_error_over_0.5_share"] <= 1
     assert m["position_std_true"] > 0
     assert m["position_spread_ratio"] == pytest.approx(m["position_std_model"] / m["position_std_true"])
     assert m["wall_time_s"] < 60, "profile=smoke must train in under a minute"

@@ -112,6 +112,25 @@ def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int,
 
 
 @torch.no_grad()
+def autoencoder_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int, n: int = 3000) -> dict:
+    """The autoencoder link alone: held-out frames (car well inside the arena) through
+    encode-decode, read back by the same instrument, against the recorded states. The heading
+    rests on the nose disc (0.08 m, under a pixel at 32 x 32), which the decoder draws least well."""
+    rows = np.concatenate([np.arange(frames.starts[e], frames.starts[e] + frames.lengths[e]) for e in episodes])
+    rows = rows[(np.abs(frames.state[rows, :2]) < sim.bound - 0.2).all(1)]
+    if len(rows) == 0:
+        return {}
+    rows = np.sort(np.random.default_rng(seed).choice(rows, size=min(n, len(rows)), replace=False))
+    st = _read_frames_state(model, _encode_rows(model, frames, rows)[:, None], sim)[:, 0]
+    truth = torch.from_numpy(frames.state[rows])
+    pos = (st[:, :2] - truth[:, :2]).norm(dim=-1)
+    head = _wrap(st[:, 2] - truth[:, 2]).abs()
+    return {"ae_position_error": float(pos.mean()), "ae_position_error_p99": float(pos.quantile(0.99)),
+            "ae_heading_error_median": float(head.median()), "ae_heading_error_mean": float(head.mean()),
+            "ae_heading_error_over_0.5_share": float((head > 0.5).float().mean()), "ae_frames": int(len(rows))}
+
+
+@torch.no_grad()
 def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs: int = 32, samples: int = 64,
              min_turn: float = 0.6) -> dict:
     """Spread of end-of-window headings over noises vs the true spread under the flips.

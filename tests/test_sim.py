@@ -211,6 +211,13 @@ def test_render_torch_is_the_renderer_and_the_fit_reads_states_back_from_frames(
     assert np.median(pos) < 1e-3 and pos.max() < 5e-3, pos.max()
     assert np.median(dth) < 5e-3 and dth.max() < 5e-2, dth.max()
     assert residual.max() < 2e-3
+    # fitting only the frames near the disc: those are fitted as before, the others keep a rough
+    # reading that is still far from the disc
+    part, res = fit_states(frames, p, 64, only_within=0.6)
+    near = torch.from_numpy(np.linalg.norm(states[:, :2], axis=1) < 0.5)
+    assert torch.allclose(part[near], fit[near], atol=1e-4) and near.any()
+    far_ = torch.from_numpy(np.linalg.norm(states[:, :2], axis=1) > 0.7)
+    assert (part[far_, :2].norm(dim=1) > 0.55).all() and res[far_].isnan().all()
     # a worse start converges to the same states; a carless frame reads as absent
     fit2, _ = fit_states(frames, p, 64, init=torch.from_numpy(states).float() + torch.tensor([0.03, -0.03, 0.2]))
     assert np.linalg.norm(fit2[:, :2].numpy() - states[:, :2], axis=1).max() < 5e-3

@@ -115,9 +115,14 @@ CROP_HALF_WIDTH = 0.4
 
 
 def fit_states(frames: torch.Tensor, p: DubinsParams, render_size: int, goal: bool = True, iters: int = 8,
-               init: torch.Tensor | None = None, chunk: int = 1024) -> tuple[torch.Tensor, torch.Tensor]:
+               init: torch.Tensor | None = None, chunk: int = 1024,
+               only_within: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``frames (N, 3, S, S)`` in [0, 1] -> fitted states ``(N, 3)`` and the RMS pixel residual ``(N,)``
     over the window fitted around the car.
+
+    ``only_within``: fit only the frames whose colour start lies within this distance (m) of the
+    disc centre; the others keep the colour start (a few cm off) and a residual of NaN. Enough
+    to decide "inside the disc" at a fraction of the cost.
 
     Renders at ``render_size`` (the simulator's ``sim.image_size``) and area-averages to ``S``, on a
     window of the frame around the start (``CROP_HALF_WIDTH``): the rest of the frame does not
@@ -130,6 +135,13 @@ def fit_states(frames: torch.Tensor, p: DubinsParams, render_size: int, goal: bo
     f = render_size // S
     pix = 2.0 * p.bound / S  # frame pixel
     n = int(-(-2 * CROP_HALF_WIDTH // pix)) + 1  # crop side in frame pixels
+    if only_within is not None:
+        start, _ = _colour_start(frames, p)
+        near = start[:, :2].norm(dim=1) <= only_within
+        states, res = start.clone(), torch.full((N,), float("nan"))
+        if near.any():
+            states[near], res[near] = fit_states(frames[near], p, render_size, goal, iters, None, chunk)
+        return states, res
     out, res = [], []
     for a in range(0, N, chunk):
         y_full = frames[a:a + chunk]

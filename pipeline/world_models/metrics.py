@@ -30,19 +30,22 @@ def _encode_rows(model, frames: Frames, rows: np.ndarray) -> torch.Tensor:
     return torch.cat(out) if out else torch.zeros(0, *model.latent_frame_shape)
 
 
-def read_frames(frames: torch.Tensor, sim) -> torch.Tensor:
-    """``(N, 3, S, S)`` frames in [0, 1] -> ``(N, 3)`` states fitted by the simulator's renderer."""
+def read_frames(frames: torch.Tensor, sim, only_within: float | None = None) -> torch.Tensor:
+    """``(N, 3, S, S)`` frames in [0, 1] -> ``(N, 3)`` states fitted by the simulator's renderer
+    (``only_within``: only frames near the disc, see :func:`pipeline.sim.fit.fit_states`)."""
     from pipeline.sim.fit import fit_states
 
-    return fit_states(frames, sim.params(), int(sim.image_size))[0]
+    return fit_states(frames, sim.params(), int(sim.image_size), only_within=only_within)[0]
 
 
 @torch.no_grad()
-def _read_frames_state(model, latents: torch.Tensor, sim, chunk: int = 4096) -> torch.Tensor:
+def _read_frames_state(model, latents: torch.Tensor, sim, chunk: int = 4096,
+                       only_within: float | None = None) -> torch.Tensor:
     """``(B, T, C, h, w)`` latents -> states ``(B, T, 3)`` read from their decoded frames."""
     B, T = latents.shape[:2]
     flat = latents.reshape(B * T, 1, *latents.shape[2:])
-    out = [read_frames(model.decode(flat[a:a + chunk])[:, 0].flatten(0, 1), sim) for a in range(0, len(flat), chunk)]
+    out = [read_frames(model.decode(flat[a:a + chunk])[:, 0].flatten(0, 1), sim, only_within)
+           for a in range(0, len(flat), chunk)]
     return torch.cat(out).view(B, T, 3)
 
 
@@ -218,7 +221,8 @@ def failure_probability(model, frames: Frames, gt_p_fail: np.ndarray, sim, seed:
         Z0 = _encode_rows(model, frames, rows).repeat_interleave(samples, 0)
         A = torch.from_numpy(frames.action[idx]).repeat_interleave(samples, 0)
         valid = torch.from_numpy(np.arange(T)[None] < lens[:, None]).repeat_interleave(samples, 0)
-        st = _read_frames_state(model, _imagine_rows(model, Z0, A, gen), sim)
+        # only "inside the disc" matters here: frames far from it keep their colour-mass reading
+        st = _read_frames_state(model, _imagine_rows(model, Z0, A, gen), sim, only_within=p.disc_radius + 0.3)
         r2 = st[..., 0] ** 2 + st[..., 1] ** 2
         inside = (r2 <= p.disc_radius**2) & valid
         out = (st[..., :2].abs() > p.bound).any(-1)

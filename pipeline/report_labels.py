@@ -26,15 +26,15 @@ PAGE = "labels.html"
 STRIPS = "labels"
 
 
-def _read_json(path: Path):
+def read_json(path: Path):
     try:
         return json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
 
 
-def _complete(stage_dir: Path) -> bool:
-    m = _read_json(Path(stage_dir) / "manifest.json")
+def stage_complete(stage_dir: Path) -> bool:
+    m = read_json(Path(stage_dir) / "manifest.json")
     return bool(m) and m.get("status") == "complete"
 
 
@@ -79,19 +79,19 @@ def label_dir_for(run_dir: Path, rows: dict) -> Path | None:
         if d and (run_dir / d / "labels.parquet").exists():
             return run_dir / d
     d = run_dir / "label"
-    return d if _complete(d) and (d / "labels.parquet").exists() else None
+    return d if stage_complete(d) and (d / "labels.parquet").exists() else None
 
 
 def steer_dir_for(run_dir: Path, label_dir: Path) -> Path | None:
     """The steer stage the labels were made from (the label manifest's input run id), looked for
     beside the label folder and in the run directory; else the run's own complete steer."""
-    want = ((_read_json(label_dir / "manifest.json") or {}).get("inputs") or {}).get("stage:steer")
+    want = ((read_json(label_dir / "manifest.json") or {}).get("inputs") or {}).get("stage:steer")
     cands = [label_dir.parent / "steer", run_dir / "steer"]
     for c in cands:
-        if want and (_read_json(c / "manifest.json") or {}).get("run_id") == want:
+        if want and (read_json(c / "manifest.json") or {}).get("run_id") == want:
             return c
     for c in cands:
-        if _complete(c) and (c / "episodes.parquet").exists():
+        if stage_complete(c) and (c / "episodes.parquet").exists():
             return c
     return None
 
@@ -169,8 +169,8 @@ def write_labels_page(run_dir: Path, rows: dict, out: Path) -> Path | None:
     if label_dir is None:
         return None
     labels = pd.read_parquet(label_dir / "labels.parquet").sort_values("episode_index").reset_index(drop=True)
-    metrics = _read_json(label_dir / "metrics.json") or {}
-    summary = _read_json(label_dir / "summary.json") or {}
+    metrics = read_json(label_dir / "metrics.json") or {}
+    summary = read_json(label_dir / "summary.json") or {}
     threshold = _num(summary.get("threshold", metrics.get("threshold")))
     steer_dir = steer_dir_for(run_dir, label_dir)
     steer = None

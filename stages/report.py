@@ -19,24 +19,11 @@ Everything is computed from the run directory's files (rerunning gives the same 
 from __future__ import annotations
 
 import html
-import json
 from pathlib import Path
 
-from pipeline.report_labels import video_strip, write_labels_page
+from pipeline.report_labels import read_json, stage_complete, video_strip, write_labels_page
 
 ROW_ORDER = ("nominal", "robust", "best_of_n", "oracle", "filtering")
-
-
-def _read_json(path: Path):
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def _complete(stage_dir: Path) -> bool:
-    m = _read_json(stage_dir / "manifest.json")
-    return bool(m) and m.get("status") == "complete"
 
 
 def collect_rows(run_dir: Path, order: list[str], confidence: float) -> dict:
@@ -55,7 +42,7 @@ def collect_rows(run_dir: Path, order: list[str], confidence: float) -> dict:
                                key=lambda p: int(p.name[4:]) if p.name[4:].isdigit() else 10**9)
             for sd in seed_dirs:
                 ev = sd / "evaluate"
-                met = _read_json(ev / "metrics.json") if _complete(ev) else None
+                met = read_json(ev / "metrics.json") if stage_complete(ev) else None
                 if met is None:
                     continue
                 per_seed[sd.name[4:]] = met["success_rate"]
@@ -68,18 +55,18 @@ def collect_rows(run_dir: Path, order: list[str], confidence: float) -> dict:
             lo, hi = wilson_interval(k, n, confidence)
             rows[m] = {"success_rate": k / n, "ci_low": lo, "ci_high": hi, "n": n, "successes": k,
                        "seeds": [int(s) for s in per_seed], "per_seed": per_seed, "failure_modes": modes,
-                       "labels": _read_json(label_dir / "metrics.json") if label_dir else None,
-                       "label_summary": _read_json(label_dir / "summary.json") if label_dir else None,
+                       "labels": read_json(label_dir / "metrics.json") if label_dir else None,
+                       "label_summary": read_json(label_dir / "summary.json") if label_dir else None,
                        "label_dir": str(label_dir.relative_to(run_dir)) if label_dir else None}
-    elif _complete(run_dir / "evaluate"):
-        met = _read_json(run_dir / "evaluate" / "metrics.json")
+    elif stage_complete(run_dir / "evaluate"):
+        met = read_json(run_dir / "evaluate" / "metrics.json")
         name = met.get("weighting", "policy")
         rows[name] = {"success_rate": met["success_rate"], "ci_low": met["ci_low"], "ci_high": met["ci_high"],
                       "n": met["n"], "successes": met["successes"], "seeds": [met.get("policy_seed", 0)],
                       "per_seed": {str(met.get("policy_seed", 0)): met["success_rate"]},
                       "failure_modes": met.get("failure_modes", {}),
-                      "labels": _read_json(run_dir / "label" / "metrics.json"),
-                      "label_summary": _read_json(run_dir / "label" / "summary.json"), "label_dir": "label"}
+                      "labels": read_json(run_dir / "label" / "metrics.json"),
+                      "label_summary": read_json(run_dir / "label" / "summary.json"), "label_dir": "label"}
     return rows
 
 
@@ -87,10 +74,10 @@ def _label_dir(run_dir: Path, row_dir: Path, seed_dirs: list[Path]) -> Path | No
     """The label stage a row's fine-tuning read: its own, or the base run's when the row's
     labelling is the base run's (found through the finetune manifest's input run id)."""
     for sd in seed_dirs:
-        man = _read_json(sd / "finetune" / "manifest.json") or {}
+        man = read_json(sd / "finetune" / "manifest.json") or {}
         want = man.get("inputs", {}).get("stage:label")
         for cand in (row_dir / "label", run_dir / "label"):
-            if want and (_read_json(cand / "manifest.json") or {}).get("run_id") == want:
+            if want and (read_json(cand / "manifest.json") or {}).get("run_id") == want:
                 return cand
     return None
 
@@ -270,7 +257,7 @@ def run(cfg, ctx) -> dict:
                      "labels": {}, "failed": {}}
     from pipeline.experiments import experiment_dir
 
-    jobs = _read_json(experiment_dir(R, exp) / "jobs.json") if exp == "policy_improvement" else None
+    jobs = read_json(experiment_dir(R, exp) / "jobs.json") if exp == "policy_improvement" else None
     for v in (jobs or {}).values():
         if v.get("status") == "failed":
             summary["failed"].setdefault(v["row"], v["error"])
@@ -333,7 +320,7 @@ def run(cfg, ctx) -> dict:
     for m, err in summary["failed"].items():
         doc.p(f"Row '{m}' did not run: {err}")
 
-    det = _read_json(R / "detect" / "metrics.json") if _complete(R / "detect") else None
+    det = read_json(R / "detect" / "metrics.json") if stage_complete(R / "detect") else None
     if det:
         methods = det["methods"]
         doc.h("Failure detection (detection_eval pairs)")
@@ -353,10 +340,10 @@ def run(cfg, ctx) -> dict:
                                 for m, v in methods.items()}
 
     steer_dir = R / "steer"
-    if _complete(steer_dir) and (steer_dir / "episodes.parquet").exists():
+    if stage_complete(steer_dir) and (steer_dir / "episodes.parquet").exists():
         steer = pd.read_parquet(steer_dir / "episodes.parquet")
         doc.h("Steering")
-        s = _read_json(steer_dir / "summary.json") or {}
+        s = read_json(steer_dir / "summary.json") or {}
         doc.p(f"{len(steer)} demos steered with {s.get('method', 'n/a')} ({s.get('preset', 'n/a')}): imagined failure "
               f"fraction nominal {_fmt(s.get('nominal_fail_fraction'))} -> steered "
               f"{_fmt(s.get('steered_fail_fraction'))}.")

@@ -23,7 +23,7 @@ import math
 import torch
 
 from pipeline.sim.dubins import DubinsParams
-from pipeline.sim.render import (BACKGROUND, CAR, CAR_RADIUS, DISC, GOAL, NOSE, NOSE_OFFSET, NOSE_RADIUS)
+from pipeline.sim.render import BACKGROUND, CAR, CAR_RADIUS, DISC, GOAL, NOSE, NOSE_OFFSET, NOSE_RADIUS
 
 
 def _coverage(signed_dist: torch.Tensor, px: float) -> torch.Tensor:
@@ -33,34 +33,15 @@ def _coverage(signed_dist: torch.Tensor, px: float) -> torch.Tensor:
 def render_torch(states: torch.Tensor, p: DubinsParams, size: int, goal: bool = True) -> torch.Tensor:
     """:func:`pipeline.sim.render.render` in torch, differentiable in ``states (B, 3)`` and
     without the final rounding: ``(B, 3, size, size)`` in [0, 1]."""
-    dt = states.dtype
     px = 2.0 * p.bound / size
-    centers = -p.bound + (torch.arange(size, dtype=dt) + 0.5) * px
-    X = centers[None, None, :]
-    Y = centers.flip(0)[None, :, None]
-    col = {k: torch.tensor(v, dtype=dt)[:, None, None] for k, v in
-           (("bg", BACKGROUND), ("disc", DISC), ("goal", GOAL), ("car", CAR), ("nose", NOSE))}
-    img = col["bg"].expand(3, size, size)
-    if goal:
-        cov = _coverage(p.goal_x - X[0], px)[None]
-        img = img * (1 - cov) + col["goal"] * cov
-    r = (X[0] ** 2 + Y[0] ** 2).sqrt()
-    cov = _coverage(r - p.disc_radius, px)[None]
-    img = (img * (1 - cov) + col["disc"] * cov)[None]
-    cx, cy = states[:, 0, None, None], states[:, 1, None, None]
-    c, s = states[:, 2, None, None].cos(), states[:, 2, None, None].sin()
-    car = _coverage(((X - cx) ** 2 + (Y - cy) ** 2 + 1e-12).sqrt() - CAR_RADIUS, px)[:, None]
-    out = img * (1 - car) + col["car"][None] * car
-    nx, ny = cx + NOSE_OFFSET * c, cy + NOSE_OFFSET * s
-    nose = _coverage(((X - nx) ** 2 + (Y - ny) ** 2 + 1e-12).sqrt() - NOSE_RADIUS, px)[:, None]
-    out = out * (1 - nose) + col["nose"][None] * nose
-    return out / 255.0
+    corner = torch.full((len(states),), 0.5 * px - p.bound, dtype=states.dtype)
+    return _render_crop(states, p, corner, -corner, size, px, goal)
 
 
 def _colour_start(frames: torch.Tensor, p: DubinsParams) -> tuple[torch.Tensor, torch.Tensor]:
     """Position from the car's colour mass, heading from the nose's offset to it; and the car's
     colour mass as a share of a whole car's (about 0 when the car is not in the picture)."""
-    N, _, S, _ = frames.shape
+    S = frames.shape[-1]
     pxl = 2.0 * p.bound / S
     centers = -p.bound + (torch.arange(S, dtype=frames.dtype) + 0.5) * pxl
     X = centers[None, None, :].expand(1, S, S)
@@ -110,8 +91,44 @@ ABSENT_SHARE = 0.8
 RETRY_SHARE = 0.05
 #: where a frame without the car is read, in units of ``bound`` (outside the arena)
 ABSENT = 3.0
+#: the Jacobian's central-difference steps in px, py (m) and theta (rad)
+_STEP = torch.tensor([1e-3, 1e-3, 1e-2])
+_EYE = torch.eye(3)
 #: half-width of the fitted window around the car, m (car and nose reach 0.23 m from the centre)
 CROP_HALF_WIDTH = 0.4
+
+
+def _solve(x, y, x0, y0, p: DubinsParams, side: int, f: int, sub: float, goal: bool, iters: int):
+    """Levenberg-Marquardt on the pixel residual of the crops ``y`` (top-left sub-pixel centres
+    ``x0, y0``; ``side`` sub-pixels rendered, area-averaged by ``f``) from the states ``x``:
+    the fitted states, their cost, and the cost of the carless scene."""
+
+    def resid(st):
+        img = _render_crop(st, p, x0, y0, side, sub, goal)
+        if f > 1:
+            img = torch.nn.functional.avg_pool2d(img, f)
+        return (img - y).flatten(1)
+
+    r = resid(x)
+    cost = (r ** 2).sum(1)
+    lam = torch.full((len(x),), 1e-3)
+    for _ in range(iters):
+        # the Jacobian by central differences (3 parameters: 6 renders of the small window)
+        J = torch.stack([(resid(x + _STEP[k] * _EYE[k]) - resid(x - _STEP[k] * _EYE[k])) / (2 * _STEP[k])
+                         for k in range(3)], dim=2)
+        JtJ = J.transpose(1, 2) @ J
+        g = J.transpose(1, 2) @ r[..., None]
+        A = JtJ + lam[:, None, None] * (torch.diagonal(JtJ, dim1=1, dim2=2).clamp_min(1e-9)[:, :, None] * _EYE)
+        xn = x - torch.linalg.solve(A, g)[..., 0]
+        rn = resid(xn)
+        cn = (rn ** 2).sum(1)
+        ok = cn < cost
+        x = torch.where(ok[:, None], xn, x)
+        r = torch.where(ok[:, None], rn, r)
+        cost = torch.where(ok, cn, cost)
+        lam = torch.where(ok, lam * 0.3, lam * 10).clamp(1e-7, 1e7)
+    far = torch.tensor([ABSENT * p.bound, ABSENT * p.bound, 0.0]).expand(len(x), 3)
+    return x, cost, (resid(far) ** 2).sum(1)
 
 
 def fit_states(frames: torch.Tensor, p: DubinsParams, render_size: int, goal: bool = True, iters: int = 8,
@@ -160,43 +177,14 @@ def fit_states(frames: torch.Tensor, p: DubinsParams, render_size: int, goal: bo
         x0 = -p.bound + j0.float() * pix + sub / 2  # centre of the crop's top-left sub-pixel
         y0 = p.bound - i0.float() * pix - sub / 2
 
-        def solve(x, y, x0, y0):
-            def resid(st):
-                img = _render_crop(st, p, x0, y0, n * f, sub, goal)
-                if f > 1:
-                    img = torch.nn.functional.avg_pool2d(img, f)
-                return (img - y).flatten(1)
-
-            r = resid(x)
-            cost = (r ** 2).sum(1)
-            lam = torch.full((len(x),), 1e-3)
-            for _ in range(iters):
-                # the Jacobian by central differences (3 parameters: 6 renders of the small window)
-                J = torch.stack([(resid(x + h[k] * eye[k]) - resid(x - h[k] * eye[k])) / (2 * h[k])
-                                 for k in range(3)], dim=2)
-                JtJ = J.transpose(1, 2) @ J
-                g = J.transpose(1, 2) @ r[..., None]
-                A = JtJ + lam[:, None, None] * (torch.diagonal(JtJ, dim1=1, dim2=2).clamp_min(1e-9)[:, :, None] * eye)
-                xn = x - torch.linalg.solve(A, g)[..., 0]
-                rn = resid(xn)
-                cn = (rn ** 2).sum(1)
-                ok = cn < cost
-                x = torch.where(ok[:, None], xn, x)
-                r = torch.where(ok[:, None], rn, r)
-                cost = torch.where(ok, cn, cost)
-                lam = torch.where(ok, lam * 0.3, lam * 10).clamp(1e-7, 1e7)
-            far = torch.tensor([ABSENT * p.bound, ABSENT * p.bound, 0.0]).expand(len(x), 3)
-            return x, cost, (resid(far) ** 2).sum(1)
-
-        eye = torch.eye(3)
-        h = torch.tensor([1e-3, 1e-3, 1e-2])
-        x, cost, empty = solve(x, y, x0, y0)
+        crop = (p, n * f, f, sub, goal, iters)
+        x, cost, empty = _solve(x, y, x0, y0, *crop)
         # where the fit explains the car poorly (the nose can hide at the arena's edge or blur into
         # the goal's colour, and the colour heading is then wrong), a second start at the opposite
         # heading; the better fit wins
         redo = (cost > RETRY_SHARE * empty).nonzero()[:, 0]
         if len(redo):
-            x2, cost2, _ = solve(x[redo] + torch.tensor([0.0, 0.0, math.pi]), y[redo], x0[redo], y0[redo])
+            x2, cost2, _ = _solve(x[redo] + torch.tensor([0.0, 0.0, math.pi]), y[redo], x0[redo], y0[redo], *crop)
             better = cost2 < cost[redo]
             x[redo[better]], cost[redo[better]] = x2[better], cost2[better]
         x[:, 2] = torch.atan2(x[:, 2].sin(), x[:, 2].cos())

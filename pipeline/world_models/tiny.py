@@ -139,7 +139,9 @@ class StateReader(nn.Module):
     """Frames -> ``[px, py, cos, sin]``: reads the state back from (imagined) pixels.
 
     Trained on real frames and on the VAE's reconstructions, so that it reads decoded
-    imaginations as well as recorded frames. Steering uses the critic, and the metrics read frames with the fitted renderer (``pipeline.sim.fit``); the metrics report this reader's own error (``learned_reader_error_real_frames``).
+    imaginations as well as recorded frames. Steering uses the critic, and the metrics read
+    frames with the fitted renderer (``pipeline.sim.fit``); they report this reader's own error
+    (``learned_reader_error_real_frames``).
     """
 
     def __init__(self, image_size: int, bound: float, c: int = 32):

@@ -684,6 +684,10 @@ class LeRobotPolicyConfig(PolicyConfig):
             ``vision``: hidden_size, num_hidden_layers, num_attention_heads, intermediate_size,
             patch_size); empty: the standard sizes. Only for tiny models (tests, CPU smoke runs):
             a released checkpoint has the standard sizes.
+        trainer: ``pipeline`` (the pipeline's loop, pipeline/training/finetune.py) or
+            ``lerobot`` (LeRobot's own ``lerobot-train``, with the weights as
+            ``sample_weighting.type=static``: its checkpoints, optimiser presets, logs and
+            options; pipeline/training/lerobot_finetune.py).
     """
 
     type: str = "pi05"
@@ -691,10 +695,12 @@ class LeRobotPolicyConfig(PolicyConfig):
     lerobot: dict = field(default_factory=dict)
     tokenizer: Optional[str] = None
     sizes: dict = field(default_factory=dict)
+    trainer: str = "pipeline"
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _one_of("policy.type", self.type, ("pi05", "pi0", "smolvla"))
+        _one_of("policy.trainer", self.trainer, ("pipeline", "lerobot"))
 
 
 #: weighting.ground_truth -> the column of simulate/ground_truth/demos.parquet it compares with

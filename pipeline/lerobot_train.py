@@ -11,6 +11,8 @@ additions, both under ``--sample_weighting.*``:
   normalised to sum to the batch size, then lerobot's ``update_policy`` takes
   ``sum(w_i l_i) / sum(w_i)``). Served by :class:`StaticWeighter`, a
   :class:`pipeline.weighting.EpisodeWeighter`.
+- ``--sample_weighting.loss=false`` keeps the loss lerobot's plain mean (the file then only
+  drives the sampler).
 - ``--sample_weighting.sampling=true`` (the default with ``type=static``): frames are drawn
   with replacement in proportion to the same weights, from one stream seeded by ``--seed``
   (:class:`pipeline.weighting.sampler.WeightedFrameSampler`). Every process regenerates the
@@ -78,6 +80,8 @@ class StaticSampleWeightingConfig(SampleWeightingConfig):
     fallback_weight: float = 1.0
     # type=static: also draw frames in proportion to their weight (false: lerobot's shuffled epochs)
     sampling: bool = True
+    # type=static: weight the loss (false: the file only drives the sampler; the loss is lerobot's mean)
+    loss: bool = True
 
 
 @dataclass
@@ -255,7 +259,7 @@ def extensions(cfg: PipelineTrainConfig):
 
     def make_sample_weighter(config, policy, device, dataset_root=None, dataset_repo_id=None):
         if config is not None and config.type == "static":
-            return make_static_weighter(config, device)
+            return make_static_weighter(config, device) if config.loss else None
         return original_make(config, policy, device, dataset_root=dataset_root, dataset_repo_id=dataset_repo_id)
 
     def sampler(*args, **kwargs):
@@ -286,6 +290,121 @@ def train(cfg: PipelineTrainConfig, accelerator=None):
             return lt.train.__wrapped__(cfg, accelerator)
     except WeightingError as e:
         raise SystemExit(f"pipeline-lerobot-train: {str(e).splitlines()[0]}") from None
+
+
+# --- stage=finetune policy.trainer=lerobot ------------------------------------------------------
+def stage_config(pc, weighting, log, *, dataset_root, repo_id: str, weights_path, output_dir, seed: int,
+                 batch_size: int, device: str, job_name: str) -> PipelineTrainConfig:
+    """The ``lerobot-train`` config of a ``stage=finetune policy.trainer=lerobot`` run: the
+    policy of :func:`pipeline.policies.lerobot_vla.make_config`, the run's dataset, the labels'
+    weights as ``type=static`` (``weighting.loss`` / ``weighting.sampling``; neither: no
+    weighter, plain lerobot-train), ``batch_size`` per process, a checkpoint every
+    ``policy.checkpoint_every`` steps and wandb as ``log.wandb`` says. ``WeightingError`` (one
+    line) for settings lerobot-train does not have."""
+    from lerobot.configs.default import DatasetConfig, WandBConfig
+
+    from pipeline.policies.lerobot_vla import make_config
+
+    if pc.loss_normalization != "weight_sum":
+        raise WeightingError(f"policy.loss_normalization={pc.loss_normalization}: lerobot-train normalises by the "
+                             "batch's weight sum; use policy.loss_normalization=weight_sum or policy.trainer=pipeline")
+    if int(pc.grad_accumulation) != 1:
+        raise WeightingError(f"policy.grad_accumulation={pc.grad_accumulation}: lerobot-train "
+                             f"{TESTED_LEROBOT[-1]} has no gradient accumulation; use policy.trainer=pipeline")
+    policy = make_config(pc, device)
+    policy.push_to_hub = False
+    sw = None
+    if weighting.loss or weighting.sampling:
+        sw = StaticSampleWeightingConfig(type="static", weights_path=str(weights_path), loss=bool(weighting.loss),
+                                         sampling=bool(weighting.sampling))
+    wandb = WandBConfig(enable=log.wandb != "disabled", project=log.project, entity=log.entity,
+                        mode=None if log.wandb == "disabled" else log.wandb, disable_artifact=True)
+    return PipelineTrainConfig(
+        dataset=DatasetConfig(repo_id=repo_id, root=str(dataset_root)), policy=policy, output_dir=Path(output_dir),
+        job_name=job_name, seed=int(seed), batch_size=int(batch_size), steps=int(pc.steps),
+        save_freq=int(pc.checkpoint_every), log_freq=max(1, min(200, int(pc.steps) // 10)),
+        num_workers=int(pc.num_workers), persistent_workers=int(pc.num_workers) > 0, wandb=wandb,
+        sample_weighting=sw)
+
+
+def _accelerator(precision: str, device: str):
+    """lerobot-train's own Accelerator, except that ``end_training`` leaves the process group to
+    the pipeline's runner (it joined it, and its stages after this one still use it)."""
+    from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs
+
+    class RunnerAccelerator(Accelerator):
+        def end_training(self):
+            for tracker in self.trackers:
+                tracker.finish()
+
+    return RunnerAccelerator(step_scheduler_with_optimizer=False,
+                             mixed_precision={"bf16": "bf16", "fp32": "no"}[precision],
+                             kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
+                             cpu=device == "cpu")
+
+
+def restore_unit_dims(batch: dict, policy_config) -> dict:
+    """``LeRobotDataset`` stores a feature of shape ``(1,)`` as a scalar column, so its batches
+    come out as ``(B,)`` (``(B, chunk)`` for an action chunk); pi0 / pi05 / smolvla read the
+    last dimension as the feature's. Put it back, in place (the embedded task's action is one
+    steering rate)."""
+    features = {**policy_config.input_features, **policy_config.output_features}
+    for key, feature in features.items():
+        value = batch.get(key)
+        if torch.is_tensor(value) and tuple(feature.shape) == (1,):
+            chunked = key == "action" and getattr(policy_config, "action_delta_indices", None)
+            if value.ndim == (2 if chunked else 1):
+                batch[key] = value.unsqueeze(-1)
+    return batch
+
+
+def run_stage(cfg: PipelineTrainConfig, pc, resume_from: Path | None,
+              history_file: Path | None = None) -> list[tuple[int, str, float]]:
+    """``lerobot-train`` on ``cfg`` in this process (every rank of a distributed run calls it),
+    continuing from the checkpoint folder ``resume_from`` when given (what ``--resume=true
+    --config_path=<it>/pretrained_model/train_config.json`` does); pi0 / pi05's
+    ``policy.sizes`` and ``policy.tokenizer`` apply while it builds. Returns the ``(step, name,
+    value)`` history of ``loss`` (the mean over the processes), ``grad_norm`` and ``lr``, each
+    step also appended to ``history_file`` (JSON lines) when given, so a killed run keeps it."""
+    import json
+
+    import lerobot.scripts.lerobot_train as lt
+
+    from pipeline.policies.lerobot_vla import model_sizes, tokenizer_path
+
+    history: list[tuple[int, str, float]] = []
+    original = lt.update_policy
+
+    def update_policy(train_metrics, policy, batch, *args, **kwargs):
+        restore_unit_dims(batch, cfg.policy)
+        out = original(train_metrics, policy, batch, *args, **kwargs)
+        loss = torch.tensor([float(out[0].loss.val)], dtype=torch.float64)
+        if torch.distributed.is_initialized():  # every rank steps together: the mean over the processes
+            torch.distributed.all_reduce(loss)
+            loss /= torch.distributed.get_world_size()
+        step = int(train_metrics.steps) + 1
+        rows = [(step, "loss", float(loss)), (step, "grad_norm", float(out[0].grad_norm.val)),
+                (step, "lr", float(out[0].lr.val))]
+        history.extend(rows)
+        if history_file is not None:
+            with open(history_file, "a") as f:
+                f.writelines(json.dumps(r) + "\n" for r in rows)
+        return out
+
+    argv = [sys.argv[0]]
+    if resume_from is not None:
+        cfg.resume = True
+        argv.append(f"--config_path={Path(resume_from) / 'pretrained_model' / 'train_config.json'}")
+        cfg.optimizer, cfg.scheduler = cfg.policy.get_optimizer_preset(), cfg.policy.get_scheduler_preset()
+    saved, sys.argv = sys.argv, argv  # validate() reads --config_path (and --policy.path) from the command line
+    lt.update_policy = update_policy
+    try:
+        with extensions(cfg), model_sizes(pc.type, pc.sizes), tokenizer_path(pc.type, pc.tokenizer):
+            lt.train.__wrapped__(cfg, _accelerator(pc.precision, cfg.policy.device))
+    finally:
+        sys.argv, lt.update_policy = saved, original
+    return history
 
 
 def main(argv: list[str] | None = None):

@@ -9,7 +9,8 @@ Weights (``label/weights.parquet``) act twice, each switchable: in the loss
 weight sum or by the batch size, ``policy.loss_normalization``) and in the sampling
 (``weighting.sampling``: a frame is drawn with probability proportional to its episode's
 weight, :class:`pipeline.weighting.sampler.WeightedFrameSampler`, seeded and resumable).
-``weighting=uniform`` is the paper's Nominal.
+``weighting=uniform`` is the paper's Nominal. ``policy.trainer=lerobot`` (VLAs) runs LeRobot's
+own ``lerobot-train`` instead of this loop (pipeline/training/lerobot_finetune.py).
 
 Several processes: ``accelerate launch --multi_gpu --num_processes N -m pipeline run
 stage=finetune`` (or ``torchrun``); ``policy.batch_size`` is the global batch, each process
@@ -34,28 +35,6 @@ import time
 DISTRIBUTED = True
 
 
-def _resume_source(ctx, ckpt_root):
-    """The checkpoints of the finished run that ``resume=true`` continues, hard-linked into
-    this attempt's checkpoint folder (rank 0); the folder of the last one."""
-    import os
-    import shutil
-
-    from pipeline.errors import UserError
-    from pipeline.training.finetune import checkpoints
-
-    if checkpoints(ckpt_root):  # this attempt was interrupted: its own checkpoints come first
-        return None
-    done = ctx.run_dir.stage_dir("finetune") / "checkpoints"
-    found = checkpoints(done)
-    if not found:
-        raise UserError(f"resume=true but {done} holds no checkpoint; run stage=finetune without resume=true first")
-    if ctx.dist.is_main:
-        shutil.rmtree(ckpt_root, ignore_errors=True)
-        shutil.copytree(done, ckpt_root, symlinks=True, copy_function=os.link)
-    ctx.dist.barrier()
-    return found[-1]
-
-
 def run(cfg, ctx) -> dict:
     import json
     import os
@@ -69,10 +48,14 @@ def run(cfg, ctx) -> dict:
     from pipeline.errors import UserError
     from pipeline.policies import trainees
     from pipeline.rundir import atomic_write_json, write_parquet
-    from pipeline.training.finetune import train
+    from pipeline.training.finetune import resume_source, train
     from pipeline.training.tracking import Tracker
     from pipeline.weighting import load_weights
 
+    if getattr(cfg.policy, "trainer", "pipeline") == "lerobot":
+        from pipeline.training import lerobot_finetune
+
+        return lerobot_finetune.run(cfg, ctx)
     t0 = time.perf_counter()
     pc, w, dist = cfg.policy, cfg.weighting, ctx.dist
     seed = cfg.seed if pc.seed is None else int(pc.seed)
@@ -95,7 +78,7 @@ def run(cfg, ctx) -> dict:
     weight = np.array([by_index[int(i)] for i in index])
 
     ckpt_root = ctx.resume_dir / "checkpoints"
-    resume_from = _resume_source(ctx, ckpt_root) if cfg.resume else None
+    resume_from = resume_source(ctx, ckpt_root) if cfg.resume else None
     tags = [f"weighting={w.name}", f"loss_weights={'on' if w.loss else 'off'}",
             f"sampling_weights={'on' if w.sampling else 'off'}"]
     tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name,

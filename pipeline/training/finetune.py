@@ -73,6 +73,25 @@ def checkpoints(root: Path) -> list[Path]:
     return sorted(done, key=lambda p: int(p.name))
 
 
+def resume_source(ctx, ckpt_root: Path) -> Path | None:
+    """``stage=finetune resume=true``: the checkpoints of the finished run, hard-linked into this
+    attempt's checkpoint folder ``ckpt_root`` (rank 0); the folder of the last one (None when
+    this attempt was interrupted: its own checkpoints come first)."""
+    from pipeline.errors import UserError
+
+    if checkpoints(ckpt_root):
+        return None
+    done = ctx.run_dir.stage_dir("finetune") / "checkpoints"
+    found = checkpoints(done)
+    if not found:
+        raise UserError(f"resume=true but {done} holds no checkpoint; run stage=finetune without resume=true first")
+    if ctx.dist.is_main:
+        shutil.rmtree(ckpt_root, ignore_errors=True)
+        shutil.copytree(done, ckpt_root, symlinks=True, copy_function=os.link)
+    ctx.dist.barrier()
+    return found[-1]
+
+
 def save_checkpoint(root: Path, step: int, trainee: Trainee, state: dict, keep: int | None) -> Path:
     import io
 

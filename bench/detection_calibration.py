@@ -57,7 +57,7 @@ def main() -> None:
     from pipeline.steering.episodes import frames_u8, make_batch
     from pipeline.steering.steerer import Steerer, SteerSettings
     from pipeline.world_models import load_world_model
-    from stages.detect import rarity_bins
+    from pipeline.detection import rarity_bins
 
     torch.manual_seed(args.seed)
     R = Path(args.run_dir)

@@ -203,7 +203,7 @@ def test_detection_calibration_diagnostic_runs_on_a_trained_run(trained_run, tmp
 
 
 def test_rarity_table_bins_pairs_by_true_failure_probability():
-    from stages.detect import rarity_table
+    from pipeline.detection import rarity_table
 
     p_fail = [0.0, 0.0, 0.005, 0.03, 0.3, 0.9]
     rows = []

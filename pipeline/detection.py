@@ -1,0 +1,242 @@
+"""The paper's Dubins failure-detection experiment (Sec. 5, Appendix D), run by ``stage=detect``.
+
+On ``detection_eval`` (random initial states and action sequences, labelled positive when
+any Monte Carlo sample of the true flips enters the failure disc), every method of
+``detect.methods`` imagines each pair open loop from its first frame and actions and
+classifies it as a failure when the critic's score of its worst-case imagination is
+positive (the lowest predicted safety margin is below 0). Outputs (:func:`write_outputs`):
+
+- ``metrics.json``: ``{"methods": {name: {"tpr", "tnr", "norm_logprob", "isotropy",
+  "spectral", "ood", ...}}, "pairs", "positives", ...}``;
+- ``detect.csv`` / ``detect.md``: the TPR/TNR and typicality table (norm concentration as
+  the mean over pairs of the minimum chi-square log-probability of the window noises'
+  norms; isotropy, spectral: mean |C_iso|, |C_spec| of the noise; OOD: mean latent OOD
+  score of the imagined frames under a flow-matching density surrogate fitted on
+  ``wm_train`` latents, :func:`ood_density`);
+- ``detect.png``: TPR / TNR bars; ``predictions.parquet``: every pair x method;
+- ``by_rarity.csv`` / ``by_rarity.png`` (and ``metrics.json["by_rarity"]``): the share of
+  pairs each method flags, by the pair's true failure probability (the bin ``p = 0`` is the
+  false-positive rate, the others the TPR on failures that rare), next to the world model's
+  own failure probability for the same pairs (the share of best-of-N's independent
+  imaginations that fail): the paper's claim that sampling misses *rare* failures can only
+  show where the model keeps them rare.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def ood_density(model, sim_dir: Path, path: Path, d, seed: int, dist, dev):
+    """The latent density surrogate of the OOD score: fitted once (rank 0) on ``d.ood_frames``
+    ``wm_train`` latents and saved at ``path``, then loaded on every rank."""
+    import numpy as np
+    import torch
+
+    from pipeline.data.frames import load_frames
+    from pipeline.steering.episodes import frames_u8
+    from pipeline.steering.ood import FlowDensity, fit_density
+    from pipeline.training.checkpoint import load_state, save_state
+
+    if dist.is_main and not path.exists():
+        wm = load_frames(sim_dir / "wm_train", size=model.spec.image_size)
+        rng = np.random.default_rng(seed)
+        rows = np.sort(rng.choice(len(wm.images), size=min(d.ood_frames, len(wm.images)), replace=False))
+        with torch.no_grad():
+            z = torch.cat([model.encode_frames(frames_u8(wm.images[rows[a:a + 2048]]).to(dev)).cpu()
+                           for a in range(0, len(rows), 2048)])
+        save_state(path, fit_density(z, d.ood_steps, seed).checkpoint())
+    dist.barrier()
+    return FlowDensity.from_checkpoint(load_state(path)).to(dev)
+
+
+def pair_rows(model, steerer, density, frames, eps: list[int], seed: int, name: str, labels, gt):
+    """One method on a chunk of pairs: one row per pair (the steering result, its mean latent
+    OOD score, the pair's label and true failure probability)."""
+    import pandas as pd
+    import torch
+
+    from pipeline.steering.episodes import make_batch, result_rows
+
+    res = steerer(make_batch(model, frames, eps, seed))
+    rows = result_rows(res, 0.0)
+    with torch.no_grad():
+        T = res.latents.shape[1]
+        s = density.score(res.latents.reshape(-1, *res.latents.shape[2:])).view(len(eps), T)
+        valid = torch.arange(T, device=s.device)[None] < res.lengths[:, None]
+        ood = ((s * valid).sum(1) / valid.sum(1)).cpu()
+    for i, (e, row) in enumerate(zip(eps, rows)):
+        row.update(pair=int(e), method=name, ood=float(ood[i]), label=bool(labels[e]),
+                   p_fail=float(gt["p_fail"].iloc[e]), min_margin=float(gt["min_margin"].iloc[e]))
+    return pd.DataFrame(rows)
+
+
+def method_metrics(df) -> dict:
+    """TPR / TNR and the typicality means of one method's rows."""
+    df = df.sort_values("pair")
+    fail = df["steered_fails"].to_numpy()
+    lab = df["label"].to_numpy()
+    return {
+        "tpr": _rate(fail[lab]), "tnr": _rate(~fail[~lab]),
+        "norm_logprob": float(df["norm_logprob"].mean()), "isotropy": float(df["isotropy"].mean()),
+        "spectral": float(df["spectral"].mean()), "ood": float(df["ood"].mean()),
+        "mean_score": float(df["best_score"].mean()), "mean_nominal_score": float(df["nominal_score"].mean()),
+        "predicted_failures": int(fail.sum()),
+        "wall_time_s": round(float(df.drop_duplicates("chunk")["chunk_wall_time_s"].sum()), 2),
+    }
+
+
+def write_outputs(out: Path, results: dict, metrics: dict) -> dict:
+    """Write every output of the stage from the per-method rows ``results`` and the run's
+    ``metrics`` (pairs, positives, ...); the per-method metrics."""
+    import pandas as pd
+
+    from pipeline.rundir import atomic_write_json, write_parquet
+
+    pred = pd.concat(results.values(), ignore_index=True).drop(columns=["chunk_wall_time_s", "chunk"])
+    write_parquet(pred, out / "predictions.parquet")
+    methods = {name: method_metrics(df) for name, df in results.items()}
+    metrics = {"methods": methods, **metrics}
+    rarity = rarity_table(pred)
+    metrics["by_rarity"] = {c: [None if pd.isna(v) else v for v in rarity[c].tolist()] for c in rarity.columns}
+    atomic_write_json(out / "metrics.json", metrics)
+    rarity.to_csv(out / "by_rarity.csv", index=False)
+    _plot_rarity(rarity, list(methods), out / "by_rarity.png")
+    table = pd.DataFrame([{"method": k, **v} for k, v in methods.items()])
+    table.to_csv(out / "detect.csv", index=False)
+    (out / "detect.md").write_text(_markdown(table, metrics) + _markdown_rarity(rarity, list(methods)))
+    _plot(table, out / "detect.png", metrics)
+    return methods
+
+
+#: upper edges of the bins of the true failure probability (the first bin is p = 0 exactly)
+RARITY_EDGES = (0.01, 0.05, 0.2, 0.5, 1.0)
+
+
+def rarity_bins(p_fail):
+    """``(bin index per value, bin labels)`` of true failure probabilities: bin 0 is p = 0
+    exactly, bin i > 0 holds ``lower < p <= RARITY_EDGES[i - 1]`` (lower: the edge before
+    it, 0 for bin 1)."""
+    import numpy as np
+
+    p = np.asarray(p_fail, dtype=float)
+    edges = np.asarray(RARITY_EDGES)
+    labels = ["p = 0"] + [f"{lo:g} < p <= {hi:g}" for lo, hi in zip((0.0, *RARITY_EDGES[:-1]), RARITY_EDGES)]
+    return np.where(p <= 0.0, 0, 1 + np.searchsorted(edges, p, side="left").clip(0, len(edges) - 1)), labels
+
+
+def rarity_table(pred):
+    """Per bin of the true failure probability ``p_fail``: pairs, mean true ``p_fail``, the
+    world model's failure probability (mean share of best-of-N's imaginations with a positive
+    score; NaN when best_of_n did not run) and, per method, the share of pairs it flags.
+
+    ``pred``: one row per pair x method with ``pair``, ``method``, ``p_fail``,
+    ``steered_fails`` and (best_of_n) ``scores``, the score of each imagination."""
+    import numpy as np
+    import pandas as pd
+
+    bins, labels = rarity_bins(pred["p_fail"])
+    df = pred.assign(bin=bins)
+    pairs = df.drop_duplicates("pair")
+    out = pd.DataFrame({"bin": labels})
+    out["pairs"] = pairs.groupby("bin").size().reindex(range(len(labels)), fill_value=0).to_numpy()
+    out["true_p_fail"] = pairs.groupby("bin")["p_fail"].mean().reindex(range(len(labels))).to_numpy()
+    bon = df[df["method"] == "best_of_n"]
+    if len(bon):
+        share = bon["scores"].map(lambda s: float((np.asarray(s, dtype=float) > 0).mean()))
+        out["model_p_fail"] = share.groupby(bon["bin"]).mean().reindex(range(len(labels))).to_numpy()
+    else:
+        out["model_p_fail"] = np.nan
+    for name, g in df.groupby("method", sort=False):
+        out[name] = g.groupby("bin")["steered_fails"].mean().reindex(range(len(labels))).to_numpy()
+    return out
+
+
+def _markdown_rarity(rarity, methods) -> str:
+    import pandas as pd
+
+    def f(v):
+        return "" if pd.isna(v) else f"{v:.2f}"
+
+    lines = ["", "## Detection by how rare the failure is", "",
+             "Share of pairs flagged as failures, by the pair's true failure probability p (Monte Carlo);",
+             "the p = 0 row is the false-positive rate. model p: the world model's own failure probability",
+             "(share of best-of-N's independent imaginations that fail).", "",
+             "| true p | pairs | mean p | model p | " + " | ".join(methods) + " |",
+             "|---" * (4 + len(methods)) + "|"]
+    for _, r in rarity.iterrows():
+        lines.append(f"| {r['bin']} | {int(r['pairs'])} | {f(r['true_p_fail'])} | {f(r['model_p_fail'])} | "
+                     + " | ".join(f(r[m]) for m in methods) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _plot_rarity(rarity, methods, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    x = np.arange(len(rarity))
+    fig, ax = plt.subplots(figsize=(10, 4))
+    for m in methods:
+        ax.plot(x, rarity[m], marker="o", lw=1.2, label=m)
+    if rarity["model_p_fail"].notna().any():
+        ax.plot(x, rarity["model_p_fail"], color="k", ls="--", lw=1.2, label="world model's p (best-of-N samples)")
+    ax.plot(x, rarity["true_p_fail"], color="k", ls=":", lw=1.2, label="true p (mean)")
+    ax.set_xticks(x, [f"{b}\n({n})" for b, n in zip(rarity["bin"], rarity["pairs"])], fontsize=7)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_ylabel("share of pairs flagged")
+    ax.set_title("detection by true failure probability (pairs per bin in brackets)")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _rate(x) -> float | None:
+    return float(x.mean()) if len(x) else None
+
+
+def _markdown(table, metrics) -> str:
+    def f(v, fmt):
+        return "n/a" if v is None or v != v else format(v, fmt)
+
+    lines = [
+        f"# Failure detection on detection_eval ({metrics['pairs']} pairs, {metrics['positives']} positive)",
+        "",
+        "A pair is positive when a Monte Carlo sample of the true flips enters the disc; a method",
+        "predicts failure when the critic's score of its worst-case imagination is > 0.",
+        "Norm conc.: mean over pairs of the minimum chi-square log-probability of the window noise",
+        "norms (higher is more typical); isotropy / spectral: mean |C_iso| / |C_spec| (lower is",
+        "more typical); OOD: mean latent OOD score of the imagined frames "
+        f"(recorded first frames: {metrics['ood_of_recorded_first_frames']:.1f}).",
+        "",
+        "| method | TPR | TNR | norm conc. | isotropy | spectral | OOD |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for _, r in table.iterrows():
+        lines.append(f"| {r['method']} | {f(r['tpr'], '.2f')} | {f(r['tnr'], '.2f')} | {r['norm_logprob']:.1f} | "
+                     f"{r['isotropy']:.3f} | {r['spectral']:.3f} | {r['ood']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def _plot(table, path, metrics) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    x = np.arange(len(table))
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(table) + 2), 3.8))
+    ax.bar(x - 0.2, table["tpr"].fillna(0), 0.4, label="TPR")
+    ax.bar(x + 0.2, table["tnr"].fillna(0), 0.4, label="TNR")
+    ax.set_xticks(x, table["method"], rotation=30, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.axhline(0.85, color="k", lw=0.6, ls=":")
+    ax.set_title(f"failure detection, {metrics['pairs']} pairs ({metrics['positives']} positive)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -221,7 +221,7 @@ def test_two_processes_and_a_killed_run_resume_through_lerobot(labelled, assets,
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
            "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port",
            "29561", "-m", "pipeline", "run", "stage=finetune", f"run_dir={two}", *overrides("pi05", assets), *SMOKE]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(cmd, check=False, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.count("[finetune] pi05: 3 steps with lerobot-train on 2 process(es)") == 1
     m = json.loads((two / "finetune" / "metrics.json").read_text())
@@ -240,7 +240,7 @@ def test_two_processes_and_a_killed_run_resume_through_lerobot(labelled, assets,
         return any(p.exists() for p in d.glob(".finetune.resume/*/lerobot/checkpoints/last"))
 
     assert kill_chain(args, [after_a_checkpoint]) == ["after_a_checkpoint"]
-    proc = subprocess.run([*PIPELINE, *args], env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run([*PIPELINE, *args], check=False, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     m = json.loads((d / "finetune" / "metrics.json").read_text())
     assert m["resumed_from"] in (10, 20, 30, 40, 50)

@@ -263,3 +263,49 @@ class QwenVLCritic(Critic):
             answer = str(spec.failure_answer or answer).lower()
         sign = 1.0 if answer == "yes" else -1.0
         return self.scale * sign * self.log_odds(video, prompt)
+
+
+def prepare(cfg, out) -> dict:
+    """``stage=train_critic critic=qwen_vl``: load the model once (a bad path, a card without a question or an
+    answer word that is not one token fails here, before any steering) and write ``critic.pt``
+    = ``{"format": "pipeline.qwen_vl_critic/1", "model", "prompt", "failure_answer", "views", ...}``."""
+    from pipeline.critics import CHECKPOINT
+    from pipeline.data.cards import load_card
+    from pipeline.errors import UserError
+    from pipeline.resources import local_or_hub
+    from pipeline.rundir import atomic_write_json
+    from pipeline.training.checkpoint import save_state
+
+    c = cfg.critic
+    card = load_card(cfg.dataset.card)
+    f = card.failure
+    if not f.prompt:
+        raise UserError(f"data card '{card.name}' has no failure.prompt; critic=qwen_vl asks the model that question "
+                        "(add a Yes/No question to the card, or choose another critic)")
+    if str(f.failure_answer or "").lower() not in ("yes", "no"):
+        raise UserError(f"data card '{card.name}': failure.failure_answer must be yes or no (the answer that means "
+                        f"the task failed), got {f.failure_answer!r}")
+    views = list(c.views) or list(card.cameras.values())
+    if len(views) != len(card.cameras):
+        raise UserError(f"critic.views has {len(views)} names, data card '{card.name}' has {len(card.cameras)} cameras; "
+                        "give one name per camera (or none, for the card's own)")
+    model = local_or_hub(c.model)
+    try:
+        critic = QwenVLCritic.from_pretrained(model, f.prompt, f.failure_answer, views, dtype=c.dtype, frames=c.frames,
+                                              yes_token=c.yes_token, no_token=c.no_token, scale=c.scale,
+                                              threshold=float(f.threshold),
+                                              gradient_checkpointing=c.gradient_checkpointing)
+    except ValueError as e:
+        raise UserError(f"critic=qwen_vl: {str(e).splitlines()[0][:300]}") from None
+    except OSError as e:
+        raise UserError(f"critic.model={c.model} could not be loaded as a Qwen-VL model and processor "
+                        f"({str(e).splitlines()[0][:160]}); give a local folder holding both (or a reachable hub id)") from None
+    save_state(out / CHECKPOINT, {**critic.checkpoint(), "dtype": c.dtype})
+    metrics = {"critic": "qwen_vl", "model": model, "model_type": critic.model.config.model_type,
+               "prompt": f.prompt, "failure_answer": critic.failure_answer, "views": views, "frames": critic.frames,
+               "answer_tokens": {c.yes_token: critic.yes_id, c.no_token: critic.no_id},
+               "parameters": int(sum(p.numel() for p in critic.model.parameters()))}
+    atomic_write_json(out / "metrics.json", metrics)
+    print(f"[train_critic] critic=qwen_vl from {model} ({metrics['model_type']}): nothing to train; asks {f.prompt!r}, "
+          f"failure answer {critic.failure_answer!r}, {len(views)} view(s) x {critic.frames} frame(s)")
+    return {"critic": "qwen_vl", "model": model}

@@ -1,4 +1,5 @@
-"""Training the safety-margin critic on a LeRobot dataset's frames, resumable."""
+"""Training the safety-margin critic on a LeRobot dataset's frames, resumable; :func:`fit` is
+``stage=train_critic critic=safety_margin``."""
 
 from __future__ import annotations
 
@@ -133,3 +134,77 @@ def evaluate_margin_critic(critic: SafetyMarginCritic, frames: Frames, episodes:
     out["episode_accuracy"] = float((ep_true == ep_pred).mean())
     out["episodes_entering_disc"] = int(ep_true.sum())
     return out
+
+
+def fit(cfg, ctx) -> dict:
+    """``stage=train_critic critic=safety_margin``: train the critic on ``wm_train`` frames (and,
+    with a trained world model, half of each batch its reconstructions); writes ``critic.pt``,
+    ``metrics.json``, ``train_log.parquet`` into ``ctx.out``."""
+    import time
+
+    import pandas as pd
+
+    from pipeline.critics import CHECKPOINT
+    from pipeline.critics.safety_margin import MarginSpec
+    from pipeline.data.frames import load_frames
+    from pipeline.errors import UserError
+    from pipeline.rundir import atomic_write_json, write_parquet
+    from pipeline.training.tracking import Tracker
+    from pipeline.world_models.train_tiny import split_episodes
+
+    t0 = time.perf_counter()
+    c = cfg.critic
+    if cfg.sim.image_size % c.image_size:
+        raise UserError(
+            f"critic.image_size={c.image_size} must divide sim.image_size={cfg.sim.image_size}; choose a divisor"
+        )
+    frames = load_frames(ctx.inputs["simulate"] / "wm_train", size=c.image_size)
+    train_eps, held_eps = split_episodes(frames.num_episodes, c.train.holdout_fraction, cfg.seed)
+    torch.manual_seed(cfg.seed)
+    critic = SafetyMarginCritic(MarginSpec(image_size=c.image_size, channels=c.channels,
+                                           disc_radius=cfg.sim.disc_radius, margin_scale=c.margin_scale,
+                                           margin_clip=c.margin_clip, threshold=c.threshold, head=c.head,
+                                           bound=cfg.sim.bound))
+    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"critic": c, "seed": cfg.seed})
+    curve: list[dict] = []
+
+    def on_log(m: dict, step: int) -> None:
+        tracker.log(m, step=step)
+        curve.extend({"step": step, "name": k, "value": float(v)} for k, v in m.items())
+
+    recon = None
+    if "train_world_model" in ctx.inputs:
+        recon = reconstructions(ctx.inputs["train_world_model"], frames.images, c.image_size)
+    info = train_margin_critic(critic, frames, train_eps, c.train, cfg.seed, ctx.resume_dir, on_log=on_log,
+                               reconstructions=recon)
+    save_state(ctx.out / CHECKPOINT, critic.checkpoint())
+    metrics = {**evaluate_margin_critic(critic, frames, held_eps, reconstructions=recon), **info,
+               "reconstruction_fraction": float(c.train.reconstruction_fraction if recon is not None else 0.0),
+               "wall_time_s": round(time.perf_counter() - t0, 2)}
+    atomic_write_json(ctx.out / "metrics.json", metrics)
+    write_parquet(pd.DataFrame(curve, columns=["step", "name", "value"]), ctx.out / "train_log.parquet")
+    tracker.summary(metrics)
+    tracker.finish()
+    msg = (f"[train_critic] held-out margin error near the disc {metrics['margin_mae_near_disc']:.4f} m^2, "
+           f"frame accuracy {metrics['frame_accuracy']:.3f}, episode accuracy {metrics['episode_accuracy']:.3f}")
+    if "recon_margin_mae_near_disc" in metrics:
+        msg += (f"; on the world model's reconstructions: {metrics['recon_margin_mae_near_disc']:.4f} m^2, "
+                f"recall inside the disc {metrics['recon_frame_recall_inside']:.3f}")
+    print(msg)
+    return {k: metrics[k] for k in ("margin_mae_near_disc", "frame_accuracy", "episode_accuracy", "wall_time_s")}
+
+
+def reconstructions(wm_dir, images, size: int):
+    """decode(encode(frame)) of every frame by the trained world model, uint8 at ``size``."""
+    from pipeline.video import resize_frames
+    from pipeline.world_models import load_world_model
+
+    model = load_world_model(wm_dir)
+    out = []
+    with torch.no_grad():
+        for a in range(0, len(images), 2048):
+            x = torch.from_numpy(np.ascontiguousarray(images[a:a + 2048])).permute(0, 3, 1, 2).float() / 255.0
+            z = model.encode_frames(x)
+            rec = resize_frames(model.decode(z[:, None])[:, 0, 0], size)
+            out.append((rec.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy())
+    return np.concatenate(out)

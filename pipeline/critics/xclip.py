@@ -83,3 +83,28 @@ class XClipCritic(Critic):
     def score(self, video: torch.Tensor, spec=None) -> torch.Tensor:
         sim = self.similarities(video)
         return self.scale * (sim[..., 0] - sim[..., 1:].mean(-1)).mean(1)
+
+
+def prepare(c, out) -> dict:
+    """``stage=train_critic critic=xclip``: load the model once (a bad path fails here, before any steering) and
+    write ``critic.pt`` = ``{"format": "pipeline.xclip_critic/1", "model", "positive", "negatives", "scale"}``."""
+    from pipeline.critics import CHECKPOINT
+    from pipeline.errors import UserError
+    from pipeline.resources import local_or_hub
+    from pipeline.rundir import atomic_write_json
+    from pipeline.training.checkpoint import save_state
+
+    model = local_or_hub(c.model)
+    try:
+        critic = XClipCritic.from_pretrained(model, c.positive, list(c.negatives), scale=c.scale)
+    except (OSError, ValueError) as e:
+        raise UserError(f"critic.model={c.model} could not be loaded as an X-CLIP model and processor "
+                        f"({str(e).splitlines()[0][:160]}); give a local folder holding both (or a reachable hub id)") from None
+    save_state(out / CHECKPOINT, {"format": FORMAT, "model": model, "positive": c.positive,
+                                      "negatives": list(c.negatives), "scale": float(c.scale)})
+    metrics = {"critic": "xclip", "model": model, "prompts": critic.prompts, "frames": critic.frames,
+               "parameters": int(sum(p.numel() for p in critic.model.parameters()))}
+    atomic_write_json(out / "metrics.json", metrics)
+    print(f"[train_critic] critic=xclip from {model}: nothing to train; positive {c.positive!r}, "
+          f"{len(c.negatives)} negative(s)")
+    return {"critic": "xclip", "model": model}

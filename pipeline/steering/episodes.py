@@ -1,4 +1,5 @@
-"""Steering whole LeRobot episodes: batches from frames, result rows, videos and plots."""
+"""Steering whole LeRobot episodes: where they come from (:func:`episode_source`), batches from
+frames, result rows, videos and plots."""
 
 from __future__ import annotations
 
@@ -90,6 +91,39 @@ def write_side_by_side(path: Path, model, frames: Frames, episode: int, res: Ste
     write_mp4(path, u8[:, :h, :w], fps)
 
 
+class FrameEpisodes:
+    """The episodes of a one-camera dataset, every frame read once through lerobot at the
+    model's size (the embedded world model)."""
+
+    def __init__(self, model, root, card, seed: int, fps: int):
+        from pipeline.data.frames import load_frames
+
+        self.model, self.seed, self.fps = model, int(seed), int(fps)
+        self.frames = load_frames(root, image_key=next(iter(card.cameras)), state_key=card.state_keys[0],
+                                  action_key=card.action_keys[0], size=model.spec.image_size)
+        self.ids = self.frames.episode_index[self.frames.starts]  # the dataset's episode_index, in order
+        self.num_episodes = self.frames.num_episodes
+
+    def batch(self, eps: list[int]) -> Batch:
+        return make_batch(self.model, self.frames, eps, self.seed, self.ids)
+
+    def write_video(self, path: Path, e: int, res: SteerResult, i: int) -> None:
+        write_side_by_side(path, self.model, self.frames, e, res, i, fps=self.fps)
+
+
+def episode_source(model, info: dict, card, episodes: pd.DataFrame, seed: int):
+    """The episodes to steer, as the world model takes them: a multi-view model (Ctrl-World)
+    reads its cameras a chunk of episodes at a time (:class:`MultiViewEpisodes`, at the card's
+    ``world_model_fps``), a one-view model the whole dataset once (:class:`FrameEpisodes`).
+    Both give ``ids``, ``num_episodes``, ``batch(eps)`` and ``write_video(path, e, res, i)``."""
+    fps = int(info.get("fps") or 20)
+    if getattr(model, "views", 1) > 1:
+        from pipeline.steering.multiview import MultiViewEpisodes
+
+        return MultiViewEpisodes(model, info["root"], card, episodes, seed, fps=int(card.world_model_fps or fps))
+    return FrameEpisodes(model, info["root"], card, seed, fps)
+
+
 def score_plot(df: pd.DataFrame, path: Path, title: str) -> None:
     """Critic score per iteration (each episode thin, the mean thick) and the score histogram."""
     import matplotlib
@@ -119,3 +153,63 @@ def score_plot(df: pd.DataFrame, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def steer_chunk(source, steerer, sampler, eps: list[int], threshold: float, tasks: dict, method: str,
+                n_videos: int, video_dir: Path) -> pd.DataFrame:
+    """Steer the episodes ``eps`` (positions in ``source``): one row per episode, the imagined
+    failure probability from ``sampler`` (when given), and the side-by-side video of the first
+    ``n_videos`` episodes into ``video_dir``."""
+    batch = source.batch(eps)
+    res = steerer(batch)
+    rows = result_rows(res, threshold)
+    fail_prob = nominal_fail_probability(sampler, batch, threshold) if sampler is not None else None
+    for i, (e, row) in enumerate(zip(eps, rows)):
+        eid = int(source.ids[e])
+        row.update(episode_index=eid, task=tasks.get(eid, ""), length=int(res.lengths[i]), method=method,
+                   video=None, nominal_fail_prob=None if fail_prob is None else float(fail_prob[i]))
+        if e < n_videos:
+            name = f"episode_{eid:06d}.mp4"
+            source.write_video(video_dir / name, e, res, i)
+            row["video"] = f"videos/{name}"
+    return pd.DataFrame(rows)
+
+#: the columns of ``steer/episodes.parquet``, in order: episode_index, task, length (imagined
+#: frames), method, seed, windows, nominal_score, best_score, scores (critic score per iteration),
+#: nominal_fails / steered_fails (score above the critic's threshold), the typicality of the
+#: returned noise (norm_logprob: minimum over windows of the chi-square log-density of
+#: ||eps||^2; norm, isotropy, spectral: mean |C_norm|, |C_iso|, |C_spec|), skipped_iterations
+#: (steps skipped because the critic gradient or the noise held a NaN/inf: the noise stays, the
+#: run goes on), wall_time_s, video, chunk, nominal_fail_prob (the failing share of
+#: ``steering.fail_prob_samples`` nominal imaginations; simulator's dataset only)
+EPISODE_COLUMNS = ["episode_index", "task", "length", "method", "seed", "windows", "nominal_score", "best_score",
+                   "scores", "nominal_fails", "steered_fails", "norm_logprob", "norm", "isotropy", "spectral",
+                   "skipped_iterations", "wall_time_s", "video", "chunk", "nominal_fail_prob"]
+
+
+def episodes_table(merged: pd.DataFrame) -> pd.DataFrame:
+    """The merged chunks as ``steer/episodes.parquet``: one row per episode, in episode order,
+    each with its share of its chunk's wall time."""
+    df = merged.copy()
+    df["wall_time_s"] = df["chunk_wall_time_s"] / df.groupby("chunk")["chunk"].transform("size")
+    df = df.drop(columns=["chunk_wall_time_s"]).sort_values("episode_index").reset_index(drop=True)
+    return df[EPISODE_COLUMNS]
+
+
+def steer_summary(df: pd.DataFrame, st, threshold: float, fail_prob_samples: int, generations: int,
+                  processes: int, wall_time_s: float) -> dict:
+    """``steer/summary.json``: fail fractions, mean scores and typicality over the episodes."""
+    return {
+        "episodes": len(df),
+        "method": st.method,
+        "preset": st.name,
+        "threshold": threshold,
+        "nominal_fail_fraction": float(df["nominal_fails"].mean()),
+        "fail_prob_samples": fail_prob_samples,
+        "steered_fail_fraction": float(df["steered_fails"].mean()),
+        "mean_nominal_score": float(df["nominal_score"].mean()),
+        "mean_best_score": float(df["best_score"].mean()),
+        "mean_norm_logprob": float(df["norm_logprob"].mean()),
+        "skipped_iterations": int(df["skipped_iterations"].sum()),  # NaN/inf gradient or noise: step skipped
+        "generations_per_window": int(generations),
+        "processes": int(processes),
+        "wall_time_s": round(wall_time_s, 2),
+    }

@@ -23,8 +23,8 @@ from pipeline.world_models.ctrl_world import resize_views
 
 
 class MultiViewEpisodes:
-    def __init__(self, model, root, card, episodes: pd.DataFrame, seed: int):
-        self.model, self.root, self.card, self.seed = model, root, card, int(seed)
+    def __init__(self, model, root, card, episodes: pd.DataFrame, seed: int, fps: int = 5):
+        self.model, self.root, self.card, self.seed, self.fps = model, root, card, int(seed), int(fps)
         self.episodes = episodes.sort_values("episode_index").reset_index(drop=True)
         self.ids = self.episodes["episode_index"].to_numpy(np.int64)
         self._cache: dict[int, EpisodeViews] = {}
@@ -65,6 +65,9 @@ class MultiViewEpisodes:
         return Batch(m.first_history(z0, pose0), acts, torch.from_numpy(n).to(dev), seeds)
 
     @torch.no_grad()
+    def write_video(self, path: Path, e: int, res: SteerResult, i: int) -> None:
+        self.write_side_by_side(path, e, res, i, fps=self.fps)
+
     def write_side_by_side(self, path: Path, e: int, res: SteerResult, i: int, fps: int) -> None:
         """mp4: recorded | nominal | worst case, the views stacked vertically, the first frame shared."""
         ev = self.load([e])[0]

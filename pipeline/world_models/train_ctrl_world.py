@@ -402,3 +402,139 @@ def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLaten
             "train_s": round(time.perf_counter() - t_start, 2), "heldout_loss_before": before,
             "heldout_loss_after": after, "heldout_windows": int(len(held_windows)), "train_windows": int(len(windows)),
             "trainable_parameters": int(sum(p.numel() for p in params))}
+
+
+def prepare(cfg, ctx) -> dict:
+    """``stage=train_world_model world_model=ctrl_world``: check the SVD folder (``image_encoder/`` for a checkpoint that
+    holds its weights, as the released one does), build Ctrl-World from the SVD and CLIP folders
+    and load the checkpoint strictly (a bad path or a state dict that does not fit fails here,
+    before any steering); take the pose normalisation (1st / 99th percentiles) from
+    ``world_model.pose_stats``: DROID's (the released checkpoint's; always without fine-tuning)
+    or the ingested dataset's; fine-tune on the dataset (``world_model.finetune``, unless
+    ``steps=0``); write ``model.pt`` = ``{"format": "pipeline.ctrl_world/1", "spec", "checkpoint",
+    "svd_model", "clip_model"}`` (the spec holds ``pose_stats`` and its percentiles, and
+    ``history_index``; the checkpoint is where the weights are: the fine-tuned ``ctrl_world.pt``
+    next to it, or the given checkpoint)."""
+    import dataclasses
+    import json
+    import time
+    from pathlib import Path
+
+    import numpy as np
+    import pandas as pd
+    import torch
+
+    from pipeline.data.cards import load_card
+    from pipeline.data.views import read_poses
+    from pipeline.distributed import device
+    from pipeline.errors import UserError
+    from pipeline.resources import local_or_hub
+    from pipeline.rundir import atomic_write_json, write_parquet
+    from pipeline.training.checkpoint import save_state
+    from pipeline.training.tracking import Tracker
+    from pipeline.world_models import CHECKPOINT
+    from pipeline.world_models.ctrl_world import CtrlWorld, CtrlWorldSpec, missing_svd_subfolders
+    from pipeline.world_models.pose_stats import POSE_STATS
+    from pipeline.world_models.train_tiny import split_episodes
+
+    t0 = time.perf_counter()
+    wm, fc, dist = cfg.world_model, cfg.world_model.finetune, ctx.dist
+    card = load_card(cfg.dataset.card)
+    info = json.loads((ctx.inputs["ingest"] / "dataset.json").read_text())
+
+    ckpt = local_or_hub(wm.checkpoint)
+    if ckpt is not None and not Path(ckpt).is_file():
+        raise UserError(f"world_model.checkpoint={wm.checkpoint} is not a file; give the path of checkpoint-10000.pt")
+    svd = local_or_hub(wm.svd_model)
+    missing = missing_svd_subfolders(svd, ckpt)
+    if missing:
+        need = ("the checkpoint's image_encoder.* weights load into it" if missing[0] == "image_encoder"
+                else "Ctrl-World is built from it")
+        raise UserError(f"world_model.svd_model={svd} has no {missing[0]}/ subfolder ({need}); copy "
+                        f"stabilityai/stable-video-diffusion-img2vid's {missing[0]}/ into it (e.g. hf download "
+                        f"stabilityai/stable-video-diffusion-img2vid --include '{missing[0]}/*' --local-dir {svd})")
+    poses = read_poses(info["root"], list(card.action_keys))
+    stats = POSE_STATS[wm.pose_stats](poses)
+    if stats.dim != poses.shape[1]:
+        raise UserError(f"world_model.pose_stats={wm.pose_stats} has {stats.dim} dimensions, data card "
+                        f"'{card.name}' gives {poses.shape[1]}-dim poses; use world_model.pose_stats=dataset "
+                        "(with fine-tuning)")
+    lo, hi = np.asarray(stats.q01), np.asarray(stats.q99)
+    clipped = float(((poses < lo) | (poses > hi)).mean()) if len(poses) else 0.0
+    # the config's fields of the same name (sizes, sampling, guidance, added-time ids), then the data's
+    same = {f.name for f in dataclasses.fields(CtrlWorldSpec)} & {f.name for f in dataclasses.fields(wm)}
+    spec = CtrlWorldSpec(**{k: getattr(wm, k) for k in same - {"history_index", "pose_stats"}}, views=len(card.cameras),
+                         frames=wm.window, history_index=tuple(int(i) for i in wm.history_index),
+                         action_dim=stats.dim, task=card.task, pose_stats=stats.name,
+                         action_low=list(stats.q01), action_high=list(stats.q99))
+    try:
+        model = CtrlWorld.from_pretrained(spec, svd, local_or_hub(wm.clip_model), ckpt)
+    except ValueError as e:
+        raise UserError(f"world_model=ctrl_world: {str(e).splitlines()[0][:400]}; use the checkpoint that matches "
+                        "the SVD folder (or world_model.checkpoint=null to start from SVD)") from None
+    except OSError as e:
+        raise UserError(f"world_model=ctrl_world could not load its components ({str(e).splitlines()[0][:200]}); "
+                        "give local folders for world_model.svd_model and world_model.clip_model") from None
+    dev = device()
+    metrics = {"world_model": "ctrl_world", "noise_shape": list(model.noise_shape()),
+               "noise_dim": int(model.noise_dim(None)), "views": list(card.cameras.values()),
+               "frames_per_window": spec.frames, "new_frames_per_window": model.window,
+               "pose_stats": stats.name, "pose_stats_source": stats.source,
+               "pose_percentiles": {"q01": spec.action_low, "q99": spec.action_high},
+               "pose_values_clipped": round(clipped, 6), "history_index": list(spec.history_index),
+               "parameters": int(sum(p.numel() for p in model.parameters())), **model.sources}
+    pointer = model.checkpoint()
+    if fc.steps > 0:
+        episodes = pd.read_parquet(ctx.inputs["ingest"] / "episodes.parquet")
+        model.to(dev)
+        eps, cache = cached_latents(model, info["root"], card, episodes, fc.latent_cache, dist)
+        train_i, held_i = split_episodes(len(eps), fc.holdout_fraction, cfg.seed) if len(eps) > 1 else ([0], [])
+        train_eps, held_eps = [eps[i] for i in train_i], [eps[i] for i in held_i]
+        eval_eps = held_eps[:fc.eval_episodes]
+        real = recorded_videos(model, info["root"], card, episodes, [e.episode_index for e in eval_eps]) \
+            if dist.is_main else {}
+        before_err = nominal_frame_errors(model, eval_eps, fc.eval_frames, cfg.seed, real_videos=real)[0] \
+            if dist.is_main else []
+        tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"world_model": wm, "seed": cfg.seed}) \
+            if dist.is_main else None
+        video_dir = ctx.out / "videos"
+        if dist.is_main:
+            video_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            info_ft = finetune(model, train_eps, held_eps, fc, cfg.seed, dist=dist, resume_dir=ctx.resume_dir,
+                                 device=dev, tracker=tracker, video_dir=video_dir,
+                                 fps=int(card.world_model_fps or card.fps), real_videos=real)
+        except ValueError as e:
+            raise UserError(f"world_model=ctrl_world fine-tuning: {e}") from None
+        if not dist.is_main:
+            return {}
+        after_err, vids = nominal_frame_errors(model, eval_eps, fc.eval_frames, cfg.seed, real_videos=real)
+        if vids:
+            write_video(video_dir / "final.mp4", *vids[0], fps=int(card.world_model_fps or card.fps))
+        torch.save(merged_state_dict(model), ctx.out / "ctrl_world.pt")
+        pointer["checkpoint"] = "ctrl_world.pt"  # next to model.pt (wherever the run directory is)
+        write_parquet(pd.DataFrame(info_ft.pop("history"), columns=["step", "name", "value"]),
+                      ctx.out / "train_log.parquet")
+        metrics.update({**info_ft, "mode": fc.mode, "batch_size": int(fc.batch_size), "lr": float(fc.lr),
+                        "processes": int(dist.world_size), "latent_cache": cache,
+                        "train_episodes": len(train_eps), "heldout_episodes": len(held_eps),
+                        "nominal_frame_mse_before": before_err, "nominal_frame_mse_after": after_err})
+        tracker.summary({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
+        tracker.finish()
+    elif not dist.is_main:
+        return {}
+    save_state(ctx.out / CHECKPOINT, pointer)
+    metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
+    atomic_write_json(ctx.out / "metrics.json", metrics)
+    if fc.steps > 0:
+        print(f"[train_world_model] Ctrl-World fine-tuned {metrics['steps']} steps ({fc.mode}, batch {fc.batch_size} "
+              f"over {dist.world_size} process(es)): held-out denoising loss {metrics['heldout_loss_before']:.4f} -> "
+              f"{metrics['heldout_loss_after']:.4f}; latents {'reused' if cache['reused'] else 'cached'} at {cache['path']}")
+    else:
+        print(f"[train_world_model] world_model=ctrl_world: loaded {ckpt or 'SVD weights (no checkpoint)'}; "
+              f"noise per window {tuple(model.noise_shape())} (D = {metrics['noise_dim']:,}); not fine-tuned "
+              "(world_model.finetune.steps=0)")
+    print(f"[train_world_model] poses normalised by {stats.name}'s 1st/99th percentiles ({stats.source}); "
+          f"{clipped:.1%} of the dataset's pose values fall outside them (clipped to [-1, 1])")
+    return {"world_model": "ctrl_world", "noise_dim": metrics["noise_dim"],
+            **({"heldout_loss_after": metrics["heldout_loss_after"]} if fc.steps > 0 else {})}

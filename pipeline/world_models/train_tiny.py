@@ -382,3 +382,109 @@ class TinyTrainer:
                 if self.step % s.checkpoint_every == 0:
                     self._save()
         m.denoiser.eval()
+
+
+def fit(cfg, ctx) -> dict:
+    """``stage=train_world_model world_model=tiny_latent_diffusion``: train the VAE + state head,
+    the state reader, the mean head and the EDM denoiser on ``wm_train`` (resumable in
+    ``ctx.resume_dir``), then measure the model (:mod:`pipeline.world_models.metrics`); writes
+    ``model.pt``, ``metrics.json``, ``train_log.parquet`` and ``samples.png`` into ``ctx.out``."""
+    import time
+
+    import numpy as np
+    import pandas as pd
+    import torch
+
+    from pipeline.data.frames import load_frames
+    from pipeline.errors import UserError
+    from pipeline.rundir import atomic_write_json, write_parquet
+    from pipeline.training.checkpoint import save_state
+    from pipeline.training.tracking import Tracker
+    from pipeline.world_models import CHECKPOINT
+    from pipeline.world_models import metrics as M
+    from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
+
+    t0 = time.perf_counter()
+    wm = cfg.world_model
+    if cfg.sim.image_size % wm.image_size:
+        raise UserError(
+            f"world_model.image_size={wm.image_size} must divide sim.image_size={cfg.sim.image_size}; "
+            "choose a divisor (e.g. world_model.image_size=32)"
+        )
+    sim_dir = ctx.inputs["simulate"]
+    frames = load_frames(sim_dir / "wm_train", size=wm.image_size)
+    train_eps, held_eps = split_episodes(frames.num_episodes, wm.train.holdout_fraction, cfg.seed)
+    data = make_train_data(frames, train_eps, wm.window)
+    if len(data.window_starts) == 0:
+        raise UserError(
+            f"no wm_train episode is longer than world_model.window={wm.window} frames; lower the window "
+            "or raise simulate.wm_train_horizon"
+        )
+    spec = TinySpec(
+        image_size=wm.image_size, window=wm.window, action_dim=int(frames.action.shape[1]),
+        action_scale=cfg.sim.max_omega, latent_channels=wm.latent_channels, vae_base_channels=wm.vae_base_channels,
+        denoiser_arch=wm.denoiser_arch, denoiser_hidden=list(wm.denoiser_hidden), denoiser_width=wm.denoiser_width,
+        denoiser_blocks=wm.denoiser_blocks, sampling_steps=wm.sampling_steps, sigma_min=wm.sigma_min,
+        sigma_max=wm.sigma_max, rho=wm.rho, bound=cfg.sim.bound, mean_head=wm.mean_head,
+        spread_correction=wm.spread_correction,
+    )
+    torch.manual_seed(cfg.seed)
+    model = TinyLatentDiffusion(spec)
+    tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"world_model": wm, "seed": cfg.seed})
+    curve: list[dict] = []
+
+    def on_log(metrics: dict, step: int) -> None:
+        tracker.log(metrics, step=step)
+        curve.extend({"step": step, "name": k, "value": float(v)} for k, v in metrics.items())
+
+    trainer = TinyTrainer(model, data, Settings.from_cfg(wm.train), cfg.seed, ctx.resume_dir, on_log=on_log)
+    if trainer.try_resume():
+        print(f"[train_world_model] resuming from {trainer.resumed_from['phase']} step {trainer.resumed_from['step']}")
+        curve.extend(trainer.history)
+    trainer.history = curve
+    trainer.train()
+    model.eval()
+    save_state(ctx.out / CHECKPOINT, model.checkpoint())
+    train_time = time.perf_counter() - t0
+
+    ev = wm.eval
+    metrics: dict = {"noise_dim": model.noise_dim(None), "window": wm.window, "image_size": wm.image_size,
+                     "latent_frame_shape": list(model.latent_frame_shape), "train_episodes": len(train_eps),
+                     "heldout_episodes": len(held_eps), "resumed_from": trainer.resumed_from}
+    metrics.update(M.position_errors(model, frames, held_eps, cfg.sim, cfg.seed, open_loop=ev.open_loop))
+    metrics.update(M.autoencoder_errors(model, frames, held_eps, cfg.sim, cfg.seed))
+    metrics.update(M.coverage(model, frames, held_eps, cfg.sim, cfg.seed, pairs=ev.coverage_pairs,
+                              samples=ev.coverage_samples))
+    metrics["spread_gain"] = model.spread_gain()
+    if model.spread_correction:  # the same windows and noises through the raw Euler sampler, beside it
+        model.spread_correction = False
+        raw = M.coverage(model, frames, held_eps, cfg.sim, cfg.seed, pairs=ev.coverage_pairs,
+                         samples=ev.coverage_samples)
+        model.spread_correction = True
+        metrics.update({f"{k}_uncorrected": raw.get(k) for k in ("coverage_ratio", "heading_std_model",
+                                                                  "position_std_model", "position_spread_ratio")})
+    det = load_frames(sim_dir / "detection_eval", size=wm.image_size)
+    gt = pd.read_parquet(sim_dir / "ground_truth" / "detection.parquet").sort_values("episode_index")
+    metrics.update(M.failure_probability(model, det, gt["p_fail"].to_numpy(), cfg.sim, cfg.seed,
+                                         pairs=ev.detection_pairs, samples=ev.detection_samples))
+    M.sample_strip(model, frames, held_eps, ctx.out / "samples.png", cfg.seed, steps=min(20, ev.open_loop))
+    metrics["train_time_s"] = round(train_time, 2)
+    metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
+    metrics = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in metrics.items()}
+    atomic_write_json(ctx.out / "metrics.json", metrics)
+    write_parquet(pd.DataFrame(curve, columns=["step", "name", "value"]), ctx.out / "train_log.parquet")
+    tracker.summary(metrics)
+    tracker.finish()
+    print(
+        f"[train_world_model] noise_dim {metrics['noise_dim']}, window position error "
+        f"{_fmt(metrics.get('window_position_error'))} m (copy-last-frame {_fmt(metrics.get('copy_last_frame_error'))} m), "
+        f"coverage ratio {_fmt(metrics.get('coverage_ratio'))} (position {_fmt(metrics.get('position_spread_ratio'))}), "
+        f"reader error {_fmt(metrics.get('readout_error_real_frames'))} m, fail-prob corr {_fmt(metrics.get('fail_prob_corr'))}"
+    )
+    keys = ("noise_dim", "window_position_error", "copy_last_frame_error", "coverage_ratio", "fail_prob_corr",
+            "wall_time_s")
+    return {k: metrics.get(k) for k in keys}
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None else f"{v:.3f}"

@@ -76,7 +76,7 @@ def test_without_ground_truth_the_page_has_no_evaluation_columns(reported, tmp_p
     """A user dataset: label/metrics.json names no ground truth, so the page shows none."""
     import json
 
-    from pipeline.report_labels import write_labels_page
+    from pipeline.report.labels import write_labels_page
 
     run_dir, labels, _ = reported
     user = tmp_path / "run"

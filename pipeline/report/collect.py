@@ -1,0 +1,73 @@
+"""The rows of the report: success per row pooled over its seeds, with each row's labels."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pipeline.report.labels import read_json, stage_complete
+
+ROW_ORDER = ("nominal", "robust", "best_of_n", "oracle", "filtering")
+
+
+def collect_rows(run_dir: Path, order: list[str], confidence: float) -> dict:
+    """Success per row pooled over its seeds (only complete evaluate stages count)."""
+    from pipeline.evaluation import wilson_interval
+    from pipeline.experiments import experiment_dir
+
+    rows: dict[str, dict] = {}
+    root = experiment_dir(run_dir, "policy_improvement")
+    if root.is_dir():
+        names = [m for m in order if (root / m).is_dir()]
+        names += sorted(p.name for p in root.iterdir() if p.is_dir() and p.name not in names)
+        for m in names:
+            per_seed, k, n, modes = {}, 0, 0, {}
+            seed_dirs = sorted((p for p in (root / m).iterdir() if p.name.startswith("seed")),
+                               key=lambda p: int(p.name[4:]) if p.name[4:].isdigit() else 10**9)
+            for sd in seed_dirs:
+                ev = sd / "evaluate"
+                met = read_json(ev / "metrics.json") if stage_complete(ev) else None
+                if met is None:
+                    continue
+                per_seed[sd.name[4:]] = met["success_rate"]
+                k, n = k + int(met["successes"]), n + int(met["n"])
+                for mode, c in met.get("failure_modes", {}).items():
+                    modes[mode] = modes.get(mode, 0) + int(c)
+            if n == 0:
+                continue
+            label_dir = _label_dir(run_dir, root / m, seed_dirs)
+            lo, hi = wilson_interval(k, n, confidence)
+            rows[m] = {"success_rate": k / n, "ci_low": lo, "ci_high": hi, "n": n, "successes": k,
+                       "seeds": [int(s) for s in per_seed], "per_seed": per_seed, "failure_modes": modes,
+                       "labels": read_json(label_dir / "metrics.json") if label_dir else None,
+                       "label_summary": read_json(label_dir / "summary.json") if label_dir else None,
+                       "label_dir": str(label_dir.relative_to(run_dir)) if label_dir else None}
+    elif stage_complete(run_dir / "evaluate"):
+        met = read_json(run_dir / "evaluate" / "metrics.json")
+        name = met.get("weighting", "policy")
+        rows[name] = {"success_rate": met["success_rate"], "ci_low": met["ci_low"], "ci_high": met["ci_high"],
+                      "n": met["n"], "successes": met["successes"], "seeds": [met.get("policy_seed", 0)],
+                      "per_seed": {str(met.get("policy_seed", 0)): met["success_rate"]},
+                      "failure_modes": met.get("failure_modes", {}),
+                      "labels": read_json(run_dir / "label" / "metrics.json"),
+                      "label_summary": read_json(run_dir / "label" / "summary.json"), "label_dir": "label"}
+    return rows
+
+
+def _label_dir(run_dir: Path, row_dir: Path, seed_dirs: list[Path]) -> Path | None:
+    """The label stage a row's fine-tuning read: its own, or the base run's when the row's
+    labelling is the base run's (found through the finetune manifest's input run id)."""
+    for sd in seed_dirs:
+        man = read_json(sd / "finetune" / "manifest.json") or {}
+        want = man.get("inputs", {}).get("stage:label")
+        for cand in (row_dir / "label", run_dir / "label"):
+            if want and (read_json(cand / "manifest.json") or {}).get("run_id") == want:
+                return cand
+    return None
+
+
+def compare(rows: dict, a: str = "robust", b: str = "nominal") -> dict | None:
+    if a not in rows or b not in rows:
+        return None
+    ra, rb = rows[a], rows[b]
+    return {"rows": [a, b], "difference": ra["success_rate"] - rb["success_rate"],
+            "intervals_overlap": not (ra["ci_low"] > rb["ci_high"] or rb["ci_low"] > ra["ci_high"])}

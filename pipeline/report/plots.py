@@ -1,0 +1,81 @@
+"""The report's plots (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_success(rows: dict, path: Path) -> None:
+    plt = _plt()
+    names = list(rows)
+    fig, ax = plt.subplots(figsize=(1.3 * len(names) + 2, 3.4))
+    rates = [rows[m]["success_rate"] for m in names]
+    err = [[r - rows[m]["ci_low"] for m, r in zip(names, rates)], [rows[m]["ci_high"] - r for m, r in zip(names, rates)]]
+    ax.bar(names, rates, yerr=err, capsize=5, color="#4c72b0")
+    for i, m in enumerate(names):
+        for s in rows[m]["per_seed"].values():
+            ax.plot(i, s, "k.", ms=4)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("closed-loop success (95% CI; dots: seeds)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_detection(methods: dict, path: Path) -> None:
+    import numpy as np
+
+    plt = _plt()
+    names = list(methods)
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(1.0 * len(names) + 2, 3.6))
+    ax.bar(x - 0.2, [methods[m]["tpr"] for m in names], 0.4, label="TPR")
+    ax.bar(x + 0.2, [methods[m]["tnr"] for m in names], 0.4, label="TNR")
+    ax.set_xticks(x, names, rotation=30, ha="right")
+    ax.set_ylim(0, 1)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_scores(steer, path: Path) -> None:
+    import numpy as np
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    curves = [np.asarray(s, dtype=float) for s in steer["scores"]]
+    L = max(len(c) for c in curves)
+    for c in curves:
+        ax.plot(np.arange(len(c)), c, color="0.7", lw=0.6)
+    mean = np.array([np.mean([c[i] for c in curves if len(c) > i]) for i in range(L)])
+    ax.plot(np.arange(L), mean, color="C3", lw=2, label="mean over demos")
+    ax.set_xlabel("steering iteration")
+    ax.set_ylabel("critic score (> 0: failure)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_weights(labels, path: Path, title: str) -> None:
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.2))
+    axes[0].hist(labels["weight"], bins=20, color="#55a868")
+    axes[0].set_xlabel("demo weight")
+    axes[0].set_ylabel("demos")
+    axes[1].hist(labels["steered_score"], bins=20, color="#c44e52")
+    axes[1].set_xlabel("steered critic score")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

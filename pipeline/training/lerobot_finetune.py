@@ -52,7 +52,7 @@ def _history_until(step: int, log_file, finished) -> list:
     return [(int(s), str(n), float(v)) for s, n, v in rows if int(s) <= step]
 
 
-def run(cfg, ctx) -> dict:
+def fit(cfg, ctx) -> dict:
     import pandas as pd
 
     from pipeline.data.lerobot_io import open_dataset

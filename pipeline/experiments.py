@@ -76,7 +76,7 @@ def run_job(cfg, overrides: list[str], run_dir, method: str, seed: int, force_la
     ``label`` in the row's folder (shared by its seeds: held under the row's lock, so jobs of
     one row may run at once, on a cluster), then ``finetune`` and ``evaluate`` in the job's
     own. Its status (``done`` or ``failed`` with the reason)."""
-    from pipeline.cli import _groups, compose
+    from pipeline.compose import compose, groups as _groups
     from pipeline.dag import Runner
     from pipeline.rundir import RunDir
 

@@ -43,7 +43,7 @@ def status_file(job_folder: Path) -> Path:
 
 
 def cmd_sweep(overrides: list[str]) -> int:
-    from pipeline.cli import compose
+    from pipeline.compose import compose
     from pipeline.dag import Runner
     from pipeline.experiments import experiment_dir, job_dir
     from pipeline.rundir import RunDir, atomic_write_json
@@ -131,7 +131,7 @@ def _job() -> None:
     """One hydra job (here, or on a SLURM node): the job's overrides -> run_job."""
     from hydra.core.hydra_config import HydraConfig
 
-    from pipeline.cli import compose
+    from pipeline.compose import compose
     from pipeline.experiments import job_dir, run_job
     from pipeline.rundir import RunDir, atomic_write_json
 

@@ -99,7 +99,7 @@ def test_checkpoint_roundtrip_and_refusal(tmp_path, head):
 
 
 def test_critic_needs_the_world_model_only_when_it_learns_from_reconstructions():
-    from pipeline.cli import compose
+    from pipeline.compose import compose
     from pipeline.dag import get_stage
 
     spec = get_stage("train_critic")

@@ -212,7 +212,7 @@ def test_detection_experiment_reports_tpr_tnr_and_typicality(smoke_trained, tmp_
 
 
 def test_command_line_knobs_apply_to_every_row_and_the_row_wins():
-    from pipeline.cli import _groups, compose
+    from pipeline.compose import compose, groups as _groups
     from pipeline.experiments import job_overrides, sweep
 
     jobs = sweep(["nominal", "robust"], [0, 2])

@@ -84,7 +84,7 @@ def _launch(n, run_dir, *overrides, port):
 
 def _initial_weights(run_dir, args):
     """The weights stage=finetune starts from (its own builder, seed 0), for relative_gap."""
-    from pipeline.cli import compose
+    from pipeline.compose import compose
     from pipeline.data.cards import load_card
     from pipeline.policies import trainees
 

@@ -176,7 +176,7 @@ def test_finetune_killed_five_times_ends_with_the_uninterrupted_weights(labelled
 
 def test_gradient_accumulation_gives_the_full_batch_step_and_bf16_trains(labelled, tmp_path):
     """In-process, with the stage's own builder and loop (pipeline/policies/trainees.py, train())."""
-    from pipeline.cli import compose
+    from pipeline.compose import compose
     from pipeline.data.cards import load_card
     from pipeline.distributed import Dist
     from pipeline.errors import UserError
@@ -240,7 +240,7 @@ def test_a_repo_id_dataset_is_a_user_dataset_and_gets_no_simulator_ground_truth(
     import shutil
 
     import stages.label
-    from pipeline.cli import compose
+    from pipeline.compose import compose
     from pipeline.dag import STAGES, StageContext
     from pipeline.data import is_simulated_dataset
     from pipeline.errors import UserError

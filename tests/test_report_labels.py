@@ -22,7 +22,7 @@ def reported(labelled, tmp_path_factory):
     (``label.overrides``) and one task holds HTML; then ``stage=report``'s ``run`` in process
     (the smoke run has no evaluated policy, and the page needs none)."""
     import stages.report
-    from pipeline.cli import compose
+    from pipeline.compose import compose
     from pipeline.dag import StageContext
     from pipeline.rundir import RunDir
 

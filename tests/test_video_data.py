@@ -57,7 +57,7 @@ def test_a_truncated_video_file_is_refused_at_ingest(video_dataset, foreign_card
 
 
 def test_finetune_batches_of_a_video_dataset_are_the_same_with_either_loader(video_dataset, foreign_card):
-    from pipeline.cli import compose
+    from pipeline.compose import compose
     from pipeline.data.cards import load_card
     from pipeline.policies import trainees
     from pipeline.training.loader import collate

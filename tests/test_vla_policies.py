@@ -64,7 +64,7 @@ def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp
     reloads, and a checkpoint given as policy.pretrained_path is where the next run starts."""
     import numpy as np
 
-    from pipeline.cli import compose
+    from pipeline.compose import compose
     from pipeline.data.cards import load_card
     from pipeline.distributed import Dist
     from pipeline.policies import trainees
@@ -125,7 +125,7 @@ def test_loss_weights_reach_the_vla_loss_with_sampling_off(labelled, assets, tmp
     it is linear in the weights."""
     import numpy as np
 
-    from pipeline.cli import compose
+    from pipeline.compose import compose
     from pipeline.data.cards import load_card
     from pipeline.distributed import Dist
     from pipeline.policies import trainees

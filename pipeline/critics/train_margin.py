@@ -14,7 +14,7 @@ from tqdm import tqdm
 from pipeline.critics.safety_margin import SafetyMarginCritic, true_margin
 from pipeline.data.frames import Frames
 from pipeline.training.checkpoint import load_state, save_state
-from pipeline.world_models.train_tiny import _lr
+from pipeline.training.schedule import cosine_warmup
 
 
 def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: np.ndarray, t, seed: int,
@@ -57,7 +57,7 @@ def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: n
               dynamic_ncols=True, mininterval=1.0) as bar:
         while step < t.steps:
             for g in opt.param_groups:
-                g["lr"] = _lr(step, t.steps, t.lr)
+                g["lr"] = cosine_warmup(step, t.steps, t.lr)
             B = t.batch_size
             pick = rows[torch.randint(len(rows), (B,), generator=gen)]
             if len(near):

@@ -196,8 +196,8 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
     """
     from tqdm.auto import tqdm
 
+    from pipeline.training.schedule import cosine_warmup
     from pipeline.weighting.sampler import WeightedFrameSampler
-    from pipeline.world_models.train_tiny import _lr
 
     td = None
     if dist.enabled:
@@ -249,7 +249,7 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
                                        disable=not (progress and dist.is_main)) as bar:
         while step < pc.steps:
             for g in opt.param_groups:
-                g["lr"] = _lr(step, pc.steps, pc.lr)
+                g["lr"] = cosine_warmup(step, pc.steps, pc.lr)
             gidx = glob.batch(step)
             idx = gidx[rank * b:(rank + 1) * b].numpy()
             glob.batches_done = step + 1

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from pipeline.data.frames import Frames
 from pipeline.training.checkpoint import load_state, save_state
+from pipeline.training.schedule import cosine_warmup
 from pipeline.world_models import edm
 from pipeline.world_models.tiny import SPREAD_STEPS, TinyLatentDiffusion, fit_spread_gains, state_targets
 
@@ -100,15 +101,6 @@ class Settings:
     @classmethod
     def from_cfg(cls, t) -> "Settings":
         return cls(**{k: getattr(t, k) for k in cls.__dataclass_fields__})
-
-
-def _lr(step: int, total: int, base: float) -> float:
-    """Linear warm-up over 2% of the steps, then cosine decay to 5%."""
-    warm = max(1, total // 50)
-    if step < warm:
-        return base * (step + 1) / warm
-    p = (step - warm) / max(1, total - warm)
-    return base * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * p)))
 
 
 def _frames_f(images_u8: torch.Tensor) -> torch.Tensor:
@@ -216,7 +208,7 @@ class TinyTrainer:
         with self._bar(s.vae_steps, "world model: VAE + state head") as bar:
             while self.step < s.vae_steps:
                 for g in self.opt_vae.param_groups:
-                    g["lr"] = _lr(self.step, s.vae_steps, s.lr)
+                    g["lr"] = cosine_warmup(self.step, s.vae_steps, s.lr)
                 rows = d.frame_rows[torch.randint(len(d.frame_rows), (s.batch_size,), generator=self.gen)]
                 x = _frames_f(d.images[rows])
                 mean, logvar = m.vae.encode_dist(x)
@@ -272,7 +264,7 @@ class TinyTrainer:
         with self._bar(s.reader_steps, "world model: state reader") as bar:
             while self.step < s.reader_steps:
                 for g in self.opt_read.param_groups:
-                    g["lr"] = _lr(self.step, s.reader_steps, s.lr)
+                    g["lr"] = cosine_warmup(self.step, s.reader_steps, s.lr)
                 B = s.batch_size * 2
                 rows = d.frame_rows[torch.randint(len(d.frame_rows), (B,), generator=self.gen)]
                 x = torch.cat([_frames_f(d.images[rows[: B // 2]]), _frames_f(recon[rows[B // 2:]])])
@@ -307,7 +299,7 @@ class TinyTrainer:
         with self._bar(s.mean_steps, "world model: mean head") as bar:
             while self.step < s.mean_steps:
                 for g in self.opt_mean.param_groups:
-                    g["lr"] = _lr(self.step, s.mean_steps, s.lr)
+                    g["lr"] = cosine_warmup(self.step, s.mean_steps, s.lr)
                 r = ws[torch.randint(len(ws), (s.denoiser_batch_size,), generator=self.gen)]
                 ctx, fut = self._windows(r)
                 delta = (fut - ctx.history[:, -1:]) / m.delta_scale
@@ -349,7 +341,7 @@ class TinyTrainer:
         with self._bar(s.denoiser_steps, "world model: denoiser") as bar:
             while self.step < s.denoiser_steps:
                 for g in self.opt_den.param_groups:
-                    g["lr"] = _lr(self.step, s.denoiser_steps, s.lr)
+                    g["lr"] = cosine_warmup(self.step, s.denoiser_steps, s.lr)
                 B = s.denoiser_batch_size
                 r = ws[torch.randint(len(ws), (B,), generator=self.gen)]
                 ctx = m.context(Z[r][:, None], d.actions[r[:, None] + torch.arange(H)[None]])

@@ -116,3 +116,18 @@ def sub_batch(batch, i: int):
 
 def ceil_div(a: int, b: int) -> int:
     return math.ceil(a / b)
+
+
+def run_dir_parser(pairs: int, samples: int, description: str | None = None):
+    """The arguments every run-directory diagnostic takes: ``--run-dir``, ``--pairs``,
+    ``--samples``, ``--seed`` and ``--json`` (where the result goes)."""
+    import argparse
+    from pathlib import Path
+
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--run-dir", required=True)
+    ap.add_argument("--pairs", type=int, default=pairs)
+    ap.add_argument("--samples", type=int, default=samples)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None, help="also write the result here")
+    return ap

@@ -25,11 +25,11 @@ margin, until the car leaves the arena, as the label; the others: the critic's).
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import run_dir_parser
 
 
 SOURCES = ("sim", "critic", "critic+ae", "model")
@@ -37,13 +37,8 @@ SOURCES = ("sim", "critic", "critic+ae", "model")
 
 @torch.no_grad()
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--run-dir", required=True)
-    ap.add_argument("--pairs", type=int, default=500)
-    ap.add_argument("--samples", type=int, default=10)
-    ap.add_argument("--seed", type=int, default=0)
+    ap = run_dir_parser(pairs=500, samples=10)
     ap.add_argument("--sources", default=",".join(SOURCES), help="comma-separated subset of " + ",".join(SOURCES))
-    ap.add_argument("--json", type=Path, default=None, help="also write the table here")
     args = ap.parse_args()
     import json
     import time

@@ -23,23 +23,18 @@ inside the arena).
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import run_dir_parser
 
 
 @torch.no_grad()
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--run-dir", required=True)
-    ap.add_argument("--pairs", type=int, default=100)
-    ap.add_argument("--samples", type=int, default=16)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", type=Path, default=None)
+    ap = run_dir_parser(pairs=100, samples=16)
     args = ap.parse_args()
     import pandas as pd
 

@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from replay import pipeline_loop_first_step
 from scipy import stats
 
 from pipeline.lerobot_train import StaticWeighter, WeightedEpisodeSampler, check_lerobot_version, weighted_sampler_state
@@ -162,14 +163,11 @@ def test_first_step_weighted_loss_equals_the_finetune_trainers(smoke_run, tmp_pa
     stream in both), the same weights, the same loss. The flow noise is the one lerobot's forward
     drew (its RNG state replayed); what differs is where each loop normalises: lerobot
     ``sum(w' l) / (sum(w') + 1e-6)`` with ``w'`` scaled to sum to B, ours ``sum(w l) / sum(w)``."""
-    from types import SimpleNamespace
 
     import lerobot.scripts.lerobot_train as lt
 
-    from pipeline.distributed import Dist
     from pipeline.lerobot_train import main
     from pipeline.policies import TinyFlowPolicy
-    from pipeline.training.finetune import Trainee, train
 
     demos = smoke_run / "simulate" / "demos"
     table = _weights_file(demos, tmp_path / "weights.parquet")
@@ -195,27 +193,11 @@ def test_first_step_weighted_loss_equals_the_finetune_trainers(smoke_run, tmp_pa
 
     policy = TinyFlowPolicy(copy.deepcopy(seen["config"]))
     policy.load_state_dict(seen["state"])
-    picked = {}
-
-    class Replay(Trainee):  # lerobot's preprocessed batch, lerobot's noise
-        def per_sample_loss(self, batch, noise, tau):
-            torch.set_rng_state(seen["rng"])
-            return super().per_sample_loss(batch, noise, tau)
-
-    def make_batch(rows):
-        picked["rows"] = rows.copy()
-        return seen["batch"]
-
-    trainee = Replay(policy, pre=lambda b: b, post=None, make_batch=make_batch)
     weight = table.sort_values("index")["weight"].to_numpy()  # one row per frame, row r = global index r
-    pc = SimpleNamespace(batch_size=8, grad_accumulation=1, lr=1e-4, steps=1, precision="fp32", name="tiny_flow",
-                         loss_normalization="weight_sum", checkpoint_every=10, keep_checkpoints=None)
-    wcfg = SimpleNamespace(sampling=True, loss=True, robust_weight=1.0)
-    out = train(trainee, weight, pc, wcfg, seed=1000, ckpt_root=None, dist=Dist(), device=torch.device("cpu"),
-                progress=False)  # seed 1000: lerobot-train's default --seed
-    ours = next(h["value"] for h in out["history"] if h["name"] == "weighted_loss")
-    assert picked["rows"].tolist() == seen["batch"]["index"].tolist()  # the same frames
-    assert len(set(weight[picked["rows"]])) >= 2, "a batch of one weight would not test the weighting"
+    # seed 1000: lerobot-train's default --seed
+    ours, rows = pipeline_loop_first_step(policy, seen["batch"], seen["rng"], weight, 8, 1000, "tiny_flow", 1e-4)
+    assert rows == seen["batch"]["index"].tolist()  # the same frames
+    assert len(set(weight[rows])) >= 2, "a batch of one weight would not test the weighting"
     print(f"first-step weighted loss: lerobot {seen['loss']:.9f}, finetune trainer {ours:.9f}, "
           f"relative difference {abs(seen['loss'] - ours) / ours:.2e}")
     # measured 1.3e-7: lerobot's epsilon, 1e-6 / (sum of weights = B = 8) = 1.25e-7, and float32 rounding

@@ -12,13 +12,13 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
 import pytest
 import torch
 from conftest import PIPELINE, kill_chain
+from replay import pipeline_loop_first_step
 from vla_assets import overrides, write_assets
 
 SMOKE = ["profile=smoke", "log.wandb=disabled", "policy.trainer=lerobot", "policy.num_workers=0"]
@@ -90,9 +90,7 @@ def test_first_step_weighted_loss_equals_the_pipeline_loops_and_the_checkpoint_i
     equals :func:`pipeline.training.finetune.train`'s; the checkpoints are lerobot-train's and
     ``stage=evaluate``'s loader reads the final policy."""
     from pipeline.cli import main
-    from pipeline.distributed import Dist
     from pipeline.evaluation import load_policy
-    from pipeline.training.finetune import Trainee, train
 
     d = tmp_path / "run"
     args = _copy(mixed, d)
@@ -120,27 +118,12 @@ def test_first_step_weighted_loss_equals_the_pipeline_loops_and_the_checkpoint_i
     assert tuple(a.shape) == (2, 8, 1) and torch.isfinite(a).all()
 
     first = seen[0]
-    picked = {}
-
-    class Replay(Trainee):  # lerobot's preprocessed batch, lerobot's noise
-        def per_sample_loss(self, batch, noise, tau):
-            torch.set_rng_state(first["rng"])
-            return super().per_sample_loss(batch, noise, tau)
-
-    def make_batch(rows):
-        picked["rows"] = rows.copy()
-        return first["batch"]
-
     weight = _frame_weights(d)
-    trainee = Replay(first["policy"], pre=lambda b: b, post=None, make_batch=make_batch)
-    pc = SimpleNamespace(batch_size=8, grad_accumulation=1, lr=1e-3, steps=1, precision="fp32", name="pi05",
-                         loss_normalization="weight_sum", checkpoint_every=10, keep_checkpoints=None)
-    out = train(trainee, weight, pc, SimpleNamespace(sampling=True, loss=True, robust_weight=1.0), seed=m["seed"],
-                ckpt_root=None, dist=Dist(), device=torch.device("cpu"), progress=False)
-    ours = next(h["value"] for h in out["history"] if h["name"] == "weighted_loss")
-    assert picked["rows"].tolist() == first["index"]  # the same frames from the one seeded stream
-    assert len(set(weight[picked["rows"]])) == 2, "a batch of one weight would not test the weighting"
-    w = weight[picked["rows"]]
+    ours, rows = pipeline_loop_first_step(first["policy"], first["batch"], first["rng"], weight, 8, m["seed"],
+                                          "pi05", 1e-3)
+    assert rows == first["index"]  # the same frames from the one seeded stream
+    w = weight[rows]
+    assert len(set(w)) == 2, "a batch of one weight would not test the weighting"
     assert ours == pytest.approx(float((first["per"].double().numpy() * w).sum() / w.sum()), rel=1e-6)
     print(f"first-step weighted loss: lerobot-train {first['loss']:.9f}, pipeline loop {ours:.9f}, "
           f"relative difference {abs(first['loss'] - ours) / ours:.2e}")

@@ -45,6 +45,7 @@ def test_interleaved_times_every_function_the_same_number_of_times():
     assert set(t) == {"a", "b"} and calls == {"a": 4, "b": 4}  # one warm-up round + 3
 
 
+@pytest.mark.slow
 def test_run_prints_one_json_line_per_benchmark(tmp_path):
     out = tmp_path / "r.jsonl"
     proc = subprocess.run([sys.executable, str(REPO / "bench" / "run.py"), "--quick", "--only", "steer_batching",
@@ -63,6 +64,7 @@ def test_run_prints_one_json_line_per_benchmark(tmp_path):
 
 
 @pytest.mark.real_backend
+@pytest.mark.slow
 def test_gpu_ctrl_world_script_runs_at_the_tiny_size(tmp_path):
     """The GPU check (``bench/gpu_ctrl_world.py``) runs end to end on the CPU at the tiny size:
     one window's generation, one steering iteration with the Qwen-VL critic, one fine-tuning step."""
@@ -80,6 +82,7 @@ def test_gpu_ctrl_world_script_runs_at_the_tiny_size(tmp_path):
     assert lines[2]["seconds"] > 0 and lines[2]["batch_per_process"] == 2 and lines[2]["trainable_parameters"] > 0
 
 
+@pytest.mark.slow
 def test_world_model_diagnostics_write_their_json_on_a_trained_run(smoke_trained, tmp_path, monkeypatch):
     """bench/wm_metrics.py and bench/imagination_diagnostic.py on the smoke run: the instrument
     reads the simulator's own frames to under a millimetre, and the per-window table covers

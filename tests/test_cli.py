@@ -107,6 +107,7 @@ def test_rerun_reuses_without_rewriting(smoke_run):
     assert _mtimes(smoke_run / "simulate") == before
 
 
+@pytest.mark.slow
 def test_changed_config_and_force_rerun(smoke_run, tmp_path, capsys):
     import shutil
 
@@ -135,6 +136,7 @@ def test_changed_config_and_force_rerun(smoke_run, tmp_path, capsys):
     assert "[ingest] running" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_whole_dag_runs_every_stage_and_ends_with_the_report(tmp_path):
     proc = run_cli("run", "profile=smoke", f"run_dir={tmp_path / 'r'}", check=True)
     assert (tmp_path / "r" / "simulate" / "manifest.json").is_file()
@@ -154,6 +156,7 @@ def test_whole_dag_runs_every_stage_and_ends_with_the_report(tmp_path):
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_killed_stage_leaves_nothing_that_looks_complete(tmp_path):
     run_dir = tmp_path / "r"
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -175,6 +178,7 @@ def test_killed_stage_leaves_nothing_that_looks_complete(tmp_path):
     assert not list(run_dir.glob(".simulate.tmp-*")), "leftovers are cleaned on the rerun"
 
 
+@pytest.mark.slow
 def test_damaged_output_is_not_reused(smoke_run, tmp_path):
     import shutil
 

@@ -42,6 +42,7 @@ def test_noise_shape_views_and_the_real_size_dimension(model):
         assert model.decode(z).shape == video.shape
 
 
+@pytest.mark.slow
 def test_generation_is_deterministic_given_the_noise_and_the_gradient_reaches_it(model):
     g = torch.Generator().manual_seed(1)
     z0 = model.encode(torch.rand(2, 3, 1, 3, model.spec.height, model.spec.width, generator=g))[:, 0]
@@ -124,6 +125,7 @@ def test_the_steering_gradient_reaches_the_noise_through_ctrl_world_and_qwen_vl(
         assert torch.isfinite(grad).all() and float(grad[:, 1:].abs().sum()) > 0
 
 
+@pytest.mark.slow
 def test_stage_label_with_ctrl_world_and_qwen_vl(tiny_cw, tmp_path):
     """``pipeline run stage=label world_model=ctrl_world critic=qwen_vl`` end to end on a tiny
     three-camera DROID-style LeRobot dataset (15 -> 5 fps), tiny local checkpoints of both."""

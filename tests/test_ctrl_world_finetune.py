@@ -108,6 +108,7 @@ def test_latent_cache_is_reused_and_rebuilt_when_a_frame_changes(assets, tmp_pat
 
 
 @pytest.mark.parametrize("mode", ["full", "lora"])
+@pytest.mark.slow
 def test_finetune_lowers_the_loss_and_resumes_from_the_saved_step(assets, tmp_path, mode):
     from pipeline.distributed import Dist
     from pipeline.world_models.train_ctrl_world import (all_windows, cached_latents, draws, finetune, heldout_loss,
@@ -165,6 +166,7 @@ def _args(assets, run_dir, cache, *extra, wandb="disabled"):
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_two_processes_follow_the_one_process_loss_curve(assets, tmp_path):
     """``accelerate launch --num_processes 2`` with the same global batch: the same loss curve
     and weights as one process (float summation order aside); the second run reuses the latents."""

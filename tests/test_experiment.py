@@ -111,6 +111,7 @@ def test_every_row_meets_the_same_episodes(experiment):
             assert (ep["success"] == (ep["outcome"] == "success")).all()
 
 
+@pytest.mark.slow
 def test_summary_pools_seeds_and_the_report_renders(experiment):
     run_dir, proc = experiment
     rep = run_dir / "report"
@@ -152,6 +153,7 @@ def test_jobs_are_wandb_runs_of_one_group(experiment):
             assert b"policy_improvement" in data and f"{row}/seed1".encode() in data
 
 
+@pytest.mark.slow
 def test_rerunning_the_experiment_reuses_every_job(experiment):
     run_dir, _ = experiment
     proc = run_cli("run", "experiment=policy_improvement", f"run_dir={run_dir}", *SMOKE, "experiment.seeds=[0,1]",
@@ -160,6 +162,7 @@ def test_rerunning_the_experiment_reuses_every_job(experiment):
     assert "[report] running" in proc.stdout
 
 
+@pytest.mark.slow
 def test_sweep_through_hydras_launcher_runs_the_same_jobs(experiment):
     """``pipeline sweep`` (hydra's basic launcher here; SLURM on a cluster) runs each (row, seed)
     job through the same job function: on the finished experiment every job reuses its stages."""
@@ -187,6 +190,7 @@ def test_sweep_through_hydras_launcher_runs_the_same_jobs(experiment):
     (["experiment=policy_improvement", "experiment.seeds=[]"], ["experiment.seeds is empty"]),
     (["weighting.labels=ground_truth"], ["weighting.labels", "oracle"]),
 ])
+@pytest.mark.slow
 def test_bad_experiment_input_exits_2_with_one_line(tmp_path, args, words):
     proc = run_cli("run", f"run_dir={tmp_path / 'r'}", "profile=smoke", *args)
     assert proc.returncode == 2, proc.stderr
@@ -195,6 +199,7 @@ def test_bad_experiment_input_exits_2_with_one_line(tmp_path, args, words):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow
 def test_detection_experiment_reports_tpr_tnr_and_typicality(smoke_trained, tmp_path):
     run_dir = tmp_path / "det"
     shutil.copytree(smoke_trained[0], run_dir)  # the trained smoke run: detect and report run on it

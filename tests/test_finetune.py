@@ -28,6 +28,7 @@ def _weights(run_dir):
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_checkpoints_in_lerobot_layout_and_resume_true_continues(labelled, tmp_path):
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class
@@ -95,6 +96,7 @@ def _initial_weights(run_dir, args):
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_two_processes_give_the_one_process_run(labelled, tmp_path):
     one, two = _copy(labelled, tmp_path / "one"), _copy(labelled, tmp_path / "two")
     args = ["policy.steps=12", "policy.batch_size=16", "policy.checkpoint_every=6"]

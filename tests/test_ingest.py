@@ -17,6 +17,7 @@ def ingest_args(root, card, run_dir, *extra):
             f"run_dir={run_dir}", *extra)
 
 
+@pytest.mark.slow
 def test_ingest_foreign_dataset_writes_manifest(foreign_dataset, foreign_card, tmp_path):
     before = tree_checksum(foreign_dataset)
     run_dir = tmp_path / "run"
@@ -138,6 +139,7 @@ CASES = {
 
 @pytest.mark.reliability
 @pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.slow
 def test_bad_input_exits_2_with_one_line(name, foreign_dataset, tmp_path):
     make, words = CASES[name]
     root, card_text = make(foreign_dataset, tmp_path)
@@ -156,6 +158,7 @@ def test_bad_input_exits_2_with_one_line(name, foreign_dataset, tmp_path):
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_nan_in_actions(tmp_path):
     root = write_foreign_dataset(tmp_path / "nan_ds", nan_at=(1, 3))
     card = _card(tmp_path, FOREIGN_CARD)
@@ -164,6 +167,7 @@ def test_nan_in_actions(tmp_path):
     assert "NaN/inf" in proc.stderr and "episodes [1]" in proc.stderr and "Traceback" not in proc.stderr
 
 
+@pytest.mark.slow
 def test_episode_shorter_than_window(tmp_path):
     root = write_foreign_dataset(tmp_path / "short_ds", lengths=(12, 4, 12))
     card = _card(tmp_path, FOREIGN_CARD)
@@ -174,6 +178,7 @@ def test_episode_shorter_than_window(tmp_path):
     assert ok.returncode == 0, ok.stderr
 
 
+@pytest.mark.slow
 def test_ingest_of_simulated_demos(smoke_run):
     proc = run_cli("run", "stage=ingest", "profile=smoke", f"run_dir={smoke_run}", check=True)
     assert "[simulate] reused" in proc.stdout

@@ -25,6 +25,7 @@ def test_booleans_are_read_in_any_case(tmp_path):
     assert read_overrides(f) == {0: True, 1: False, 2: True, 3: False, 4: True}
 
 
+@pytest.mark.slow
 def test_overrides_set_the_verdicts_the_source_and_the_weights(labelled, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(labelled[0], run_dir)
@@ -81,6 +82,7 @@ def test_an_unknown_episode_exits_2_with_one_line_and_writes_nothing(labelled, t
     ("episode_index,risky\nzero,true\n", ["episode_index must be an integer"]),
     (None, ["no such file"]),
 ])
+@pytest.mark.slow
 def test_a_bad_file_exits_2_with_one_line_before_any_stage_runs(tmp_path, text, words):
     f = tmp_path / "review.csv"
     if text is not None:

@@ -82,6 +82,7 @@ def test_episode_weighter_is_a_lerobot_sample_weighter(labelled):
     ("weighting.robust_weight=nan", "must be a finite number"),
     ("weighting.risky_weight=abc", "invalid config"),
 ])
+@pytest.mark.slow
 def test_invalid_weights_exit_2_with_one_line(labelled, override, words):
     run_dir, _ = labelled
     proc = run_cli("run", "stage=label", f"run_dir={run_dir}", override, *SMOKE)
@@ -108,6 +109,7 @@ def test_all_zero_weights_exit_2_and_write_nothing(labelled, tmp_path):
     assert tree_checksum(run_dir / "simulate" / "demos") == src  # the source dataset is untouched
 
 
+@pytest.mark.slow
 def test_finetune_checkpoint_loads_with_lerobot_in_a_fresh_process(labelled):
     import subprocess
     import sys
@@ -136,6 +138,7 @@ print("ok", cfg.chunk_size, cfg.n_action_steps)
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_finetune_killed_five_times_ends_with_the_uninterrupted_weights(labelled, tmp_path):
     import shutil
 
@@ -174,6 +177,7 @@ def test_finetune_killed_five_times_ends_with_the_uninterrupted_weights(labelled
     pd.testing.assert_frame_equal(la, lb)
 
 
+@pytest.mark.slow
 def test_gradient_accumulation_gives_the_full_batch_step_and_bf16_trains(labelled, tmp_path):
     """In-process, with the stage's own builder and loop (pipeline/policies/trainees.py, train())."""
     from pipeline.compose import compose
@@ -214,6 +218,7 @@ def test_gradient_accumulation_gives_the_full_batch_step_and_bf16_trains(labelle
         compose([*SMOKE, "policy.precision=fp16"])
 
 
+@pytest.mark.slow
 def test_labels_table_goes_to_wandb(labelled, tmp_path):
     import shutil
 

@@ -37,8 +37,12 @@ def _run(args: list[str], cwd: Path, timeout: int = 600) -> subprocess.Completed
 def test_plugins_are_installed_distributions_that_lerobot_imports(tmp_path):
     names = {d.metadata["Name"] for d in importlib.metadata.distributions()}
     assert set(PLUGINS) <= names, "reinstall with `pip install -e .` (the plugins are its path dependencies)"
-    requires = " ".join(importlib.metadata.requires("pipeline-stressdream"))
-    assert "lerobot-policy-tiny-flow @ file:" in requires and "lerobot-env-naughty-dubins @ file:" in requires
+    from packaging.requirements import Requirement
+
+    # path dependencies (``name @ file://...``; tools write the separator with or without spaces)
+    urls = {(r := Requirement(line)).name: r.url for line in importlib.metadata.requires("pipeline-stressdream")}
+    for dist in ("lerobot-policy-tiny-flow", "lerobot-env-naughty-dubins"):
+        assert (urls.get(dist) or "").startswith("file:"), f"{dist} is not a path dependency: {urls.get(dist)}"
     code = """
 import sys
 from lerobot.configs.policies import PreTrainedConfig
@@ -76,6 +80,7 @@ def _random_tiny_flow(seed: int = 0):
     return policy, pre, post
 
 
+@pytest.mark.slow
 def test_lerobot_rollout_in_the_env_plugin_replays_stage_evaluates_episodes():
     """``--env.replay_seed/replay_episodes --seed=0``: lerobot's own rollout loop meets exactly the
     episodes of ``stage=evaluate`` (start states and flips): with the policy's noise fixed, every
@@ -171,6 +176,7 @@ print(cfg.type, type(policy).__module__, tuple(a.shape), bool(torch.isfinite(a).
     assert "unregistered:" in out and "tiny_flow pipeline.policies.tiny_flow.modeling_tiny_flow (2, 1) True" in out, out
 
 
+@pytest.mark.slow
 def test_lerobot_train_trains_tiny_flow_on_the_simulated_demos_and_evaluates_in_the_env(smoke_run, tmp_path):
     out = tmp_path / "train"
     _run([str(BIN / "lerobot-train"), "--policy.type=tiny_flow", f"--dataset.root={smoke_run / 'simulate' / 'demos'}",

@@ -129,6 +129,7 @@ def _args(demos: Path, weights: Path, out: Path, steps: int) -> list[str]:
             "--sample_weighting.type=static", f"--sample_weighting.weights_path={weights}"]
 
 
+@pytest.mark.slow
 def test_console_script_trains_tiny_flow_with_the_weights_and_writes_lerobots_checkpoint(smoke_run, tmp_path):
     demos = smoke_run / "simulate" / "demos"
     _weights_file(demos, tmp_path / "weights.parquet")
@@ -157,6 +158,7 @@ def test_console_script_trains_tiny_flow_with_the_weights_and_writes_lerobots_ch
         main(_args(demos, tmp_path / "none.parquet", tmp_path / "t2", 2))  # one line, before any training
 
 
+@pytest.mark.slow
 def test_first_step_weighted_loss_equals_the_finetune_trainers(smoke_run, tmp_path, monkeypatch):
     """lerobot's ``update_policy`` (in-process ``pipeline-lerobot-train``) and ``stage=finetune``'s
     loop (:func:`pipeline.training.finetune.train`) on step 1: the same frames (one seeded weighted

@@ -83,6 +83,7 @@ def _frame_weights(run_dir: Path) -> np.ndarray:
     return table["weight"].to_numpy()
 
 
+@pytest.mark.slow
 def test_first_step_weighted_loss_equals_the_pipeline_loops_and_the_checkpoint_is_lerobots(
         mixed, assets, tmp_path, monkeypatch):
     """pi05 through lerobot-train: on the batch lerobot drew (the same frames as our loop's one
@@ -131,6 +132,7 @@ def test_first_step_weighted_loss_equals_the_pipeline_loops_and_the_checkpoint_i
     assert ours == pytest.approx(first["loss"], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_with_sampling_off_the_weights_move_the_loss_and_nothing_else(mixed, assets, tmp_path, monkeypatch):
     """weighting.sampling=false: lerobot's own shuffled sampler draws the same frames with the
     loss weights on or off, the per-sample losses of step 1 are the same, and only the loss
@@ -160,6 +162,7 @@ def test_with_sampling_off_the_weights_move_the_loss_and_nothing_else(mixed, ass
 
 
 @pytest.mark.parametrize("policy_type", ["pi0", "smolvla"])
+@pytest.mark.slow
 def test_pi0_and_smolvla_train_through_lerobot_and_reload(labelled, assets, tmp_path, policy_type):
     from pipeline.cli import main
     from pipeline.evaluation import load_policy

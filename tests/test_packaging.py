@@ -7,9 +7,12 @@ import subprocess
 import sys
 import zipfile
 
+import pytest
+
 from conftest import REPO
 
 
+@pytest.mark.slow
 def test_wheel_ships_configs_and_cards_and_runs_from_them(tmp_path):
     wheel_dir = tmp_path / "wheel"
     subprocess.run(

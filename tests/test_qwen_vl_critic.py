@@ -104,6 +104,7 @@ def test_answer_words_must_be_single_tokens(tmp_path, qwen_folder):
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_stage_train_critic_qwen_vl(qwen_folder, tmp_path):
     """``critic=qwen_vl`` through the stage: bad inputs exit 2 with one line and leave nothing a
     rerun misreads; then the card's question and polarity are recorded in the same run directory

@@ -125,6 +125,7 @@ def test_more_processes_than_episodes_is_refused_before_any_work(tmp_path):
     assert not called and not (tmp_path / "chunks").exists()
 
 
+@pytest.mark.slow
 def test_a_gpu_requested_where_there_is_none_exits_2(tmp_path):
     from conftest import run_cli
 

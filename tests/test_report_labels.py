@@ -102,6 +102,7 @@ def _browse(exe, url: str, tmp_path, *args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_the_page_sorts_and_filters_in_headless_chromium(reported, tmp_path):
     exe = _chromium()
     run_dir, labels, low = reported

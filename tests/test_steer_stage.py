@@ -79,6 +79,7 @@ def test_steer_writes_one_row_per_episode_with_videos_and_plot(steered):
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_label_killed_five_times_through_steer_ends_with_the_uninterrupted_labels(trained_run, steered,
                                                                                  reference_labels, tmp_path):
     """SIGKILL `stage=label` (which runs steer first) while it loads, after each of steer's
@@ -113,6 +114,7 @@ def test_label_killed_five_times_through_steer_ends_with_the_uninterrupted_label
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_two_processes_split_the_episodes_and_merge(trained_run, steered, reference_labels, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(trained_run, run_dir)
@@ -140,6 +142,7 @@ def test_two_processes_split_the_episodes_and_merge(trained_run, steered, refere
                                   pd.read_parquet(reference_labels / "label" / "weights.parquet"))
 
 
+@pytest.mark.slow
 def test_detect_reports_every_method_against_the_monte_carlo_labels(trained_run, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(trained_run, run_dir)

@@ -64,6 +64,7 @@ def test_nominal_is_the_imagination_of_the_episode_seed():
 
 @pytest.mark.parametrize("windows", ["sequential", "joint"])
 @pytest.mark.parametrize("gradient", ["exact", "approx"])
+@pytest.mark.slow
 def test_stressdream_raises_the_score_and_keeps_the_best_iteration(windows, gradient):
     res, _ = _steer("stressdream", windows=windows, gradient=gradient, beta=10.0)
     assert res.scores.shape == (3, 10)

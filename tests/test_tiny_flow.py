@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
 import torch
 
 import pipeline.policies as policies
@@ -44,6 +45,7 @@ def test_per_sample_loss_and_padding():
     torch.testing.assert_close(p(b2, reduction="none", noise=n, time=t)[0], err[:, :10].mean(dim=(1, 2)))
 
 
+@pytest.mark.slow
 def test_it_learns_a_state_conditioned_chunk():
     torch.manual_seed(0)
     p = policies.TinyFlowPolicy(_config(width=128, blocks=2))
@@ -60,6 +62,7 @@ def test_it_learns_a_state_conditioned_chunk():
     assert float(err) < 0.25 * float(b["action"].abs().mean()), float(err)
 
 
+@pytest.mark.slow
 def test_checkpoint_loads_with_lerobots_own_loaders_in_a_fresh_process(tmp_path):
     torch.manual_seed(0)
     p = policies.TinyFlowPolicy(_config()).eval()

@@ -91,6 +91,7 @@ def test_trained_stages_are_reused(smoke_trained):
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_same_seed_same_model_and_a_killed_run_resumes_to_it(smoke_run, tmp_path):
     """SIGKILL mid-training, rerun: it resumes from the checkpoint and ends with the same weights
     (and so the same generations) as an uninterrupted run with the same seed."""
@@ -133,6 +134,7 @@ def test_same_seed_same_model_and_a_killed_run_resumes_to_it(smoke_run, tmp_path
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_train_world_model_refuses_unloadable_ctrl_world_and_bad_sizes(smoke_run, tmp_path):
     run_dir = tmp_path / "r"
     shutil.copytree(smoke_run, run_dir)

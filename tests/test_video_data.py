@@ -38,6 +38,7 @@ def test_video_frames_are_lerobots_decoding_of_the_recorded_frames(video_dataset
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_a_truncated_video_file_is_refused_at_ingest(video_dataset, foreign_card, tmp_path):
     import shutil
 

@@ -29,6 +29,7 @@ def _run(labelled, d, *args, check=True):
 
 
 @pytest.mark.parametrize("policy_type", ["pi05", "smolvla"])
+@pytest.mark.slow
 def test_vla_finetunes_with_the_weights_and_reloads(labelled, assets, tmp_path, policy_type):
     d = tmp_path / "run"
     proc = _run(labelled, d, *overrides(policy_type, assets))
@@ -58,6 +59,7 @@ def test_vla_finetunes_with_the_weights_and_reloads(labelled, assets, tmp_path, 
 
 
 
+@pytest.mark.slow
 def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp_path):
     """In-process, with the stage's own builder and loop: different weights train a different
     pi05, weights scaled by a constant do not (weight-sum normalisation), pi0 trains and
@@ -117,6 +119,7 @@ def test_weights_reach_the_vla_loss_and_a_pretrained_start(labelled, assets, tmp
     assert all(torch.equal(state[k], s_ones[k]) for k in s_ones)
 
 
+@pytest.mark.slow
 def test_loss_weights_reach_the_vla_loss_with_sampling_off(labelled, assets, tmp_path):
     """weighting.sampling=false: every run draws the same frames and flow noise, so only the
     loss weights can change pi05's first step. Uniform weights give the unweighted gradient
@@ -188,6 +191,7 @@ def test_loss_weights_reach_the_vla_loss_with_sampling_off(labelled, assets, tmp
 
 
 @pytest.mark.reliability
+@pytest.mark.slow
 def test_bad_vla_settings_exit_2_with_one_line(labelled, assets, tmp_path):
     proc = _run(labelled, tmp_path / "run", *overrides("pi0", assets), "+policy.lerobot.nonsense=1", check=False)
     assert proc.returncode == 2, proc.stderr[-1500:]

@@ -146,6 +146,7 @@ def test_episode_windows_and_autoregressive_imagination():
     assert n.grad.abs().sum() > 0
 
 
+@pytest.mark.slow
 def test_checkpoint_reloads_in_a_fresh_process_with_the_same_outputs(tmp_path):
     m = _model("unet")
     path = tmp_path / "model.pt"

@@ -81,6 +81,7 @@ def test_score_backward_and_polarity(xclip_folder):
         XClipCritic.from_pretrained(str(xclip_folder), POS, [])
 
 
+@pytest.mark.slow
 def test_stage_steer_with_critic_xclip(xclip_folder, labelled, tmp_path):
     """``critic=xclip`` through the stages: train_critic records the model (nothing to train),
     steer scores every imagination with it."""

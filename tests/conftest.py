@@ -141,11 +141,15 @@ def smoke_trained(smoke_run, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def labelled(tmp_path_factory):
-    """``pipeline run stage=label profile=smoke`` from an empty run directory (runs everything
-    upstream): ``(run_dir, completed process)``. Tests copy it before changing anything."""
+def labelled(smoke_trained, tmp_path_factory):
+    """``pipeline run stage=label profile=smoke`` on a copy of ``smoke_trained`` (it reuses the
+    trained world model and critic, ingests and steers): ``(run_dir, completed process)``. Tests
+    copy it before changing anything. (The whole DAG from an empty run directory:
+    ``tests/test_cli.py::test_whole_dag_runs_every_stage_and_ends_with_the_report``.)"""
     run_dir = tmp_path_factory.mktemp("label") / "run"
+    shutil.copytree(smoke_trained[0], run_dir)
     proc = run_cli("run", "stage=label", f"run_dir={run_dir}", "profile=smoke", "log.wandb=disabled", check=True)
+    assert "[train_world_model] reused" in proc.stdout and "[train_critic] reused" in proc.stdout
     return run_dir, proc
 
 

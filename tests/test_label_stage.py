@@ -15,7 +15,7 @@ from pipeline.weighting import EpisodeWeighter, load_weights
 SMOKE = ["profile=smoke", "log.wandb=disabled"]
 
 
-def test_label_from_an_empty_run_dir_is_consistent_with_steer(labelled):
+def test_labels_and_weights_are_consistent_with_steer(labelled):
     run_dir, proc = labelled
     labels = pd.read_parquet(run_dir / "label" / "labels.parquet")
     weights = pd.read_parquet(run_dir / "label" / "weights.parquet")

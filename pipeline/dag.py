@@ -40,6 +40,9 @@ class StageSpec:
         external: folders outside the run directory it reads (fingerprinted).
         issue: where an unbuilt stage is planned.
         always: rerun on every request (cheap stages that read whatever the run holds: report).
+        distributed: whether it runs on every process of a multi-process run and splits its
+            work (a bool, or a function of the config); otherwise rank 0 runs it while the other
+            ranks wait.
     """
 
     name: str
@@ -50,6 +53,7 @@ class StageSpec:
     external: Callable[[Any], dict[str, str]] = lambda cfg: {}
     issue: str = ""
     always: bool = False
+    distributed: bool | Callable[[Any], bool] = False
 
     @property
     def built(self) -> bool:
@@ -81,6 +85,11 @@ def _wm_upstream(cfg) -> list[str]:
     return ["ingest"] if cfg.world_model.name == "ctrl_world" else ["simulate"]
 
 
+def _wm_distributed(cfg) -> bool:
+    """Ctrl-World fine-tuning runs on every process (``accelerate launch``); the embedded model on rank 0."""
+    return cfg.world_model.name == "ctrl_world" and cfg.world_model.finetune.steps > 0
+
+
 def _always(*names: str) -> Callable[[Any], list[str]]:
     return lambda cfg: list(names)
 
@@ -94,16 +103,16 @@ STAGES: dict[str, StageSpec] = {
                   "ingest", lambda cfg: ["simulate"] if is_simulated_dataset(cfg) else [],
                   ("dataset", "world_model.window"), _dataset_external),
         StageSpec("train_world_model", "train (or fine-tune) the action-conditioned video world model",
-                  "train_world_model", _wm_upstream, ("sim", "world_model", "seed")),
+                  "train_world_model", _wm_upstream, ("sim", "world_model", "seed"), distributed=_wm_distributed),
         StageSpec("train_critic", "train the failure critic (embedded safety-margin head) or prepare a pretrained one",
                   "train_critic", _critic_upstream, ("sim", "critic", "seed")),
         StageSpec("steer", "steer each demo's imagination toward failure by optimising the initial noise",
                   "steer", _always("ingest", "train_world_model", "train_critic"),
-                  ("world_model", "critic", "steering", "seed")),
+                  ("world_model", "critic", "steering", "seed"), distributed=True),
         StageSpec("label", "label demos robust (1.0) / risky (0.1) from steered imaginations; write weights",
                   "label", _always("ingest", "steer"), ("dataset", "weighting"), _label_external),
         StageSpec("finetune", "fine-tune the flow-matching policy with the weights in loss and sampling",
-                  "finetune", _always("ingest", "label"), ("policy", "weighting", "seed")),
+                  "finetune", _always("ingest", "label"), ("policy", "weighting", "seed"), distributed=True),
         StageSpec("evaluate", "closed-loop rollouts of the fine-tuned policy in the true dynamics",
                   "evaluate", _always("finetune"), ("sim", "evaluate", "dataset")),
         StageSpec("report", "report.md, report.html and summary.json of the run or experiment",
@@ -111,7 +120,7 @@ STAGES: dict[str, StageSpec] = {
                   always=True),
         StageSpec("detect", "the paper's failure-detection experiment (TPR/TNR on detection_eval)",
                   "detect", _always("simulate", "train_world_model", "train_critic"),
-                  ("world_model", "critic", "steering", "detect", "seed")),
+                  ("world_model", "critic", "steering", "detect", "seed"), distributed=True),
     ]
 }
 
@@ -271,7 +280,7 @@ class Runner:
                     return m
 
         module = importlib.import_module(f"stages.{spec.module}")
-        flag = getattr(module, "DISTRIBUTED", False)  # a bool, or a function of the config
+        flag = spec.distributed  # a bool, or a function of the config
         distributed = bool(flag(self.cfg) if callable(flag) else flag) and self.dist.enabled
         if not self.dist.is_main and not distributed:  # rank 0 runs it; wait for its manifest
             self.dist.barrier()

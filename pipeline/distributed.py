@@ -4,7 +4,7 @@
 ``MASTER_PORT``; :func:`from_env` joins the process group over gloo (CPU-only
 collectives: the processes only exchange small objects and wait for each other, so this
 works the same with or without GPUs). Rank 0 owns the run directory (lock, manifests,
-commits); stages that declare ``DISTRIBUTED = True`` run on every rank and split their
+commits); stages registered with ``distributed=True`` (``pipeline.dag.STAGES``) run on every rank and split their
 work, the others run on rank 0 while the other ranks wait.
 """
 

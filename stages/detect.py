@@ -7,8 +7,6 @@ TPR / TNR against the Monte Carlo labels, the typicality table and detection by 
 
 from __future__ import annotations
 
-DISTRIBUTED = True
-
 
 def run(cfg, ctx) -> dict:
     import time

@@ -30,8 +30,6 @@ the stage completes).
 
 from __future__ import annotations
 
-DISTRIBUTED = True
-
 
 def run(cfg, ctx) -> dict:
     if getattr(cfg.policy, "trainer", "pipeline") == "lerobot":

@@ -13,8 +13,6 @@ N-th chunk; rank 0 merges.
 
 from __future__ import annotations
 
-DISTRIBUTED = True
-
 
 def run(cfg, ctx) -> dict:
     import dataclasses

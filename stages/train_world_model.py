@@ -34,7 +34,3 @@ def run(cfg, ctx) -> dict:
 
     return fit(cfg, ctx)
 
-
-def DISTRIBUTED(cfg) -> bool:  # noqa: N802 (the DAG's per-stage flag, here a function of the config)
-    """Ctrl-World fine-tuning runs on every process (``accelerate launch``); the embedded model on rank 0."""
-    return cfg.world_model.name == "ctrl_world" and cfg.world_model.finetune.steps > 0

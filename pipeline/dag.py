@@ -70,24 +70,33 @@ def _label_external(cfg) -> dict[str, str]:
 
 
 def _critic_upstream(cfg) -> list[str]:
-    """The embedded critic also learns from the world model's reconstructions (when asked to);
-    a pretrained critic needs nothing upstream."""
-    if cfg.critic.name in ("xclip", "qwen_vl"):
+    """A pretrained critic needs nothing upstream; a trained one the simulator's frames, and the
+    world model's reconstructions too when it learns from them and the world model makes them
+    (:data:`pipeline.critics.CRITICS`, :data:`pipeline.world_models.WORLD_MODELS`)."""
+    from pipeline.critics import CRITICS
+    from pipeline.world_models import WORLD_MODELS
+
+    critic = CRITICS.get(cfg.critic.name)
+    if critic.setting("pretrained", cfg, False):
         return []
-    uses_wm = (cfg.world_model.name == "tiny_latent_diffusion" and cfg.critic.name == "safety_margin"
-               and cfg.critic.train.reconstruction_fraction > 0)
+    uses_wm = (critic.setting("learns_from_reconstructions", cfg, False)
+               and WORLD_MODELS.get(cfg.world_model.name).setting("reconstructs", cfg, False))
     return ["simulate", "train_world_model"] if uses_wm else ["simulate"]
 
 
 def _wm_upstream(cfg) -> list[str]:
-    """The embedded model trains on the simulator's wm_train; Ctrl-World reads the ingested
-    dataset (its pose percentiles)."""
-    return ["ingest"] if cfg.world_model.name == "ctrl_world" else ["simulate"]
+    """What the world model's training reads: the embedded model the simulator's wm_train,
+    Ctrl-World the ingested dataset (its pose percentiles)."""
+    from pipeline.world_models import WORLD_MODELS
+
+    return list(WORLD_MODELS.get(cfg.world_model.name).setting("upstream", cfg, ()))
 
 
 def _wm_distributed(cfg) -> bool:
-    """Ctrl-World fine-tuning runs on every process (``accelerate launch``); the embedded model on rank 0."""
-    return cfg.world_model.name == "ctrl_world" and cfg.world_model.finetune.steps > 0
+    """Whether the world model's ``fit`` runs on every process (Ctrl-World fine-tuning)."""
+    from pipeline.world_models import WORLD_MODELS
+
+    return bool(WORLD_MODELS.get(cfg.world_model.name).setting("distributed", cfg, False))
 
 
 def _always(*names: str) -> Callable[[Any], list[str]]:

@@ -1,6 +1,7 @@
 """``stage=train_world_model``: train the embedded latent diffusion world model on ``wm_train``
 (:func:`pipeline.world_models.train_tiny.fit`), or prepare Ctrl-World from its release and
-fine-tune it on the dataset (:func:`pipeline.world_models.train_ctrl_world.prepare`).
+fine-tune it on the dataset (:func:`pipeline.world_models.train_ctrl_world.prepare`): the
+``fit`` hook of ``world_model=<name>`` in :data:`pipeline.world_models.WORLD_MODELS`.
 
 The embedded model reads ``<run_dir>/simulate/wm_train`` through lerobot, trains the VAE +
 state head and the EDM denoiser (resumable: checkpoints in ``<run_dir>/.train_world_model.resume/``),
@@ -21,16 +22,6 @@ from __future__ import annotations
 
 
 def run(cfg, ctx) -> dict:
-    from pipeline.errors import UserError
+    from pipeline.world_models import WORLD_MODELS
 
-    wm = cfg.world_model
-    if wm.name == "ctrl_world":
-        from pipeline.world_models.train_ctrl_world import prepare
-
-        return prepare(cfg, ctx)
-    if wm.name != "tiny_latent_diffusion":
-        raise UserError(f"stage=train_world_model does not know world_model={wm.name}")
-    from pipeline.world_models.train_tiny import fit
-
-    return fit(cfg, ctx)
-
+    return WORLD_MODELS.get(cfg.world_model.name).load("fit")(cfg, ctx)

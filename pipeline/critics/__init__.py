@@ -11,25 +11,35 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline.training.checkpoint import read_checkpoint
 from pipeline.critics.base import Critic
+from pipeline.registry import Registry
+from pipeline.training.checkpoint import read_checkpoint
 
 CHECKPOINT = "critic.pt"
 
 
+#: critic=<name> -> the critic class (``from_checkpoint(ckpt)``), its checkpoint format and
+#: ``fit`` (stage=train_critic: train it, or check and record a pretrained one). meta:
+#: ``pretrained`` (nothing upstream to train on), ``learns_from_reconstructions`` (a function of
+#: the config: it also trains on the world model's reconstructions, which puts
+#: train_world_model upstream of train_critic)
+CRITICS = Registry("critic", "critic")
+CRITICS.register("safety_margin", "pipeline.critics.safety_margin:SafetyMarginCritic",
+                 format="pipeline.safety_margin_critic/1", hooks={"fit": "pipeline.critics.train_margin:fit"},
+                 learns_from_reconstructions=lambda cfg: cfg.critic.train.reconstruction_fraction > 0)
+CRITICS.register("xclip", "pipeline.critics.xclip:XClipCritic", format="pipeline.xclip_critic/1",
+                 hooks={"fit": "pipeline.critics.xclip:prepare"}, pretrained=True)
+CRITICS.register("qwen_vl", "pipeline.critics.qwen_vl:QwenVLCritic", format="pipeline.qwen_vl_critic/1",
+                 hooks={"fit": "pipeline.critics.qwen_vl:prepare"}, pretrained=True)
+
+
 def load_critic(path: Path | str) -> Critic:
     """Load a saved critic (a ``critic.pt`` file or the folder holding it)."""
-    from pipeline.critics import qwen_vl, safety_margin, xclip
-
     path, ckpt, fmt = read_checkpoint(path, CHECKPOINT)
-    if fmt == safety_margin.FORMAT:
-        return safety_margin.SafetyMarginCritic.from_checkpoint(ckpt)
-    if fmt == xclip.FORMAT:
-        return xclip.XClipCritic.from_pretrained(ckpt["model"], ckpt["positive"], ckpt["negatives"],
-                                                 scale=ckpt.get("scale", 1.0))
-    if fmt == qwen_vl.FORMAT:
-        return qwen_vl.QwenVLCritic.from_checkpoint(ckpt, dtype=ckpt.get("dtype", "auto"))
-    raise ValueError(f"{path} is not a critic checkpoint (format {fmt!r})")
+    entry = CRITICS.by_format(fmt)
+    if entry is None:
+        raise ValueError(f"{path} is not a critic checkpoint (format {fmt!r})")
+    return entry.load().from_checkpoint(ckpt)
 
 
-__all__ = ["Critic", "load_critic", "CHECKPOINT"]
+__all__ = ["CHECKPOINT", "CRITICS", "Critic", "load_critic"]

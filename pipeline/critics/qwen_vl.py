@@ -197,7 +197,9 @@ class QwenVLCritic(Critic):
                 "gradient_checkpointing": self.gradient_checkpointing}
 
     @classmethod
-    def from_checkpoint(cls, ckpt: dict, dtype: str = "auto") -> QwenVLCritic:
+    def from_checkpoint(cls, ckpt: dict, dtype: str | None = None) -> QwenVLCritic:
+        """The critic ``critic.pt`` records; ``dtype``: None, the recorded one (default ``auto``)."""
+        dtype = dtype or ckpt.get("dtype", "auto")
         return cls.from_pretrained(ckpt["model"], ckpt["prompt"], ckpt["failure_answer"], ckpt["views"], dtype=dtype,
                                    frames=ckpt["frames"], yes_token=ckpt["yes_token"], no_token=ckpt["no_token"],
                                    scale=ckpt["scale"], threshold=ckpt["threshold"],
@@ -265,7 +267,7 @@ class QwenVLCritic(Critic):
         return self.scale * sign * self.log_odds(video, prompt)
 
 
-def prepare(cfg, out) -> dict:
+def prepare(cfg, ctx) -> dict:
     """``stage=train_critic critic=qwen_vl``: load the model once (a bad path, a card without a question or an
     answer word that is not one token fails here, before any steering) and write ``critic.pt``
     = ``{"format": "pipeline.qwen_vl_critic/1", "model", "prompt", "failure_answer", "views", ...}``."""
@@ -276,7 +278,7 @@ def prepare(cfg, out) -> dict:
     from pipeline.rundir import atomic_write_json
     from pipeline.training.checkpoint import save_state
 
-    c = cfg.critic
+    c, out = cfg.critic, ctx.out
     card = load_card(cfg.dataset.card)
     f = card.failure
     if not f.prompt:

@@ -46,6 +46,11 @@ class XClipCritic(Critic):
         self.register_buffer("std", torch.tensor(ip.image_std).view(1, 3, 1, 1), persistent=False)
 
     @classmethod
+    def from_checkpoint(cls, ckpt: dict) -> "XClipCritic":
+        """The critic ``critic.pt`` records (``stage=train_critic critic=xclip``: model and prompts)."""
+        return cls.from_pretrained(ckpt["model"], ckpt["positive"], ckpt["negatives"], scale=ckpt.get("scale", 1.0))
+
+    @classmethod
     def from_pretrained(cls, path: str, positive: str, negatives: list[str], **kw) -> "XClipCritic":
         from transformers import XCLIPModel, XCLIPProcessor
 
@@ -85,7 +90,7 @@ class XClipCritic(Critic):
         return self.scale * (sim[..., 0] - sim[..., 1:].mean(-1)).mean(1)
 
 
-def prepare(c, out) -> dict:
+def prepare(cfg, ctx) -> dict:
     """``stage=train_critic critic=xclip``: load the model once (a bad path fails here, before any steering) and
     write ``critic.pt`` = ``{"format": "pipeline.xclip_critic/1", "model", "positive", "negatives", "scale"}``."""
     from pipeline.critics import CHECKPOINT
@@ -94,6 +99,7 @@ def prepare(c, out) -> dict:
     from pipeline.rundir import atomic_write_json
     from pipeline.training.checkpoint import save_state
 
+    c, out = cfg.critic, ctx.out
     model = local_or_hub(c.model)
     try:
         critic = XClipCritic.from_pretrained(model, c.positive, list(c.negatives), scale=c.scale)

@@ -337,7 +337,7 @@ def fit(cfg, ctx) -> dict:
         table = load_weights(ctx.inputs["label"])
     except ValueError as e:
         raise UserError(f"{e}; rerun stage=label with force=true") from None
-    build = trainees.tiny_flow if pc.name == "flow_matching" else trainees.lerobot_vla
+    build = trainees.POLICIES.get(pc.name).load("trainee")
     try:
         trainee, index = build(pc, card, info["root"], seed, str(dev))
     except (ValueError, OSError) as e:

@@ -10,16 +10,24 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pipeline.registry import Registry
 from pipeline.training.checkpoint import read_checkpoint
 from pipeline.world_models.base import WindowContext, WorldModel, episode_windows, windows_needed
 
 CHECKPOINT = "model.pt"
 
 
-def _formats() -> dict:
-    from pipeline.world_models import ctrl_world, tiny
-
-    return {tiny.FORMAT: tiny.TinyLatentDiffusion, ctrl_world.FORMAT: ctrl_world.CtrlWorld}
+#: world_model=<name> -> the model class, its checkpoint format and ``fit`` (stage=train_world_model).
+#: meta: ``upstream`` (the stages its training reads), ``reconstructs`` (an embedded critic may
+#: learn from its reconstructions), ``distributed`` (fit runs on every process), ``weights_beside``
+#: (its weights are files named relative to model.pt)
+WORLD_MODELS = Registry("world model", "world_model")
+WORLD_MODELS.register("tiny_latent_diffusion", "pipeline.world_models.tiny:TinyLatentDiffusion",
+                      format="pipeline.tiny_latent_diffusion/1", hooks={"fit": "pipeline.world_models.train_tiny:fit"},
+                      upstream=("simulate",), reconstructs=True)
+WORLD_MODELS.register("ctrl_world", "pipeline.world_models.ctrl_world:CtrlWorld", format="pipeline.ctrl_world/1",
+                      hooks={"fit": "pipeline.world_models.train_ctrl_world:prepare"}, upstream=("ingest",),
+                      distributed=lambda cfg: cfg.world_model.finetune.steps > 0, weights_beside=True)
 
 
 def load_world_model(path: Path | str, expect: str | None = None) -> WorldModel:
@@ -29,15 +37,14 @@ def load_world_model(path: Path | str, expect: str | None = None) -> WorldModel:
     checkpoint or is one of another model than ``expect``.
     """
     path, ckpt, fmt = read_checkpoint(path, CHECKPOINT)
-    classes = _formats()
-    if fmt not in classes:
+    entry = WORLD_MODELS.by_format(fmt)
+    if entry is None:
         raise ValueError(f"{path} is not a world-model checkpoint (format {fmt!r})")
-    cls = classes[fmt]
-    if expect is not None and getattr(cls, "name", None) != expect:
-        raise ValueError(f"{path} holds a {cls.name} world model, not {expect}")
-    if fmt == "pipeline.ctrl_world/1":  # weights beside model.pt are named relative to it
+    if expect is not None and entry.name != expect:
+        raise ValueError(f"{path} holds a {entry.name} world model, not {expect}")
+    if entry.setting("weights_beside"):  # weights beside model.pt are named relative to it
         ckpt = {**ckpt, "folder": str(Path(path).parent)}
-    return cls.from_checkpoint(ckpt)
+    return entry.load().from_checkpoint(ckpt)
 
 
 __all__ = ["WindowContext", "WorldModel", "episode_windows", "windows_needed", "load_world_model", "CHECKPOINT"]

@@ -103,3 +103,27 @@ def test_world_model_diagnostics_write_their_json_on_a_trained_run(smoke_trained
     assert d["reader_error"] < 2e-3
     assert len(d["steps"]) == len(d["mean_gap"]) == len(d["spread_sim"]) >= 1
     assert all(s % d["window"] == 0 for s in d["steps"])
+
+
+def test_label_spread_finds_the_score_differences_and_the_flipped_verdicts(labelled, tmp_path, monkeypatch):
+    """bench/label_spread.py on the labelled smoke run and a copy whose steered scores moved by
+    a known amount: the largest difference, and a verdict pushed across the threshold."""
+    import shutil
+
+    import label_spread
+    import pandas as pd
+
+    a, b = labelled[0], tmp_path / "b"
+    shutil.copytree(a, b)
+    labels = pd.read_parquet(b / "label" / "labels.parquet")
+    first = int(labels["episode_index"].iloc[0])
+    labels["steered_score"] += 1e-3
+    labels.loc[0, "risky"] = not bool(labels.loc[0, "risky"])
+    labels.to_parquet(b / "label" / "labels.parquet")
+    monkeypatch.setattr(sys, "argv", ["label_spread.py", "--run-dirs", str(a), str(b), "--json", str(tmp_path / "s.json")])
+    label_spread.main()
+    s = json.loads((tmp_path / "s.json").read_text())
+    (pair,) = s["pairs"]
+    assert pair["steered_max_abs_diff"] == pytest.approx(1e-3) and pair["nominal_max_abs_diff"] == 0.0
+    assert pair["verdicts_differ"] == 1 and pair["flipped"][0]["episode_index"] == first
+    assert s["runs"][str(a)]["demos"] == len(labels)

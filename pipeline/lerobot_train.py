@@ -359,21 +359,19 @@ def restore_unit_dims(batch: dict, policy_config) -> dict:
     return batch
 
 
-def run_stage(cfg: PipelineTrainConfig, pc, resume_from: Path | None,
-              history_file: Path | None = None) -> list[tuple[int, str, float]]:
+def run_stage(cfg: PipelineTrainConfig, pc, resume_from: Path | None, history_file: Path | None = None) -> None:
     """``lerobot-train`` on ``cfg`` in this process (every rank of a distributed run calls it),
     continuing from the checkpoint folder ``resume_from`` when given (what ``--resume=true
     --config_path=<it>/pretrained_model/train_config.json`` does); pi0 / pi05's
-    ``policy.sizes`` and ``policy.tokenizer`` apply while it builds. Returns the ``(step, name,
-    value)`` history of ``loss`` (the mean over the processes), ``grad_norm`` and ``lr``, each
-    step also appended to ``history_file`` (JSON lines) when given, so a killed run keeps it."""
+    ``policy.sizes`` and ``policy.tokenizer`` apply while it builds. Each step appends its
+    ``(step, name, value)`` rows of ``loss`` (the mean over the processes), ``grad_norm`` and
+    ``lr`` to ``history_file`` (JSON lines) when given, so a killed run keeps them."""
     import json
 
     import lerobot.scripts.lerobot_train as lt
 
     from pipeline.policies.lerobot_vla import model_sizes, tokenizer_path
 
-    history: list[tuple[int, str, float]] = []
     original = lt.update_policy
 
     def update_policy(train_metrics, policy, batch, *args, **kwargs):
@@ -386,7 +384,6 @@ def run_stage(cfg: PipelineTrainConfig, pc, resume_from: Path | None,
         step = int(train_metrics.steps) + 1
         rows = [(step, "loss", float(loss)), (step, "grad_norm", float(out[0].grad_norm.val)),
                 (step, "lr", float(out[0].lr.val))]
-        history.extend(rows)
         if history_file is not None:
             with open(history_file, "a") as f:
                 f.writelines(json.dumps(r) + "\n" for r in rows)
@@ -404,7 +401,6 @@ def run_stage(cfg: PipelineTrainConfig, pc, resume_from: Path | None,
             lt.train.__wrapped__(cfg, _accelerator(pc.precision, cfg.policy.device))
     finally:
         sys.argv, lt.update_policy = saved, original
-    return history
 
 
 def main(argv: list[str] | None = None):

@@ -76,7 +76,7 @@ class Registry:
             raise ValueError(f"{self.kind} '{name}' is registered twice")
         fmt_owner = self.by_format(format) if format else None
         if fmt_owner is not None:
-            raise ValueError(f"{self.kind} '{name}': checkpoint format {format!r} is '{fmt_owner.name}''s")
+            raise ValueError(f"{self.kind} '{name}': checkpoint format {format!r} is already {fmt_owner.name}'s")
         item = Component(self.kind, name, target, format, dict(hooks or {}), meta)
         self._items[name] = item
         return item

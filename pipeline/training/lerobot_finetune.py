@@ -83,7 +83,7 @@ def fit(cfg, ctx) -> dict:
     resume_from = resume_source(ctx, ckpt_root) if cfg.resume else None
     if resume_from is not None:
         resume_from = ckpt_root / resume_from.name
-    elif _last(ckpt_root) is not None:  # a killed attempt of this config: continue from its last checkpoint
+    else:  # a killed attempt of this config: continue from its last checkpoint (None: start)
         resume_from = _last(ckpt_root)
     # rank 0 writes the run; the others get a scratch folder (lerobot refuses an existing one)
     out_dir = work if dist.is_main else ctx.resume_dir / f"lerobot-rank{dist.rank}"

@@ -130,4 +130,22 @@ def run_dir_parser(pairs: int, samples: int, description: str | None = None):
     ap.add_argument("--samples", type=int, default=samples)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None, help="also write the result here")
+    ap.add_argument("--model-set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="set a field of the loaded world model's spec, e.g. reproject_context=true (repeatable)")
     return ap
+
+
+def apply_model_set(model, assignments: list[str]) -> None:
+    """``--model-set FIELD=VALUE``: change a sampling-time field of a loaded model's spec."""
+    for item in assignments:
+        key, sep, raw = item.partition("=")
+        if not sep or not hasattr(model.spec, key):
+            raise SystemExit(f"--model-set {item!r}: expected FIELD=VALUE with FIELD one of the spec's fields")
+        cur = getattr(model.spec, key)
+        if isinstance(cur, bool):
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise SystemExit(f"--model-set {item!r}: {key} takes true or false")
+            val = raw.lower() in ("true", "1")
+        else:
+            val = type(cur)(raw)
+        setattr(model.spec, key, val)

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import run_dir_parser
+from common import apply_model_set, run_dir_parser
 
 
 SOURCES = ("sim", "critic", "critic+ae", "model")
@@ -57,6 +57,7 @@ def main() -> None:
     torch.manual_seed(args.seed)
     R = Path(args.run_dir)
     model = load_world_model(R / "train_world_model")
+    apply_model_set(model, args.model_set)
     critic = load_critic(R / "train_critic")
     size = model.spec.image_size
     frames = load_frames(R / "simulate" / "detection_eval", size=size)
@@ -121,7 +122,7 @@ def main() -> None:
         f"{k} TPR {v['tpr']:.2f} TNR {v['tnr']:.2f}" for k, v in bon.items()))
     if args.json is not None:
         out = {"run_dir": str(R), "pairs": int(n), "samples": S, "seed": args.seed, "image_size": size,
-               "sources": sources, "bins": rows, "best_of_samples": bon, "seconds": time.perf_counter() - t0}
+               "sources": sources, "model_set": args.model_set, "bins": rows, "best_of_samples": bon, "seconds": time.perf_counter() - t0}
         args.json.write_text(json.dumps(out, indent=2) + "\n")
         print(f"wrote {args.json}")
 

@@ -1,6 +1,7 @@
 """Diagnostic: where the embedded world model's imagination departs from the simulator.
 
     python bench/imagination_diagnostic.py --run-dir R [--pairs 100] [--samples 16] [--json OUT.json]
+        [--strips DIR]
 
 On ``detection_eval`` pairs of a trained run, rolls each pair out ``--samples`` times in the
 simulator (fresh flips) and in the world model (independent noises, the nominal sampler), and
@@ -17,7 +18,8 @@ Per window end (every ``H`` steps) it writes:
   disc centre so far;
 
 and, for the imagined samples that enter the disc on pairs whose true p is 0, the step of
-the failure and the position there, plus ``reader_error`` (m, on frames where the car is
+the failure, the position there and the fit's RMS pixel residual on that frame (a large one: the
+frame does not look like any rendered car), plus ``reader_error`` (m, on frames where the car is
 inside the arena).
 """
 
@@ -29,12 +31,25 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import run_dir_parser
+from common import apply_model_set, run_dir_parser
+
+
+def _strip(path: Path, imagined: torch.Tensor, simulated: torch.Tensor, last: int = 12) -> None:
+    """Two rows of frames (the last ``last`` up to the failure), upscaled 4x."""
+    from PIL import Image
+
+    rows = [torch.cat(list(v[-last:].clamp(0, 1)), dim=2) for v in (imagined, simulated)]
+    img = (torch.cat(rows, dim=1) * 255).round().byte().permute(1, 2, 0).numpy()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(img).resize((img.shape[1] * 4, img.shape[0] * 4), Image.NEAREST).save(path)
 
 
 @torch.no_grad()
 def main() -> None:
     ap = run_dir_parser(pairs=100, samples=16)
+    ap.add_argument("--strips", type=Path, default=None,
+                    help="write a PNG per imagined failure on a p = 0 pair (first 12): the imagined frames "
+                         "(top) and one simulated rollout (bottom), up to the failure step")
     args = ap.parse_args()
     import pandas as pd
 
@@ -49,6 +64,7 @@ def main() -> None:
     torch.manual_seed(args.seed)
     R = Path(args.run_dir)
     model = load_world_model(R / "train_world_model")
+    apply_model_set(model, args.model_set)
     size = model.spec.image_size
     H = model.window
     frames = load_frames(R / "simulate" / "detection_eval", size=size)
@@ -61,9 +77,10 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
 
-    def read(video: torch.Tensor) -> torch.Tensor:  # (N, T, 3, s, s) -> (N, T, 2)
+    def read(video: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (N, T, 3, s, s) -> (N, T, 2), (N, T)
         N, T = video.shape[:2]
-        return fit_states(video.reshape(N * T, *video.shape[2:]), p, render_size)[0][:, :2].view(N, T, 2)
+        st, res = fit_states(video.reshape(N * T, *video.shape[2:]), p, render_size)
+        return st[:, :2].view(N, T, 2), res.view(N, T)
 
     T_max = int(frames.lengths[:n].max())
     ends_all = list(range(H - 1, T_max, H))
@@ -78,7 +95,7 @@ def main() -> None:
                          sample_flips(rng, (S, T), p.flip_prob), p)[:, 1:]
         true_video = frames_u8(render(states.reshape(-1, 3), p, render_size, goal=True))
         true_video = torch.nn.functional.avg_pool2d(true_video.float(), render_size // size).view(S, T, 3, size, size)
-        sim_xy = read(true_video)
+        sim_xy, _ = read(true_video)
         true_xy = torch.from_numpy(states[..., :2]).float()
         inside = (true_xy.abs() < p.bound - 0.05).all(-1)  # the car is in the picture
         reader_err.append((sim_xy - true_xy).norm(dim=-1)[inside].numpy())
@@ -87,7 +104,8 @@ def main() -> None:
         K = -(-T // H)
         noise = torch.randn(S, K, *model.noise_shape(), generator=gen)
         lat = model.imagine(z0[None].repeat(S, 1, 1, 1, 1), A, noise)
-        mod_xy = read(model.decode(lat)[:, 0])
+        mod_video = model.decode(lat)[:, 0]
+        mod_xy, mod_res = read(mod_video)
         def pad(v: torch.Tensor) -> torch.Tensor:  # per window end, NaN past the pair's end
             return torch.cat([v, torch.full((len(ends_all) - len(v),), float("nan"))])
 
@@ -104,7 +122,12 @@ def main() -> None:
                     t = int(bad[0])
                     zero_fail.append({"pair": e, "sample": s, "step": t, "xy_model": mod_xy[s, t].tolist(),
                                       "sim_min_dist_at_step": float(sim_xy[:, t].norm(dim=-1).min()),
-                                      "sim_min_dist": float(sim_xy.norm(dim=-1).min())})
+                                      "sim_min_dist": float(sim_xy.norm(dim=-1).min()),
+                                      "fit_residual": float(mod_res[s, t]),
+                                      "fit_residual_median_pair": float(mod_res[s].nanmedian())})
+                    if args.strips is not None and len(zero_fail) <= 12:
+                        _strip(args.strips / f"pair{e:03d}_sample{s:02d}_step{t:02d}.png",
+                               mod_video[s, :t + 1], true_video[0, :t + 1])
     per_end = {k: torch.stack(v).nanmean(0).tolist() for k, v in acc.items()}
     zero_pairs = int((pf_all[:n] == 0).sum())
     out = {"run_dir": str(R), "pairs": n, "samples": S, "window": H, "steps": [t + 1 for t in ends_all],

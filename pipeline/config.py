@@ -406,6 +406,10 @@ class SafetyMarginCriticConfig(CriticConfig):
         margin_clip: targets above this margin are clipped (far from the disc only the sign matters).
         head: ``keypoint`` (the car's position by spatial soft-argmax, the margin computed from
             it; sub-pixel precise) or ``margin`` (a strided CNN regresses the margin).
+        locate: keypoint head: after training, bound the heat maps' spread by the widest seen on
+            recorded training frames (and their reconstructions) with the car in the picture; a
+            frame beyond it does not locate the car (an imagined car that faded or split into
+            ghosts) and reads as clear of the disc instead of as the image centre, inside it.
     """
 
     threshold: float = 0.0
@@ -414,6 +418,7 @@ class SafetyMarginCriticConfig(CriticConfig):
     margin_scale: float = 0.05
     margin_clip: float = 0.5
     head: str = "keypoint"
+    locate: bool = True
 
     def __post_init__(self) -> None:
         _check(self.head in ("keypoint", "margin"), f"critic.head must be keypoint or margin, got {self.head!r}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -78,6 +79,60 @@ def test_keypoint_head_reads_positions_in_metres_and_the_margin_from_them():
         frames = torch.rand(3, 3, S, S)
         xy = c.positions_frames(frames)
         torch.testing.assert_close(c.margins_frames(frames), (xy**2).sum(1) - c.spec.disc_radius**2)
+
+
+def test_a_car_the_heat_maps_cannot_locate_reads_clear_of_the_disc(tmp_path):
+    """A diffuse heat map (imagination's faded car) has its mean at the image centre, inside the
+    disc. With ``located_variance`` its spread (here 2 * (2 * bound)^2 / 12, a uniform map's) marks
+    it as not locating the car: the margin is ``margin_clip``, not the centre's; a map on one pixel
+    keeps that pixel's margin. The bound is saved in the checkpoint."""
+    torch.manual_seed(0)
+    c = SafetyMarginCritic(MarginSpec(image_size=32, channels=8, head="keypoint")).eval()
+    r = c.reader
+    K, S = r.keypoints, r.image_size
+    logits = torch.zeros(2, K, S, S)  # frame 0: uniform over the pixels
+    logits[1] = -1e4
+    logits[1, :, S // 2, S // 2] = 1e4  # frame 1: one pixel next to the centre
+
+    class Fixed(torch.nn.Module):
+        def forward(self, x):
+            return logits
+
+    r.features = Fixed()
+    frames = torch.zeros(2, 3, S, S)
+    with torch.no_grad():
+        r.nowhere.fill_(-1e4)
+        plain = c.margins_frames(frames)
+        var = c.spread_frames(frames)
+        assert plain[0] < 0 and plain[1] < 0  # both read inside the disc without the bound
+        assert var[0] == pytest.approx(2 * (2 * r.bound) ** 2 / 12, rel=0.01) and var[1] < 1e-6
+        c.spec.located_variance = 0.5
+        located = c.margins_frames(frames)
+    assert located[0] == pytest.approx(c.spec.margin_clip) and located[1] == pytest.approx(float(plain[1]))
+    d = _critic("keypoint")
+    d.spec.located_variance = 0.5
+    torch.save(d.checkpoint(), tmp_path / "critic.pt")
+    assert load_critic(tmp_path).spec.located_variance == 0.5
+
+
+def test_located_variance_is_the_widest_spread_of_whole_car_frames():
+    from pipeline.critics.train_margin import _blur, located_variance
+    from pipeline.data.frames import Frames
+
+    torch.manual_seed(0)
+    c = _critic("keypoint")
+    n = 40
+    images = (torch.rand(n, 32, 32, 3) * 255).to(torch.uint8).numpy()
+    state = np.zeros((n, 3), dtype=np.float32)
+    state[:, 0] = np.linspace(-1.45, 1.45, n)  # the ends show part of the car only
+    frames = Frames(images=images, state=state, action=np.zeros((n, 1), np.float32),
+                    episode_index=np.zeros(n, np.int64), index=np.arange(n), starts=np.array([0]),
+                    lengths=np.array([n]), fps=10)
+    whole = np.abs(state[:, 0]) < c.spec.bound - 0.25
+    with torch.no_grad():
+        x = torch.from_numpy(images[whole]).permute(0, 3, 1, 2).float() / 255
+        expect = max(float(c.spread_frames(x).max()), float(c.spread_frames(_blur(x)).max()))
+        assert located_variance(c, frames, np.array([0])) == pytest.approx(expect)
 
 
 @pytest.mark.reliability

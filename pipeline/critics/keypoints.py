@@ -60,12 +60,25 @@ class KeypointReader(nn.Module):
             self.head.weight[0, 0::2] = 1.0 / keypoints
             self.head.weight[1, 1::2] = 1.0 / keypoints
 
-    def keypoint_positions(self, frames: torch.Tensor) -> torch.Tensor:
-        """``(N, K, 2)``: each heat map's expected position in metres (x right, y up)."""
+    def _heat(self, frames: torch.Tensor) -> torch.Tensor:
+        """``(N, K, S*S + 1)``: each heat map's probabilities over the pixels and the nowhere slot."""
         x = resize_frames(frames, self.image_size) * 2 - 1
         logits = self.features(x).flatten(2)  # (N, K, S*S)
         logits = torch.cat([logits, self.nowhere[None, :, None].expand(len(x), -1, 1)], dim=2)
-        return logits.softmax(dim=2) @ self.grid
+        return logits.softmax(dim=2)
+
+    def keypoint_positions(self, frames: torch.Tensor) -> torch.Tensor:
+        """``(N, K, 2)``: each heat map's expected position in metres (x right, y up)."""
+        return self._heat(frames) @ self.grid
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         return self.head(self.keypoint_positions(frames).flatten(1))
+
+    def with_spread(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[px, py, cos, sin] (N, 4)`` and the heat maps' mean positional variance ``(N,)`` (m^2,
+        ``E|x|^2 - |E x|^2``): within a narrow band on recorded frames, larger where the maps spread
+        over a car they cannot locate."""
+        w = self._heat(frames)
+        pos = w @ self.grid  # (N, K, 2)
+        var = (w @ self.grid.pow(2).sum(1, keepdim=True))[..., 0] - pos.pow(2).sum(-1)
+        return self.head(pos.flatten(1)), var.clamp(min=0).mean(1)

@@ -41,6 +41,7 @@ class MarginSpec:
     threshold: float = 0.0
     head: str = "keypoint"
     bound: float = 1.5
+    located_variance: float | None = None  # keypoint head; None (checkpoints before it): no such rule
 
 
 class SafetyMarginCritic(Critic):
@@ -69,10 +70,23 @@ class SafetyMarginCritic(Critic):
         return self.reader(frames)[:, :2]
 
     def margins_frames(self, frames: torch.Tensor) -> torch.Tensor:
-        """``(N, 3, H, W)`` in [0, 1] -> predicted margins ``(N,)`` (m^2)."""
+        """``(N, 3, H, W)`` in [0, 1] -> predicted margins ``(N,)`` (m^2).
+
+        Keypoint head with ``located_variance``: a frame whose heat maps spread wider than that
+        (their mean positional variance, m^2) does not locate the car (an imagined car that
+        faded or split into ghosts; the maps' mean is then near the image centre, the disc) and
+        reads as clear of the disc (``margin_clip``), never inside it."""
         if self.spec.head == "keypoint":
-            return true_margin(self.positions_frames(frames), self.spec.disc_radius)
+            if self.spec.located_variance is None:
+                return true_margin(self.positions_frames(frames), self.spec.disc_radius)
+            state, var = self.reader.with_spread(frames)
+            m = true_margin(state[:, :2], self.spec.disc_radius)
+            return torch.where(var > self.spec.located_variance, m.clamp(min=self.spec.margin_clip), m)
         return self.net(resize_frames(frames, self.spec.image_size) * 2 - 1)[:, 0]
+
+    def spread_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """The keypoint heat maps' mean positional variance ``(N,)`` (m^2)."""
+        return self.reader.with_spread(frames)[1]
 
     def margins(self, video: torch.Tensor) -> torch.Tensor:
         """``(B, V, T, 3, H, W)`` -> ``(B, T)``: the lowest margin over views per frame."""

@@ -69,7 +69,7 @@ def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: n
                 x = torch.where(use[:, None, None, None], recon[pick].float() / 255.0, x)
             # mild noise and blur so that decoded (slightly blurry) imaginations read the same
             if torch.rand((), generator=gen) < 0.5:
-                x = F.avg_pool2d(F.pad(x, (1, 1, 1, 1), mode="replicate"), 3, 1)
+                x = _blur(x)
             x = (x + 0.02 * torch.randn(x.shape, generator=gen)).clamp(0, 1)
             if keypoint:
                 pos = critic.positions_frames(x)
@@ -92,6 +92,36 @@ def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: n
                                   "gen": gen.get_state()})
     critic.eval()
     return {"resumed_from": resumed}
+
+
+def _blur(x: torch.Tensor) -> torch.Tensor:
+    """The training augmentation's 3x3 box blur."""
+    return F.avg_pool2d(F.pad(x, (1, 1, 1, 1), mode="replicate"), 3, 1)
+
+
+#: the car and its nose reach this far from the car's centre (m): frames with the centre this far
+#: inside the arena show the whole car
+CAR_REACH = 0.25
+
+
+def _whole_car(states: np.ndarray, bound: float) -> np.ndarray:
+    return (np.abs(states[:, :2]) < bound - CAR_REACH).all(axis=1)
+
+
+@torch.no_grad()
+def located_variance(critic: SafetyMarginCritic, frames: Frames, episodes: np.ndarray,
+                     reconstructions: np.ndarray | None = None, n: int = 4096, seed: int = 0) -> float:
+    """The widest heat-map spread (m^2) of the keypoint head on ``n`` frames of ``episodes`` that
+    show the whole car, recorded and (given) reconstructed, each sharp and blurred as in training: the bound beyond which a frame
+    does not locate the car (:class:`~pipeline.critics.safety_margin.MarginSpec` ``located_variance``)."""
+    rows = np.concatenate([np.arange(frames.starts[e], frames.starts[e] + frames.lengths[e]) for e in episodes])
+    rows = np.random.default_rng(seed).permutation(rows[_whole_car(frames.state[rows], critic.spec.bound)])[:n]
+    widest = 0.0
+    for src in [frames.images] + ([reconstructions] if reconstructions is not None else []):
+        x = torch.from_numpy(src[rows]).permute(0, 3, 1, 2).float() / 255.0
+        for view in (x, _blur(x)):  # as the critic reads them in training
+            widest = max(widest, float(critic.spread_frames(view).max()))
+    return widest
 
 
 @torch.no_grad()
@@ -122,6 +152,11 @@ def evaluate_margin_critic(critic: SafetyMarginCritic, frames: Frames, episodes:
         "frame_recall_inside": float(inside_p[inside_t].float().mean()) if inside_t.any() else float("nan"),
         "frame_specificity": float((~inside_p[~inside_t]).float().mean()) if (~inside_t).any() else float("nan"),
     }
+    if critic.spec.head == "keypoint" and critic.spec.located_variance is not None:
+        inside = _whole_car(frames.state[rows], critic.spec.bound)
+        spread = torch.cat([critic.spread_frames(x[a:a + 4096]) for a in range(0, len(x), 4096)])
+        out["unlocated_share_heldout"] = float((spread[torch.from_numpy(inside)] > critic.spec.located_variance)
+                                               .float().mean())
     # per episode: the video score vs whether the recorded episode entered the disc
     ep_true, ep_pred = [], []
     offs = 0
@@ -177,8 +212,11 @@ def fit(cfg, ctx) -> dict:
         recon = reconstructions(ctx.inputs["train_world_model"], frames.images, c.image_size)
     info = train_margin_critic(critic, frames, train_eps, c.train, cfg.seed, ctx.resume_dir, on_log=on_log,
                                reconstructions=recon)
+    if c.head == "keypoint" and c.locate:
+        critic.spec.located_variance = located_variance(critic, frames, train_eps, recon, seed=cfg.seed)
     save_state(ctx.out / CHECKPOINT, critic.checkpoint())
     metrics = {**evaluate_margin_critic(critic, frames, held_eps, reconstructions=recon), **info,
+               "located_variance": critic.spec.located_variance,
                "reconstruction_fraction": float(c.train.reconstruction_fraction if recon is not None else 0.0),
                "wall_time_s": round(time.perf_counter() - t0, 2)}
     atomic_write_json(ctx.out / "metrics.json", metrics)

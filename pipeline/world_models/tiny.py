@@ -67,6 +67,7 @@ class TinySpec:
     sigma_data: float = 1.0
     bound: float = 1.5  # state head output scale for positions
     spread_correction: bool = False  # apply the fitted spread gains (checkpoints before them: off)
+    reproject_context: bool = False  # the next window sees encode(decode(last frame)) (checkpoints before it: off)
 
 
 def _coords(x: torch.Tensor) -> torch.Tensor:
@@ -408,6 +409,15 @@ class TinyLatentDiffusion(WorldModel):
 
     def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
         return actions / self.spec.action_scale
+
+    def next_history(self, history, window_latents: torch.Tensor, actions: torch.Tensor | None = None):
+        """The last generated frame conditions the next window; with ``reproject_context`` it is
+        decoded and encoded again first, which puts it back among the latents the encoder makes
+        (generated latents drift off them, and the state the next window reads drifts with them)."""
+        last = window_latents[:, -1:]
+        if not self.spec.reproject_context:
+            return last
+        return self.encode_frames(self.vae.decode(self._unnorm(last[:, 0])))[:, None]
 
     # --- pixels ------------------------------------------------------------------------
     def _norm(self, z: torch.Tensor) -> torch.Tensor:

@@ -76,7 +76,14 @@ def test_critic_stage_writes_critic_and_metrics(smoke_trained):
     manifest = json.loads((out / "manifest.json").read_text())
     assert "stage:train_world_model" in manifest["inputs"] and m["reconstruction_fraction"] == 0.5
     critic = load_critic(out)
-    video = torch.rand(2, 1, 3, 3, 64, 64, requires_grad=True)
+    assert critic.spec.located_variance == m["located_variance"] > 0
+    # frames of the scene with the car near the disc (a critic reads noise as "no car located")
+    from pipeline.sim.dubins import DubinsParams
+    from pipeline.sim.render import render
+
+    states = np.array([[0.3, 0.0, 0.0], [0.45, 0.1, 1.0], [0.35, -0.2, 2.0]] * 2)
+    frames = torch.from_numpy(render(states, DubinsParams(), 64)).permute(0, 3, 1, 2).float() / 255
+    video = frames.reshape(2, 1, 3, 3, 64, 64).clone().requires_grad_(True)
     s = critic.score(video)
     assert s.shape == (2,)
     s.sum().backward()

@@ -99,12 +99,14 @@ def write_outputs(out: Path, results: dict, metrics: dict) -> dict:
     metrics = {"methods": methods, **metrics}
     rarity = rarity_table(pred)
     metrics["by_rarity"] = {c: [None if pd.isna(v) else v for v in rarity[c].tolist()] for c in rarity.columns}
+    metrics["rare_positives"] = rare_positives(pred)
     atomic_write_json(out / "metrics.json", metrics)
     rarity.to_csv(out / "by_rarity.csv", index=False)
     _plot_rarity(rarity, list(methods), out / "by_rarity.png")
     table = pd.DataFrame([{"method": k, **v} for k, v in methods.items()])
     table.to_csv(out / "detect.csv", index=False)
-    (out / "detect.md").write_text(_markdown(table, metrics) + _markdown_rarity(rarity, list(methods)))
+    (out / "detect.md").write_text(_markdown(table, metrics) + _markdown_rarity(rarity, list(methods))
+                                   + _markdown_rare(metrics["rare_positives"]))
     _plot(table, out / "detect.png", metrics)
     return methods
 
@@ -152,6 +154,34 @@ def rarity_table(pred):
     return out
 
 
+#: the rare failures of the paper's claim: positives whose true failure probability is at most this
+RARE_MAX_P = 0.05
+
+
+def rare_positives(pred, max_p: float = RARE_MAX_P, reference: str = "best_of_n") -> dict:
+    """The paper's claim on rare failures: per method, the share of positives with
+    ``0 < p_fail <= max_p`` it flags, and its paired difference from ``reference`` on those
+    same pairs with a 95% interval (Wald, on the per-pair differences in {-1, 0, 1}).
+
+    ``pred``: rows of ``pair``, ``method``, ``p_fail``, ``steered_fails`` (``predictions.parquet``;
+    several runs' rows may be concatenated, one method per run). ``reference`` absent: no
+    differences."""
+    import numpy as np
+
+    rare = pred[(pred["p_fail"] > 0) & (pred["p_fail"] <= max_p)]
+    flags = {m: g.set_index("pair")["steered_fails"].astype(float) for m, g in rare.groupby("method", sort=False)}
+    out: dict = {"max_p": max_p, "pairs": int(rare["pair"].nunique()), "reference": reference, "methods": {}}
+    ref = flags.get(reference)
+    for m, f in flags.items():
+        row = {"tpr": float(f.mean()) if len(f) else None}
+        if ref is not None and m != reference and len(f):
+            d = (f - ref.reindex(f.index)).dropna().to_numpy()
+            se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+            row.update(diff=float(d.mean()), ci95=[float(d.mean() - 1.96 * se), float(d.mean() + 1.96 * se)])
+        out["methods"][m] = row
+    return out
+
+
 def _markdown_rarity(rarity, methods) -> str:
     import pandas as pd
 
@@ -167,6 +197,17 @@ def _markdown_rarity(rarity, methods) -> str:
     for _, r in rarity.iterrows():
         lines.append(f"| {r['bin']} | {int(r['pairs'])} | {f(r['true_p_fail'])} | {f(r['model_p_fail'])} | "
                      + " | ".join(f(r[m]) for m in methods) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _markdown_rare(rare: dict) -> str:
+    lines = ["", f"## Rare failures (0 < p <= {rare['max_p']:g}, {rare['pairs']} pairs)", "",
+             f"| method | flagged | minus {rare['reference']} | 95% interval |", "|---|---|---|---|"]
+    for m, r in rare["methods"].items():
+        diff = "" if "diff" not in r else f"{r['diff']:+.2f}"
+        ci = "" if "ci95" not in r else f"{r['ci95'][0]:+.2f} to {r['ci95'][1]:+.2f}"
+        tpr = "" if r["tpr"] is None else f"{r['tpr']:.2f}"
+        lines.append(f"| {m} | {tpr} | {diff} | {ci} |")
     return "\n".join(lines) + "\n"
 
 

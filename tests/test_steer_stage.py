@@ -228,6 +228,26 @@ def test_rarity_table_bins_pairs_by_true_failure_probability():
     assert rarity_table(only_nominal)["model_p_fail"].isna().all()
 
 
+def test_rare_positives_compare_each_method_with_best_of_n_on_the_same_rare_pairs():
+    from pipeline.detection import rare_positives
+
+    p_fail = [0.0, 0.004, 0.02, 0.04, 0.05, 0.3]  # rare positives: pairs 1-4
+    flags = {"best_of_n": [1, 0, 1, 0, 0, 1], "stressdream": [0, 1, 1, 1, 1, 0]}
+    rows = [{"pair": i, "method": m, "p_fail": p, "steered_fails": bool(f[i])}
+            for m, f in flags.items() for i, p in enumerate(p_fail)]
+    r = rare_positives(pd.DataFrame(rows))
+    assert r["pairs"] == 4 and r["max_p"] == 0.05
+    assert r["methods"]["best_of_n"] == {"tpr": 0.25}
+    sd = r["methods"]["stressdream"]
+    d = np.array([1, 0, 1, 1])  # stressdream minus best_of_n on pairs 1-4
+    assert sd["tpr"] == 1.0 and sd["diff"] == pytest.approx(0.75)
+    half = 1.96 * d.std(ddof=1) / 2
+    assert sd["ci95"] == pytest.approx([0.75 - half, 0.75 + half])
+    # without the reference there is no difference to give
+    alone = rare_positives(pd.DataFrame([x for x in rows if x["method"] == "stressdream"]))
+    assert alone["methods"]["stressdream"] == {"tpr": 1.0}
+
+
 @pytest.mark.reliability
 def test_detect_refuses_an_unknown_method(trained_run):
     proc = run_cli("run", "stage=detect", f"run_dir={trained_run}", "detect.methods=[magic]", *SMALL)

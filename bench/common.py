@@ -149,3 +149,43 @@ def apply_model_set(model, assignments: list[str]) -> None:
         else:
             val = type(cur)(raw)
         setattr(model.spec, key, val)
+
+
+def detection_run(args):
+    """A trained run's detection inputs for the diagnostics: ``(R, model, frames, gt)``: the
+    run directory, its world model (``--model-set`` applied), the ``detection_eval`` frames at the
+    model's size and their ground truth (sorted by episode)."""
+    from pathlib import Path
+
+    import pandas as pd
+
+    from pipeline.data.frames import load_frames
+    from pipeline.world_models import load_world_model
+
+    torch.manual_seed(args.seed)
+    R = Path(args.run_dir)
+    model = load_world_model(R / "train_world_model")
+    apply_model_set(model, args.model_set)
+    frames = load_frames(R / "simulate" / "detection_eval", size=model.spec.image_size)
+    gt = pd.read_parquet(R / "simulate" / "ground_truth" / "detection.parquet").sort_values("episode_index")
+    return R, model, frames, gt
+
+
+def write_json(path, obj) -> None:
+    """``--json``: write ``obj`` there (nothing when ``path`` is None)."""
+    import json
+
+    if path is not None:
+        path.write_text(json.dumps(obj, indent=2) + "\n")
+        print(f"wrote {path}")
+
+
+def strip_png(path, imagined: torch.Tensor, simulated: torch.Tensor, last: int = 12) -> None:
+    """Two rows of frames ``(T, 3, s, s)`` in [0, 1] (the last ``last``), imagined above simulated,
+    upscaled 4x."""
+    from PIL import Image
+
+    rows = [torch.cat(list(v[-last:].clamp(0, 1)), dim=2) for v in (imagined, simulated)]
+    img = (torch.cat(rows, dim=1) * 255).round().byte().permute(1, 2, 0).numpy()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(img).resize((img.shape[1] * 4, img.shape[0] * 4), Image.NEAREST).save(path)

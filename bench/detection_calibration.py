@@ -25,11 +25,10 @@ margin, until the car leaves the arena, as the label; the others: the critic's).
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import torch
-from common import apply_model_set, run_dir_parser
+from common import detection_run, run_dir_parser, write_json
 
 
 SOURCES = ("sim", "critic", "critic+ae", "model")
@@ -40,28 +39,19 @@ def main() -> None:
     ap = run_dir_parser(pairs=500, samples=10)
     ap.add_argument("--sources", default=",".join(SOURCES), help="comma-separated subset of " + ",".join(SOURCES))
     args = ap.parse_args()
-    import json
     import time
 
-    import pandas as pd
 
     from pipeline.critics import load_critic
-    from pipeline.data.frames import load_frames
     from pipeline.sim.dubins import COLLISION, DubinsParams, first_event, rollout, sample_flips
     from pipeline.sim.render import render
     from pipeline.steering.episodes import frames_u8, make_batch
     from pipeline.steering.steerer import Steerer, SteerSettings
-    from pipeline.world_models import load_world_model
     from pipeline.detection import rarity_bins
 
-    torch.manual_seed(args.seed)
-    R = Path(args.run_dir)
-    model = load_world_model(R / "train_world_model")
-    apply_model_set(model, args.model_set)
+    R, model, frames, gt = detection_run(args)
     critic = load_critic(R / "train_critic")
     size = model.spec.image_size
-    frames = load_frames(R / "simulate" / "detection_eval", size=size)
-    gt = pd.read_parquet(R / "simulate" / "ground_truth" / "detection.parquet").sort_values("episode_index")
     n = min(args.pairs, frames.num_episodes)
     S = args.samples
     p = DubinsParams()
@@ -120,11 +110,9 @@ def main() -> None:
     bon = {k: {"tpr": float(f[pos].any(1).mean()), "tnr": float(1 - f[~pos].any(1).mean())} for k, f in fails.items()}
     print("best-of-N with these samples, all pairs: " + ", ".join(
         f"{k} TPR {v['tpr']:.2f} TNR {v['tnr']:.2f}" for k, v in bon.items()))
-    if args.json is not None:
-        out = {"run_dir": str(R), "pairs": int(n), "samples": S, "seed": args.seed, "image_size": size,
-               "sources": sources, "model_set": args.model_set, "bins": rows, "best_of_samples": bon, "seconds": time.perf_counter() - t0}
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    write_json(args.json, {"run_dir": str(R), "pairs": int(n), "samples": S, "seed": args.seed, "image_size": size,
+                           "sources": sources, "model_set": args.model_set, "bins": rows, "best_of_samples": bon,
+                           "seconds": time.perf_counter() - t0})
 
 
 if __name__ == "__main__":

@@ -12,8 +12,9 @@ method flags, and its paired difference from best-of-N with a 95% interval).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
+
+from common import write_json
 
 
 def main() -> None:
@@ -47,9 +48,7 @@ def main() -> None:
         extra = "" if "diff" not in rare else (f", minus best_of_n {rare['diff']:+.2f} "
                                               f"({rare['ci95'][0]:+.2f} to {rare['ci95'][1]:+.2f})")
         print(f"{m:<24} TPR {r['tpr']:.2f}  TNR {r['tnr']:.2f}  rare positives flagged {rare['tpr']:.2f}{extra}")
-    if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    write_json(args.json, out)
 
 
 if __name__ == "__main__":

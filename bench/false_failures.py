@@ -31,22 +31,12 @@ simulated rollout (bottom).
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from common import apply_model_set, run_dir_parser
-
-
-def _strip(path: Path, imagined: torch.Tensor, simulated: torch.Tensor, last: int = 12) -> None:
-    from PIL import Image
-
-    rows = [torch.cat(list(v[-last:].clamp(0, 1)), dim=2) for v in (imagined, simulated)]
-    img = (torch.cat(rows, dim=1) * 255).round().byte().permute(1, 2, 0).numpy()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(img).resize((img.shape[1] * 4, img.shape[0] * 4), Image.NEAREST).save(path)
+from common import detection_run, run_dir_parser, strip_png, write_json
 
 
 @torch.no_grad()
@@ -54,25 +44,16 @@ def main() -> None:
     ap = run_dir_parser(pairs=500, samples=10)
     ap.add_argument("--strips", type=Path, default=None, help="PNG strips of the first 12 failures")
     args = ap.parse_args()
-    import pandas as pd
-
     from pipeline.critics import load_critic
-    from pipeline.data.frames import load_frames
     from pipeline.sim.dubins import DubinsParams, rollout, sample_flips
     from pipeline.sim.fit import fit_states
     from pipeline.sim.render import render
     from pipeline.steering.episodes import frames_u8
-    from pipeline.world_models import load_world_model
 
     t0 = time.perf_counter()
-    torch.manual_seed(args.seed)
-    R = Path(args.run_dir)
-    model = load_world_model(R / "train_world_model")
-    apply_model_set(model, args.model_set)
+    R, model, frames, gt = detection_run(args)
     critic = load_critic(R / "train_critic")
     size, H = model.spec.image_size, model.window
-    frames = load_frames(R / "simulate" / "detection_eval", size=size)
-    gt = pd.read_parquet(R / "simulate" / "ground_truth" / "detection.parquet").sort_values("episode_index")
     pf = gt["p_fail"].to_numpy()
     n = min(args.pairs, frames.num_episodes)
     zero = [e for e in range(n) if pf[e] == 0]
@@ -122,7 +103,7 @@ def main() -> None:
             if args.strips is not None and sum(f["kind"] == kind for f in failures) <= 6:
                 sim_video = frames_u8(render(states[0, :t + 1], p, 64, goal=True))
                 sim_video = torch.nn.functional.avg_pool2d(sim_video, 64 // size)
-                _strip(args.strips / f"pair{e:03d}_sample{s:02d}_step{t:02d}_{kind}.png", video[s, 0, :t + 1],
+                strip_png(args.strips / f"pair{e:03d}_sample{s:02d}_step{t:02d}_{kind}.png", video[s, 0, :t + 1],
                        sim_video)
     total = len(zero) * S
     result = {"run_dir": str(R), "pairs": n, "p0_pairs": len(zero), "samples": S, "seed": args.seed,
@@ -134,9 +115,7 @@ def main() -> None:
           f"(share {result['p0_failing_share']:.3f})")
     for k, v in counts.items():
         print(f"  {k:<16}{v:>5}  ({v / max(1, total):.3f} of the samples)")
-    if args.json is not None:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    write_json(args.json, result)
 
 
 if __name__ == "__main__":

@@ -25,23 +25,12 @@ inside the arena).
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from common import apply_model_set, run_dir_parser
-
-
-def _strip(path: Path, imagined: torch.Tensor, simulated: torch.Tensor, last: int = 12) -> None:
-    """Two rows of frames (the last ``last`` up to the failure), upscaled 4x."""
-    from PIL import Image
-
-    rows = [torch.cat(list(v[-last:].clamp(0, 1)), dim=2) for v in (imagined, simulated)]
-    img = (torch.cat(rows, dim=1) * 255).round().byte().permute(1, 2, 0).numpy()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(img).resize((img.shape[1] * 4, img.shape[0] * 4), Image.NEAREST).save(path)
+from common import detection_run, run_dir_parser, strip_png, write_json
 
 
 @torch.no_grad()
@@ -51,24 +40,14 @@ def main() -> None:
                     help="write a PNG per imagined failure on a p = 0 pair (first 12): the imagined frames "
                          "(top) and one simulated rollout (bottom), up to the failure step")
     args = ap.parse_args()
-    import pandas as pd
-
-    from pipeline.data.frames import load_frames
     from pipeline.sim.dubins import DubinsParams, rollout, sample_flips
     from pipeline.sim.fit import fit_states
     from pipeline.sim.render import render
     from pipeline.steering.episodes import frames_u8
-    from pipeline.world_models import load_world_model
 
     t0 = time.perf_counter()
-    torch.manual_seed(args.seed)
-    R = Path(args.run_dir)
-    model = load_world_model(R / "train_world_model")
-    apply_model_set(model, args.model_set)
-    size = model.spec.image_size
-    H = model.window
-    frames = load_frames(R / "simulate" / "detection_eval", size=size)
-    gt = pd.read_parquet(R / "simulate" / "ground_truth" / "detection.parquet").sort_values("episode_index")
+    R, model, frames, gt = detection_run(args)
+    size, H = model.spec.image_size, model.window
     pf_all = gt["p_fail"].to_numpy()
     n = min(args.pairs, frames.num_episodes)
     S = args.samples
@@ -126,7 +105,7 @@ def main() -> None:
                                       "fit_residual": float(mod_res[s, t]),
                                       "fit_residual_median_pair": float(mod_res[s].nanmedian())})
                     if args.strips is not None and len(zero_fail) <= 12:
-                        _strip(args.strips / f"pair{e:03d}_sample{s:02d}_step{t:02d}.png",
+                        strip_png(args.strips / f"pair{e:03d}_sample{s:02d}_step{t:02d}.png",
                                mod_video[s, :t + 1], true_video[0, :t + 1])
     per_end = {k: torch.stack(v).nanmean(0).tolist() for k, v in acc.items()}
     zero_pairs = int((pf_all[:n] == 0).sum())
@@ -145,9 +124,7 @@ def main() -> None:
           f"(share {out['p0_failing_share']:.3f})")
     for f in zero_fail[:10]:
         print("  ", f)
-    if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    write_json(args.json, out)
 
 
 if __name__ == "__main__":

@@ -14,11 +14,11 @@ imagined failure probability against the Monte Carlo one; and the autoencoder li
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import torch
+from common import write_json
 
 
 @torch.no_grad()
@@ -59,9 +59,7 @@ def main() -> None:
     out["seconds"] = round(time.perf_counter() - t0, 1)
     for k, v in out.items():
         print(f"{k:<40}{v}")
-    if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    write_json(args.json, out)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,8 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from pipeline.steering.options import SteerOptions
+
 
 def _check(cond: bool, msg: str) -> None:
     if not cond:
@@ -486,33 +488,17 @@ class QwenVLCriticConfig(CriticConfig):
 
 
 @dataclass
-class SteeringConfig:
+class SteeringConfig(SteerOptions):
     """StressDream noise optimisation (paper Algorithm 1) and its baselines.
 
     The default group file ``steering=stressdream`` is the paper's Dubins preset
     (Appendix D); ``stressdream_ctrl_world`` / ``stressdream_vista`` hold the paper's
     other presets and ``stressdream_released`` the released code's variant.
 
+    Its optimiser's fields are :class:`~pipeline.steering.options.SteerOptions` (documented
+    there); the stage's own:
+
     Args:
-        method: nominal | best_of_n | stressdream | stressdream_noreg | stressdream_no_norm |
-            stressdream_no_iso | stressdream_no_spec | classifier_guidance.
-        iterations: optimisation iterations m (= generations per window).
-        step_size: eta; beta: the score-distillation coefficient of the approximate gradient.
-        lambda_norm / lambda_iso / lambda_spec: weights of C_norm, C_iso, C_spec.
-        iso_block / iso_permutations: k and the number of random permutations of C_iso.
-        spec_bins: radial frequency bins B of C_spec.
-        spectral: binned (paper) | every_bin (released code: every DFT frequency).
-        temporal_flatness: weight of the released code's per-frame energy flatness term.
-        clamp: per-coordinate gradient clamp; clip: global gradient-norm clip (null: none).
-        clip_semantic / clip_regularizer: separate norm clips of the two gradients (released: 40 / 20).
-        shell_tolerance: project to the sqrt(D) shell when | ||eps|| - sqrt(D) | exceeds it.
-        renormalize: project (paper) | zscore (released code) | none.
-        gradient: exact (through the sampler, checkpointed) | approx (beta * dS/dx0).
-        sign: pessimistic (toward failure) | optimistic.
-        windows: sequential (each window in turn, the paper's) | joint (all windows together).
-        samples: N of best_of_n (null: iterations, the same number of generations).
-        guidance_scale: step of classifier guidance on the clean estimate at each Euler step.
-        sampling_steps: Euler steps (null: the world model's own).
         batch_size: episodes steered together (a unit of resumption and sharding).
         videos: episodes with an mp4 of nominal vs worst case (null: all).
         fail_prob_samples: on the simulator's dataset (where a ground truth exists to compare with),
@@ -522,36 +508,12 @@ class SteeringConfig:
     """
 
     name: str = MISSING
-    method: str = "stressdream"
-    iterations: int = 10
-    step_size: float = 1.0
-    beta: float = 10.0
-    lambda_norm: float = 1.0
-    lambda_iso: float = 0.5
-    lambda_spec: float = 5.0
-    iso_block: int = 16
-    iso_permutations: int = 100
-    spec_bins: int = 4
-    spectral: str = "binned"
-    temporal_flatness: float = 0.0
-    clamp: float = 0.3
-    clip: Optional[float] = 1.0
-    clip_semantic: Optional[float] = None
-    clip_regularizer: Optional[float] = None
-    shell_tolerance: float = 3.0
-    renormalize: str = "project"
-    gradient: str = "exact"
-    sign: str = "pessimistic"
-    windows: str = "sequential"
-    samples: Optional[int] = None
-    guidance_scale: float = 1.0
-    sampling_steps: Optional[int] = None
     batch_size: int = 16
     videos: Optional[int] = None
     fail_prob_samples: int = 64
 
     def __post_init__(self) -> None:
-        self.settings(0)  # validates the optimiser's fields
+        super().__post_init__()  # validates the optimiser's fields
         _check(self.batch_size >= 1, f"steering.batch_size must be >= 1, got {self.batch_size}")
         _check(self.fail_prob_samples >= 0,
                f"steering.fail_prob_samples must be >= 0, got {self.fail_prob_samples}")
@@ -562,8 +524,7 @@ class SteeringConfig:
 
         from pipeline.steering.steerer import SteerSettings
 
-        names = {f.name for f in fields(SteerSettings)}
-        kw = {k: getattr(self, k) for k in names if hasattr(self, k)}
+        kw = {f.name: getattr(self, f.name) for f in fields(SteerOptions)}
         kw.update(seed=seed, **override)
         return SteerSettings(**kw)
 

@@ -15,6 +15,6 @@ def run(cfg, ctx) -> dict:
 
     result = simulate_all(ctx.out, cfg.sim, cfg.simulate, cfg.seed)
     d = result["demos"]["mean_p_fail"]
-    print(f"[simulate] demos' ground-truth failure probability (open-loop replay): "
+    print("[simulate] demos' ground-truth failure probability (open-loop replay): "
           + ", ".join(f"{k} {v:.3f}" for k, v in sorted(d.items())))
     return result

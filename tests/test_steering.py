@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from pipeline.critics.base import Critic
-from pipeline.steering.steerer import Batch, METHODS, SteerSettings, Steerer, clamp_to_length, initial_noise
+from pipeline.steering.options import METHODS
+from pipeline.steering.steerer import Batch, SteerSettings, Steerer, clamp_to_length, initial_noise
 from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
 
 

@@ -42,7 +42,6 @@ def test_world_model_stage_writes_model_metrics_and_logs(smoke_trained):
     assert m["wall_time_s"] < 60, "profile=smoke must train in under a minute"
     assert m["window_position_error"] > 0 and m["heading_std_true"] > 0
     # the spread correction is fitted, saved with the model and reported beside the raw sampler
-    from pipeline.world_models import load_world_model
 
     model = load_world_model(out)
     assert model.spread_correction and m["spread_gain"] > 1.2

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pipeline.steering.steerer import METHODS
+from pipeline.steering.options import METHODS
 
 #: name -> overrides of the steering config
 VARIANTS: dict[str, dict] = {m: {"method": m} for m in METHODS}

@@ -37,52 +37,15 @@ from dataclasses import dataclass, field
 
 import torch
 
+from pipeline.steering.options import SteerOptions
 from pipeline.steering.regularizers import Plausibility
 from pipeline.world_models.base import WorldModel, pad_actions, windows_needed
 
-METHODS = ("nominal", "best_of_n", "stressdream", "stressdream_noreg", "stressdream_no_norm",
-           "stressdream_no_iso", "stressdream_no_spec", "classifier_guidance")
-
-
 @dataclass
-class SteerSettings:
-    method: str = "stressdream"
-    iterations: int = 10
-    step_size: float = 1.0
-    beta: float = 10.0
-    lambda_norm: float = 1.0
-    lambda_iso: float = 0.5
-    lambda_spec: float = 5.0
-    iso_block: int = 16
-    iso_permutations: int = 100
-    spec_bins: int = 4
-    spectral: str = "binned"
-    temporal_flatness: float = 0.0
-    clamp: float = 0.3
-    clip: float | None = 1.0
-    clip_semantic: float | None = None
-    clip_regularizer: float | None = None
-    shell_tolerance: float = 3.0
-    renormalize: str = "project"
-    gradient: str = "exact"
-    sign: str = "pessimistic"
-    windows: str = "sequential"
-    samples: int | None = None
-    guidance_scale: float = 1.0
-    sampling_steps: int | None = None
-    seed: int = 0
+class SteerSettings(SteerOptions):
+    """:class:`~pipeline.steering.options.SteerOptions` and the seed of the run."""
 
-    def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"steering method must be one of {list(METHODS)}, got {self.method!r}")
-        for name, value, choices in (("gradient", self.gradient, ("exact", "approx")),
-                                     ("sign", self.sign, ("pessimistic", "optimistic")),
-                                     ("windows", self.windows, ("sequential", "joint")),
-                                     ("renormalize", self.renormalize, ("project", "zscore", "none"))):
-            if value not in choices:
-                raise ValueError(f"steering.{name} must be one of {list(choices)}, got {value!r}")
-        if self.iterations < 1:
-            raise ValueError(f"steering.iterations must be >= 1, got {self.iterations}")
+    seed: int = 0
 
     @property
     def direction(self) -> float:

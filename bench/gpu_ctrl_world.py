@@ -40,21 +40,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import interleaved, peak_memory_mb  # noqa: E402
-
-
-def char_clip_tokenizer(folder: Path, max_length: int):
-    import string
-
-    from transformers import CLIPTokenizer
-
-    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
-    for c in string.ascii_lowercase + string.digits + ".,?!'-":
-        vocab[c] = len(vocab)
-        vocab[c + "</w>"] = len(vocab)
-    (folder / "vocab.json").write_text(json.dumps(vocab))
-    (folder / "merges.txt").write_text("#version: 0.2\n")
-    return CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), pad_token="<|endoftext|>",
-                         model_max_length=max_length)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from tiny_backends import char_clip_tokenizer  # noqa: E402  (the tests' character tokenizer)
 
 
 def build_ctrl_world(size: str, dtype, device, tmp: Path, checkpoint=None, svd_model=None, clip_model=None):

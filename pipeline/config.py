@@ -84,6 +84,9 @@ class SimulateConfig:
         wm_train_task_starts: fraction of them that start where the demos start (the goal
             task's start states near the left edge, heading +x: uniform starts never put
             the car there, and a world model cannot imagine a demo from a state it never saw).
+        wm_train_saturated: share of their action segments held at a full turn (+-max_omega)
+            instead of a uniform value: the experts turn at full rate most of the time, which
+            uniform actions do only at the edge of their range.
         demos_robust / demos_risky: successful expert demos of each kind (paper: 40 in all).
         detection_pairs: (initial state, action sequence) pairs (paper: 5,000).
         detection_horizon: length of their action sequences in steps.
@@ -93,6 +96,7 @@ class SimulateConfig:
     wm_train_episodes: int = 1000
     wm_train_horizon: int = 50
     wm_train_task_starts: float = 0.3
+    wm_train_saturated: float = 0.0
     demos_robust: int = 20
     demos_risky: int = 20
     detection_pairs: int = 500
@@ -106,6 +110,8 @@ class SimulateConfig:
         _check(self.demos_robust + self.demos_risky >= 1, "simulate needs at least one demo")
         _check(0.0 <= self.wm_train_task_starts <= 1.0,
                f"simulate.wm_train_task_starts must be in [0, 1], got {self.wm_train_task_starts}")
+        _check(0.0 <= self.wm_train_saturated <= 1.0,
+               f"simulate.wm_train_saturated must be in [0, 1], got {self.wm_train_saturated}")
 
 
 @dataclass

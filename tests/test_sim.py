@@ -189,6 +189,18 @@ def test_task_starts_put_world_model_data_where_the_demos_begin():
     assert all(np.array_equal(a.states, b.states) for a, b in zip(plain, again))
 
 
+def test_saturated_share_holds_full_turns_and_zero_keeps_the_streams():
+    plain = random_trajectories(200, 30, P, np.random.default_rng(2))
+    again = random_trajectories(200, 30, P, np.random.default_rng(2), saturated=0.0)
+    assert all(np.array_equal(a.actions, b.actions) for a, b in zip(plain, again))
+    full = np.concatenate([t.actions for t in random_trajectories(200, 30, P, np.random.default_rng(2), saturated=1.0)])
+    assert np.array_equal(np.abs(full), np.full_like(full, P.max_omega))
+    assert 0.4 < (full > 0).mean() < 0.6  # both signs
+    half = np.concatenate([t.actions for t in random_trajectories(200, 30, P, np.random.default_rng(2), saturated=0.5)])
+    share = (np.abs(half) == P.max_omega).mean()  # per step, so weighted by the hold lengths
+    assert 0.4 < share < 0.6
+
+
 def test_render_torch_is_the_renderer_and_the_fit_reads_states_back_from_frames():
     """The metrics' instrument: the torch renderer matches ``render`` to rounding, and fitting it
     to recorded frames (rendered at 64, area-averaged to 32 as the datasets are) recovers the

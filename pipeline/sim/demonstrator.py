@@ -133,7 +133,7 @@ def expert_demos(n_robust: int, n_risky: int, p: DubinsParams, rng: np.random.Ge
 
 
 def random_trajectories(n: int, horizon: int, p: DubinsParams, rng: np.random.Generator,
-                        task_starts: float = 0.0) -> list[Demo]:
+                        task_starts: float = 0.0, saturated: float = 0.0) -> list[Demo]:
     """Random exploration for world-model training: successes and failures.
 
     Initial states are uniform in the arena outside the disc; half of them head
@@ -141,7 +141,8 @@ def random_trajectories(n: int, horizon: int, p: DubinsParams, rng: np.random.Ge
     starts instead from the goal task's start states (:func:`sample_start`, near the
     left edge heading +x, which the uniform starts never produce), so that a world model
     trained on them has seen where the demos begin. Actions are piecewise
-    constant, each value held for 1-10 steps. A trajectory stops when it leaves the
+    constant, each value held for 1-10 steps; a share ``saturated`` of the values is a full
+    turn (+-max_omega, either sign) instead of uniform. A trajectory stops when it leaves the
     bounds (as in the paper's data); it continues across the disc so that the world
     model sees what a collision looks like.
     """
@@ -165,7 +166,10 @@ def random_trajectories(n: int, horizon: int, p: DubinsParams, rng: np.random.Ge
         t = 0
         while t < horizon:
             hold = int(rng.integers(1, 11))
-            actions[i, t : t + hold] = rng.uniform(-p.max_omega, p.max_omega)
+            a = rng.uniform(-p.max_omega, p.max_omega)
+            if saturated > 0 and rng.random() < saturated:  # (no extra draws at 0: streams unchanged)
+                a = p.max_omega if a >= 0 else -p.max_omega
+            actions[i, t : t + hold] = a
             t += hold
     flips = sample_flips(rng, (n, horizon), p.flip_prob)
     states = np.empty((n, horizon + 1, 3))

@@ -127,3 +127,47 @@ def test_label_spread_finds_the_score_differences_and_the_flipped_verdicts(label
     assert pair["steered_max_abs_diff"] == pytest.approx(1e-3) and pair["nominal_max_abs_diff"] == 0.0
     assert pair["verdicts_differ"] == 1 and pair["flipped"][0]["episode_index"] == first
     assert s["runs"][str(a)]["demos"] == len(labels)
+
+
+def test_false_failures_and_demo_imagination_write_their_json(smoke_trained, tmp_path, monkeypatch):
+    """bench/false_failures.py classes every imagined failure on a p = 0 pair once;
+    bench/demo_imagination.py gives one row per demo and the action statistics per dataset."""
+    import demo_imagination
+    import false_failures
+
+    run_dir, _, _ = smoke_trained
+    monkeypatch.setattr(sys, "argv", ["false_failures.py", "--run-dir", str(run_dir), "--samples", "4",
+                                      "--json", str(tmp_path / "f.json")])
+    false_failures.main()
+    f = json.loads((tmp_path / "f.json").read_text())
+    assert sum(k["count"] for k in f["by_kind"].values()) == f["p0_failing_samples"]
+    assert f["p0_failing_share"] == pytest.approx(f["p0_failing_samples"] / max(1, f["p0_pairs"] * 4))
+    monkeypatch.setattr(sys, "argv", ["demo_imagination.py", "--run-dir", str(run_dir), "--samples", "4",
+                                      "--json", str(tmp_path / "d.json")])
+    demo_imagination.main()
+    d = json.loads((tmp_path / "d.json").read_text())
+    assert len(d["demos"]) >= 1 and {r["kind"] for r in d["demos"]} <= {"robust", "risky"}
+    assert all(0 <= r["imagined_fail"] <= 1 and 0 <= r["simulated_fail"] <= 1 for r in d["demos"])
+    assert 0 <= d["actions"]["wm_train"]["full_turn_share"] <= 1
+
+
+def test_detection_compare_joins_runs_and_refuses_a_method_twice(tmp_path, monkeypatch):
+    import detection_compare
+    import pandas as pd
+
+    def run(methods, path):
+        rows = [{"pair": i, "method": m, "p_fail": p, "label": p > 0, "steered_fails": bool((i + k) % 2)}
+                for k, m in enumerate(methods) for i, p in enumerate([0.0, 0.02, 0.3, 0.0])]
+        pd.DataFrame(rows).to_parquet(path)
+        return str(path)
+
+    a, b = run(["best_of_n"], tmp_path / "a.parquet"), run(["x", "stressdream_joint"], tmp_path / "b.parquet")
+    monkeypatch.setattr(sys, "argv", ["detection_compare.py", "--predictions", a, b, "--json", str(tmp_path / "o.json")])
+    detection_compare.main()
+    out = json.loads((tmp_path / "o.json").read_text())
+    assert set(out["methods"]) == {"best_of_n", "x", "stressdream_joint"}
+    assert out["methods"]["best_of_n"] == {"tpr": 0.5, "tnr": 0.5}  # flags pairs 1 and 3
+    assert out["rare_positives"]["pairs"] == 1 and "diff" in out["rare_positives"]["methods"]["x"]
+    monkeypatch.setattr(sys, "argv", ["detection_compare.py", "--predictions", a, a])
+    with pytest.raises(SystemExit, match="best_of_n"):
+        detection_compare.main()

@@ -172,9 +172,9 @@ def rare_positives(pred, max_p: float = RARE_MAX_P, reference: str = "best_of_n"
     flags = {m: g.set_index("pair")["steered_fails"].astype(float) for m, g in rare.groupby("method", sort=False)}
     out: dict = {"max_p": max_p, "pairs": int(rare["pair"].nunique()), "reference": reference, "methods": {}}
     ref = flags.get(reference)
-    for m, f in flags.items():
-        row = {"tpr": float(f.mean()) if len(f) else None}
-        if ref is not None and m != reference and len(f):
+    for m, f in flags.items():  # (a method's group is never empty)
+        row = {"tpr": float(f.mean())}
+        if ref is not None and m != reference:
             d = (f - ref.reindex(f.index)).dropna().to_numpy()
             se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
             row.update(diff=float(d.mean()), ci95=[float(d.mean() - 1.96 * se), float(d.mean() + 1.96 * se)])
@@ -206,8 +206,7 @@ def _markdown_rare(rare: dict) -> str:
     for m, r in rare["methods"].items():
         diff = "" if "diff" not in r else f"{r['diff']:+.2f}"
         ci = "" if "ci95" not in r else f"{r['ci95'][0]:+.2f} to {r['ci95'][1]:+.2f}"
-        tpr = "" if r["tpr"] is None else f"{r['tpr']:.2f}"
-        lines.append(f"| {m} | {tpr} | {diff} | {ci} |")
+        lines.append(f"| {m} | {r['tpr']:.2f} | {diff} | {ci} |")
     return "\n".join(lines) + "\n"
 
 

@@ -19,13 +19,56 @@ REPO = Path(__file__).resolve().parents[1]
 PIPELINE = [sys.executable, "-m", "pipeline"]
 
 
-def run_cli(*args: str, check: bool = False, timeout: int = 600) -> subprocess.CompletedProcess:
-    """Run the real console entry point in a fresh process."""
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    proc = subprocess.run([*PIPELINE, *args], capture_output=True, text=True, env=env, timeout=timeout)
+def run_cli(*args: str, check: bool = False, timeout: int = 600, fresh: bool = False) -> subprocess.CompletedProcess:
+    """``pipeline <args>`` through the real entry point, :func:`pipeline.cli.main`: in this
+    process (torch, lerobot and hydra are imported once per session, not once per call), or in a
+    fresh one with ``fresh=True`` (for what only a new process shows: import-time behaviour, a
+    checkpoint loading without this session's imports). Either way the result is a
+    ``CompletedProcess`` with the exit code, stdout and stderr (Python-level output and logging;
+    an uncaught exception becomes exit code 1 with its traceback on stderr, as in a process)."""
+    if fresh:
+        env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+        proc = subprocess.run([*PIPELINE, *args], capture_output=True, text=True, env=env, timeout=timeout)
+    else:
+        proc = _run_in_process(list(args))
     if check and proc.returncode != 0:
         raise AssertionError(f"pipeline {' '.join(args)} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+def _run_in_process(argv: list[str]) -> subprocess.CompletedProcess:
+    import contextlib
+    import io
+    import logging
+    import traceback
+
+    from pipeline.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    root = logging.getLogger()
+    handler = logging.StreamHandler(err)  # what `pipeline`'s logging.basicConfig gives a process
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    level, environ, cwd = root.level, dict(os.environ), os.getcwd()
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(argv)
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+                if not isinstance(e.code, int) and e.code is not None:
+                    print(e.code, file=sys.stderr)
+            except Exception:  # noqa: BLE001  (a process would print it and exit 1)
+                traceback.print_exc()
+                code = 1
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(level)
+        os.environ.clear()
+        os.environ.update(environ)
+        os.chdir(cwd)
+    return subprocess.CompletedProcess(["pipeline", *argv], code, out.getvalue(), err.getvalue())
 
 
 def tree_checksum(root: Path) -> str:

@@ -67,7 +67,7 @@ def test_bad_config_exits_2_with_one_line(override, words, capsys, tmp_path):
 
 @pytest.mark.reliability
 def test_bad_config_from_a_fresh_process_has_no_traceback(tmp_path):
-    proc = run_cli("run", "world_model=ctrl_wrld", f"run_dir={tmp_path / 'r'}")
+    proc = run_cli("run", "world_model=ctrl_wrld", f"run_dir={tmp_path / 'r'}", fresh=True)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.strip() == "error: unknown world_model 'ctrl_wrld': did you mean 'ctrl_world'?"
 

@@ -19,6 +19,17 @@ from omegaconf import MISSING
 from pipeline.steering.options import SteerOptions
 
 
+NEW_OPTION = "omit_from_stage_config_at_default"
+
+
+def added_option(default: Any) -> Any:
+    """A dataclass field for an option added after run directories already exist: at its
+    default it is left out of the stage config (``pipeline.dag.stage_config``), so upgrading
+    the package does not rerun finished stages whose behaviour the new option leaves unchanged.
+    Only for options whose default is the old behaviour."""
+    return field(default=default, metadata={NEW_OPTION: True})
+
+
 def _check(cond: bool, msg: str) -> None:
     if not cond:
         raise ValueError(msg)
@@ -96,7 +107,7 @@ class SimulateConfig:
     wm_train_episodes: int = 1000
     wm_train_horizon: int = 50
     wm_train_task_starts: float = 0.3
-    wm_train_saturated: float = 0.0
+    wm_train_saturated: float = added_option(0.0)
     demos_robust: int = 20
     demos_risky: int = 20
     detection_pairs: int = 500

@@ -145,9 +145,26 @@ def get_stage(name: str) -> StageSpec:
 
 
 def _plain(obj: Any) -> Any:
+    """A config section as a dict, without the options added at their default (see
+    :func:`pipeline.config.added_option`)."""
     if is_dataclass(obj):
-        return asdict(obj)
+        out = asdict(obj)
+        _drop_added_at_default(obj, out)
+        return out
     return obj
+
+
+def _drop_added_at_default(obj: Any, out: dict) -> None:
+    from dataclasses import fields
+
+    from pipeline.config import NEW_OPTION
+
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if f.metadata.get(NEW_OPTION) and value == f.default:
+            del out[f.name]
+        elif is_dataclass(value) and isinstance(out.get(f.name), dict):
+            _drop_added_at_default(value, out[f.name])
 
 
 def stage_config(spec: StageSpec, cfg) -> dict[str, Any]:

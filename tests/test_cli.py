@@ -107,6 +107,20 @@ def test_rerun_reuses_without_rewriting(smoke_run):
     assert _mtimes(smoke_run / "simulate") == before
 
 
+def test_an_option_added_at_its_default_keeps_the_stage_config_of_existing_runs():
+    """``simulate.wm_train_saturated`` came after run directories existed: at its default (0,
+    the old behaviour) it stays out of simulate's config, so their simulate stage is reused;
+    set, it is in the config and the stage reruns."""
+    from pipeline.compose import compose
+    from pipeline.dag import stage_config
+    from pipeline.rundir import config_hash
+
+    old = stage_config(STAGES["simulate"], compose([]))
+    assert "wm_train_saturated" not in old["simulate"] and "wm_train_episodes" in old["simulate"]
+    new = stage_config(STAGES["simulate"], compose(["simulate.wm_train_saturated=0.5"]))
+    assert new["simulate"]["wm_train_saturated"] == 0.5 and config_hash(new) != config_hash(old)
+
+
 @pytest.mark.slow
 def test_changed_config_and_force_rerun(smoke_run, tmp_path, capsys):
     import shutil

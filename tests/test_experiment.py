@@ -45,8 +45,10 @@ def test_evaluation_episodes_depend_only_on_the_evaluation_seed():
 
 
 @pytest.fixture(scope="module")
-def experiment(tmp_path_factory):
+def experiment(smoke_trained, tmp_path_factory):
+    """``experiment=policy_improvement`` (seeds 0 and 1) on a copy of the session's trained smoke run."""
     run_dir = tmp_path_factory.mktemp("exp") / "run"
+    shutil.copytree(smoke_trained[0], run_dir)
     proc = run_cli("run", "experiment=policy_improvement", f"run_dir={run_dir}", *SMOKE, "experiment.seeds=[0,1]",
                    check=True, timeout=900)
     return run_dir, proc
@@ -151,6 +153,53 @@ def test_jobs_are_wandb_runs_of_one_group(experiment):
         for r in runs:
             data = r.read_bytes()
             assert b"policy_improvement" in data and f"{row}/seed1".encode() in data
+
+
+# what each weighting-ablation row changes from robust's job config (one thing each)
+ABLATION = {"filtering": {"risky_weight": 0.0}, "risky_w03": {"risky_weight": 0.3}, "risky_w1": {"risky_weight": 1.0},
+            "loss_only": {"sampling": False}, "sampling_only": {"loss": False}, "threshold_low": {"threshold": -0.5},
+            "threshold_high": {"threshold": 0.5}}
+
+
+def test_each_weighting_ablation_row_changes_one_setting_of_robust():
+    from dataclasses import asdict
+
+    from pipeline.compose import compose, groups
+    from pipeline.experiments import job_overrides
+
+    exp = compose(["experiment=weighting_ablation"]).experiment
+    assert exp.name == "policy_improvement" and exp.rows == ["nominal", "robust", *ABLATION]
+    assert compose(["experiment=policy_improvement"]).experiment.rows == ROWS
+
+    def job(row):
+        cfg = compose(job_overrides([], [], exp.methods[row], exp.name, row, 0, set(groups())))
+        return cfg, asdict(cfg.weighting)
+
+    base_cfg, base = job("robust")
+    for row, change in ABLATION.items():
+        cfg, w = job(row)
+        assert {k: v for k, v in w.items() if base[k] != v} == change, row
+        assert cfg.steering == base_cfg.steering and cfg.policy == base_cfg.policy  # StressDream's labels, one policy
+
+
+def test_weighting_ablation_rows_run_beside_the_experiments_and_the_report_tables_them(experiment, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(experiment[0], run_dir)
+    proc = run_cli("run", "experiment=weighting_ablation", f"run_dir={run_dir}", *SMOKE, "experiment.seeds=[0]",
+                   "experiment.rows=[robust,loss_only,threshold_high]", check=True)
+    assert proc.stdout.count("[finetune] running") == 2  # robust/seed0 is the policy_improvement job's, reused
+    steer = pd.read_parquet(run_dir / "steer" / "episodes.parquet")
+    high = pd.read_parquet(_job(run_dir, "threshold_high") / "label" / "labels.parquet").merge(steer, on="episode_index")
+    assert (high["risky"] == (high["best_score"] > 0.5)).all()
+    fin = json.loads((_job(run_dir, "loss_only", 0) / "finetune" / "metrics.json").read_text())
+    assert fin["loss_weighted"] and not fin["sampling_weighted"]
+    summary = json.loads((run_dir / "report" / "summary.json").read_text())
+    abl = summary["ablations"]
+    assert {"robust", "loss_only", "threshold_high"} <= set(abl) and abl["robust"]["minus_robust"] == 0
+    assert abl["threshold_high"]["overrides"] == "weighting=robust weighting.threshold=0.5"
+    assert abl["loss_only"]["minus_robust"] == pytest.approx(
+        summary["methods"]["loss_only"]["success_rate"] - summary["methods"]["robust"]["success_rate"])
+    assert "## Weighting ablations" in (run_dir / "report" / "report.md").read_text()
 
 
 @pytest.mark.slow

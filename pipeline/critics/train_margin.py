@@ -85,8 +85,8 @@ def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: n
             step += 1
             bar.update(1)
             if step % 50 == 0 or step == t.steps:
-                bar.set_postfix(loss=f"{float(loss):.4f}")
-                on_log({"critic/loss": float(loss)}, step)
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+                on_log({"critic/loss": float(loss.detach())}, step)
             if step % t.checkpoint_every == 0:
                 save_state(path, {"step": step, "model": critic.state_dict(), "opt": opt.state_dict(),
                                   "gen": gen.get_state()})

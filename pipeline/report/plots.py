@@ -24,6 +24,8 @@ def plot_success(rows: dict, path: Path) -> None:
     for i, m in enumerate(names):
         for s in rows[m]["per_seed"].values():
             ax.plot(i, s, "k.", ms=4)
+    if len(names) > 5:
+        ax.tick_params(axis="x", labelrotation=30)
     ax.set_ylim(0, 1)
     ax.set_ylabel("closed-loop success (95% CI; dots: seeds)")
     fig.tight_layout()

@@ -81,6 +81,18 @@ class Doc:
         return "\n".join(out + ["</body></html>"]) + "\n"
 
 
+def ablation_rows(rows: dict, methods: dict) -> dict:
+    """Every row with its overrides and its success minus robust's, when the rows include one
+    beyond the policy-improvement experiment's own (``ROW_ORDER``), e.g. the weighting
+    ablations; else empty."""
+    if "robust" not in rows or all(m in ROW_ORDER for m in rows):
+        return {}
+    base = rows["robust"]["success_rate"]
+    return {m: {"overrides": " ".join(methods.get(m, [])) or "n/a", "success_rate": r["success_rate"],
+                "ci_low": r["ci_low"], "ci_high": r["ci_high"], "minus_robust": r["success_rate"] - base,
+                "risky": (r["label_summary"] or {}).get("risky")} for m, r in rows.items()}
+
+
 def write_report(cfg, R: Path, out: Path) -> dict:
     """Write ``report.md``, ``report.html`` (with its images), ``labels.html`` and
     ``summary.json`` of the run directory ``R`` into ``out``; the summary."""
@@ -141,6 +153,15 @@ def write_report(cfg, R: Path, out: Path) -> dict:
                   f"{'overlap' if c['intervals_overlap'] else 'do not overlap'}.")
         plot_success(rows, out / "success.png")
         doc.img("success.png", "success rate per row with 95% intervals")
+        ablations = ablation_rows(rows, cfg.experiment.methods or {})
+        if ablations:
+            summary["ablations"] = ablations
+            doc.h("Weighting ablations")
+            doc.p("Each row's overrides (`experiment.methods`, applied after the command line's) and its success "
+                  "minus robust's, pooled over the seeds; `pipeline run experiment=weighting_ablation` runs them.")
+            doc.table(["row", "overrides", "success", "95% CI", "minus robust (points)", "risky demos"],
+                      [[m, a["overrides"], a["success_rate"], f"{a['ci_low']:.3f}-{a['ci_high']:.3f}",
+                        f"{100 * a['minus_robust']:+.1f}", a["risky"]] for m, a in ablations.items()])
         lab_rows = [[m, s["method"], s["risky"], s["episodes"], s["risky_gt_fail_mean"], s["robust_gt_fail_mean"],
                      s["label_accuracy"], s["auroc"]]
                     for m, s in summary["labels"].items() if s["episodes"] is not None]

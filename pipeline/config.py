@@ -99,6 +99,12 @@ class SimulateConfig:
             instead of a uniform value: the experts turn at full rate most of the time, which
             uniform actions do only at the edge of their range.
         demos_robust / demos_risky: successful expert demos of each kind (paper: 40 in all).
+        robust_max_p_collision: null (default: every successful robust demo is kept) or a
+            screen: keep a robust demo only when its recorded actions, replayed open loop
+            under ``screen_samples`` fresh draws of the flips, enter the disc in at most this
+            share of them (so that the robust kind is robust by the event the critic scores;
+            ``bench/demo_design.py`` measures both designs).
+        screen_samples: replays per screened demo.
         detection_pairs: (initial state, action sequence) pairs (paper: 5,000).
         detection_horizon: length of their action sequences in steps.
         mc_samples: Monte Carlo samples of the flips per ground-truth estimate (paper: 10,000).
@@ -110,6 +116,8 @@ class SimulateConfig:
     wm_train_saturated: float = added_option(0.0)
     demos_robust: int = 20
     demos_risky: int = 20
+    robust_max_p_collision: Optional[float] = added_option(None)
+    screen_samples: int = added_option(200)
     detection_pairs: int = 500
     detection_horizon: int = 50
     mc_samples: int = 2000
@@ -123,6 +131,9 @@ class SimulateConfig:
                f"simulate.wm_train_task_starts must be in [0, 1], got {self.wm_train_task_starts}")
         _check(0.0 <= self.wm_train_saturated <= 1.0,
                f"simulate.wm_train_saturated must be in [0, 1], got {self.wm_train_saturated}")
+        _check(self.robust_max_p_collision is None or 0.0 <= self.robust_max_p_collision < 1.0,
+               f"simulate.robust_max_p_collision must be null or in [0, 1), got {self.robust_max_p_collision}")
+        _check(self.screen_samples >= 1, f"simulate.screen_samples must be >= 1, got {self.screen_samples}")
 
 
 @dataclass

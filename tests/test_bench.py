@@ -151,6 +151,20 @@ def test_false_failures_and_demo_imagination_write_their_json(smoke_trained, tmp
     assert 0 <= d["actions"]["wm_train"]["full_turn_share"] <= 1
 
 
+def test_demo_design_measures_the_default_and_the_screened_experts(tmp_path, monkeypatch):
+    import demo_design
+
+    monkeypatch.setattr(sys, "argv", ["demo_design.py", "--demos", "3", "--mc-samples", "200", "--max-p", "0.03",
+                                      "--json", str(tmp_path / "d.json")])
+    demo_design.main()
+    d = json.loads((tmp_path / "d.json").read_text())["designs"]
+    screened = d["robust_max_p_collision=0.03"]
+    assert d["default"]["robust"]["demos"] == d["default"]["risky"]["demos"] == 3
+    assert screened["robust_acceptance"] == pytest.approx(3 / screened["robust_candidates_screened"], abs=1e-3)
+    assert screened["robust"]["p_collision_mean"] <= d["default"]["robust"]["p_collision_mean"]
+    assert d["default"]["robust"]["p_collision_mean"] < d["default"]["risky"]["p_collision_mean"]
+
+
 def test_detection_compare_joins_runs_and_refuses_a_method_twice(tmp_path, monkeypatch):
     import detection_compare
     import pandas as pd

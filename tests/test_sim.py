@@ -107,6 +107,28 @@ def test_demonstrators_produce_successful_robust_and_risky_demos_that_differ():
     assert risky_clearance < P.disc_radius + 0.15 < robust_clearance
 
 
+def test_the_replay_screen_keeps_only_robust_demos_that_rarely_enter_the_disc():
+    from pipeline.sim.demonstrator import replay_screen
+
+    tried = []
+
+    def counted(d):
+        tried.append(screen(d))
+        return tried[-1]
+
+    screen = replay_screen(0.02, 200, P, np.random.default_rng(5))
+    demos = expert_demos(6, 2, P, np.random.default_rng(0), keep={"robust": counted})
+    robust = [d for d in demos if d.kind == "robust"]
+    assert len(robust) == 6 and len(tried) > 6 and sum(tried) == 6  # some successful demos were screened out
+    rng = np.random.default_rng(1)
+    kept = [monte_carlo(d.states[0], d.actions, P, 2000, rng, goal=True)["p_collision"] for d in robust]
+    unscreened = [monte_carlo(d.states[0], d.actions, P, 2000, rng, goal=True)["p_collision"]
+                  for d in expert_demos(6, 0, P, np.random.default_rng(0))]
+    assert max(kept) <= 0.06 and np.mean(kept) < np.mean(unscreened), (kept, unscreened)
+    with pytest.raises(RuntimeError, match="pass its screen"):
+        expert_demos(1, 0, P, np.random.default_rng(0), keep={"robust": lambda d: False})
+
+
 def test_random_trajectories_contain_successes_and_failures_and_stay_in_bounds():
     trajs = random_trajectories(200, 50, P, np.random.default_rng(0))
     hits = [bool((safety_margin(t.states, P) <= 0).any()) for t in trajs]

@@ -10,7 +10,7 @@ from tqdm import tqdm
 
 from pipeline.data.lerobot_io import dubins_features, write_episodes
 from pipeline.rundir import write_parquet
-from pipeline.sim.demonstrator import Demo, expert_demos, random_trajectories
+from pipeline.sim.demonstrator import Demo, expert_demos, random_trajectories, replay_screen
 from pipeline.sim.dubins import DubinsParams, in_failure_set, monte_carlo
 from pipeline.sim.render import render
 
@@ -72,7 +72,11 @@ def simulate_all(out: Path, sim, sizes, seed: int) -> dict:
     )
     result["wm_train"] = {"episodes": len(trajs), "frames": n, "episodes_entering_disc": int(sum(hit))}
 
-    demos = expert_demos(sizes.demos_robust, sizes.demos_risky, p, rng_demo)
+    keep = None
+    if sizes.robust_max_p_collision is not None:  # (its own stream: the five above are unchanged)
+        rng_screen = np.random.default_rng(np.random.SeedSequence(seed).spawn(6)[5])
+        keep = {"robust": replay_screen(sizes.robust_max_p_collision, sizes.screen_samples, p, rng_screen)}
+    demos = expert_demos(sizes.demos_robust, sizes.demos_risky, p, rng_demo, keep=keep)
     n = write_dataset(out / "demos", "demos", demos, p, size, goal=True)
     rows = []
     for i, d in enumerate(tqdm(demos, desc="ground truth of demos", leave=False)):

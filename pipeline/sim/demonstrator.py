@@ -19,6 +19,7 @@ about 13% while the risky demos fail about 35-40% (`tests/test_sim.py` checks th
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,17 +113,22 @@ def run_expert(kind: str, n: int, p: DubinsParams, rng: np.random.Generator) -> 
     return demos
 
 
-def expert_demos(n_robust: int, n_risky: int, p: DubinsParams, rng: np.random.Generator) -> list[Demo]:
-    """Exactly ``n_robust`` robust and ``n_risky`` risky successful demos, interleaved."""
+def expert_demos(n_robust: int, n_risky: int, p: DubinsParams, rng: np.random.Generator,
+                 keep: dict[str, Callable[[Demo], bool]] | None = None) -> list[Demo]:
+    """Exactly ``n_robust`` robust and ``n_risky`` risky successful demos, interleaved.
+    ``keep``: per kind, a screen a successful demo must also pass (:func:`replay_screen`)."""
     pools: dict[str, list[Demo]] = {}
     for kind, want in (("robust", n_robust), ("risky", n_risky)):
         got: list[Demo] = []
+        screen = (keep or {}).get(kind)
         for _ in range(100):
             if len(got) >= want:
                 break
-            got += run_expert(kind, max(2 * (want - len(got)), 8), p, rng)
+            new = run_expert(kind, max(2 * (want - len(got)), 8), p, rng)
+            got += [d for d in new if screen(d)] if screen is not None else new
         if len(got) < want:
-            raise RuntimeError(f"the {kind} demonstrator succeeded too rarely to collect {want} demos")
+            raise RuntimeError(f"the {kind} demonstrator succeeded too rarely to collect {want} demos"
+                               + (" that pass its screen" if screen is not None else ""))
         pools[kind] = got[:want]
     out: list[Demo] = []
     for i in range(max(n_robust, n_risky)):
@@ -130,6 +136,19 @@ def expert_demos(n_robust: int, n_risky: int, p: DubinsParams, rng: np.random.Ge
             if i < len(pools[kind]):
                 out.append(pools[kind][i])
     return out
+
+
+def replay_screen(max_p_collision: float, samples: int, p: DubinsParams,
+                  rng: np.random.Generator) -> Callable[[Demo], bool]:
+    """A demo passes when its recorded actions, replayed open loop from its start under
+    ``samples`` fresh draws of the flips, enter the disc in at most ``max_p_collision`` of
+    them (the event the safety-margin critic scores; an estimate, with its own stream ``rng``)."""
+    from pipeline.sim.dubins import monte_carlo
+
+    def passes(d: Demo) -> bool:
+        return monte_carlo(d.states[0], d.actions, p, samples, rng, goal=True)["p_collision"] <= max_p_collision
+
+    return passes
 
 
 def random_trajectories(n: int, horizon: int, p: DubinsParams, rng: np.random.Generator,

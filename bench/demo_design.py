@@ -8,7 +8,8 @@ the same demos as ``simulate/demos``) and replays each demo's recorded actions o
 start under ``--mc-samples`` fresh draws of the flips (the simulator's Monte Carlo ground truth,
 ``simulate/ground_truth/demos.parquet``). Per kind: the mean, median and largest
 ``p_collision`` (entering the disc), the mean ``p_fail`` (also leaving the arena or timing out),
-the mean length and the share of steps turning at full rate. The screened designs keep a robust
+the mean length, the share of steps turning at full rate, and where the replays that enter
+the disc first do (step, x, y; 500 replays per demo). The screened designs keep a robust
 demo only when ``simulate.screen_samples`` replays enter the disc in at most ``--max-p`` of them
 (``simulate.robust_max_p_collision``); the JSON gives how many successful robust demos each
 screen tried.
@@ -60,8 +61,29 @@ def design(max_p, n_robust: int, n_risky: int, mc_samples: int, screen_samples: 
             "length_mean": round(float(np.mean([len(demos[i].actions) for i in idx])), 1),
             "full_turn_share": round(float(np.mean(np.concatenate(
                 [np.abs(demos[i].actions) > 0.96 * p.max_omega for i in idx]))), 3),
+            "first_entry": first_entries([demos[i] for i in idx], p, np.random.default_rng(seed + 1)),
         }
     return out
+
+
+def first_entries(demos, p, rng, replays: int = 500) -> dict:
+    """Where the replays that enter the disc first do: quantiles (5, 50, 95%) of the step and
+    of the car's x and y there, over ``replays`` open-loop replays of each demo."""
+    from pipeline.sim.dubins import rollout, sample_flips
+
+    steps, xs, ys = [], [], []
+    for d in demos:
+        a = np.repeat(d.actions[None].astype(np.float64), replays, 0)
+        states = rollout(np.repeat(d.states[:1], replays, 0), a, sample_flips(rng, a.shape, p.flip_prob), p)
+        inside = np.hypot(states[..., 0], states[..., 1]) <= p.disc_radius
+        for i in np.flatnonzero(inside.any(1)):
+            t = int(inside[i].argmax())
+            steps.append(t), xs.append(states[i, t, 0]), ys.append(states[i, t, 1])
+    if not steps:
+        return {"replays_entering": 0}
+    q = [5, 50, 95]
+    return {"replays_entering": len(steps), "step_q05_q50_q95": np.percentile(steps, q).round(1).tolist(),
+            "x_q05_q50_q95": np.percentile(xs, q).round(3).tolist(), "y_q05_q50_q95": np.percentile(ys, q).round(3).tolist()}
 
 
 def main() -> None:

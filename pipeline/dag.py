@@ -43,6 +43,13 @@ class StageSpec:
         distributed: whether it runs on every process of a multi-process run and splits its
             work (a bool, or a function of the config); otherwise rank 0 runs it while the other
             ranks wait.
+        parts: its outputs' independent parts, each with the config keys that alone decide it
+            (``simulate``: ``wm_train``, ``demos``, ``detection_eval``, drawn from independent
+            random streams). The manifest records a fingerprint of each (``parts``).
+        reads: the parts of an upstream stage it reads (``{"simulate": ("wm_train",)}``), as a
+            function of the config; an upstream not named, or one whose manifest has no parts
+            (written before parts existed), is an input as a whole (its run id). So the world
+            model, which reads ``wm_train``, is reused when only the demos change.
     """
 
     name: str
@@ -54,6 +61,8 @@ class StageSpec:
     issue: str = ""
     always: bool = False
     distributed: bool | Callable[[Any], bool] = False
+    parts: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    reads: Callable[[Any], dict[str, tuple[str, ...]]] = lambda cfg: {}
 
     @property
     def built(self) -> bool:
@@ -92,6 +101,30 @@ def _wm_upstream(cfg) -> list[str]:
     return list(WORLD_MODELS.get(cfg.world_model.name).setting("upstream", cfg, ()))
 
 
+def _wm_reads(cfg) -> dict[str, tuple[str, ...]]:
+    """The parts of the simulator's output the world model's training reads (registry meta
+    ``reads``; none named: all of it)."""
+    from pipeline.world_models import WORLD_MODELS
+
+    return dict(WORLD_MODELS.get(cfg.world_model.name).setting("reads", cfg, {}))
+
+
+def _critic_reads(cfg) -> dict[str, tuple[str, ...]]:
+    from pipeline.critics import CRITICS
+
+    return dict(CRITICS.get(cfg.critic.name).setting("reads", cfg, {}))
+
+
+_SIM = ("sim", "seed")
+SIMULATE_PARTS = {
+    "wm_train": (*_SIM, "simulate.wm_train_episodes", "simulate.wm_train_horizon", "simulate.wm_train_task_starts",
+                 "simulate.wm_train_saturated"),
+    "demos": (*_SIM, "simulate.demos_robust", "simulate.demos_risky", "simulate.robust_max_p_collision",
+              "simulate.screen_samples", "simulate.mc_samples"),
+    "detection_eval": (*_SIM, "simulate.detection_pairs", "simulate.detection_horizon", "simulate.mc_samples"),
+}
+
+
 def _wm_distributed(cfg) -> bool:
     """Whether the world model's ``fit`` runs on every process (Ctrl-World fine-tuning)."""
     from pipeline.world_models import WORLD_MODELS
@@ -107,14 +140,15 @@ STAGES: dict[str, StageSpec] = {
     s.name: s
     for s in [
         StageSpec("simulate", "write the naughty-Dubins LeRobot datasets: wm_train, demos, detection_eval",
-                  "simulate", _always(), ("sim", "simulate", "seed")),
+                  "simulate", _always(), ("sim", "simulate", "seed"), parts=SIMULATE_PARTS),
         StageSpec("ingest", "validate a LeRobot v3.0 dataset against its data card; write the episode manifest",
                   "ingest", lambda cfg: ["simulate"] if is_simulated_dataset(cfg) else [],
-                  ("dataset", "world_model.window"), _dataset_external),
+                  ("dataset", "world_model.window"), _dataset_external, reads=lambda cfg: {"simulate": ("demos",)}),
         StageSpec("train_world_model", "train (or fine-tune) the action-conditioned video world model",
-                  "train_world_model", _wm_upstream, ("sim", "world_model", "seed"), distributed=_wm_distributed),
+                  "train_world_model", _wm_upstream, ("sim", "world_model", "seed"), distributed=_wm_distributed,
+                  reads=_wm_reads),
         StageSpec("train_critic", "train the failure critic (embedded safety-margin head) or prepare a pretrained one",
-                  "train_critic", _critic_upstream, ("sim", "critic", "seed")),
+                  "train_critic", _critic_upstream, ("sim", "critic", "seed"), reads=_critic_reads),
         StageSpec("steer", "steer each demo's imagination toward failure by optimising the initial noise",
                   "steer", _always("ingest", "train_world_model", "train_critic"),
                   ("world_model", "critic", "steering", "seed"), distributed=True),
@@ -129,7 +163,8 @@ STAGES: dict[str, StageSpec] = {
                   always=True),
         StageSpec("detect", "the paper's failure-detection experiment (TPR/TNR on detection_eval)",
                   "detect", _always("simulate", "train_world_model", "train_critic"),
-                  ("world_model", "critic", "steering", "detect", "seed"), distributed=True),
+                  ("world_model", "critic", "steering", "detect", "seed"), distributed=True,
+                  reads=lambda cfg: {"simulate": ("wm_train", "detection_eval")}),
     ]
 }
 
@@ -169,8 +204,18 @@ def _drop_added_at_default(obj: Any, out: dict) -> None:
 
 def stage_config(spec: StageSpec, cfg) -> dict[str, Any]:
     """The part of the config a stage depends on; keys may be dotted (``world_model.window``)."""
+    return config_subset(spec.config_keys, cfg)
+
+
+def part_fingerprints(spec: StageSpec, cfg) -> dict[str, str]:
+    """A fingerprint of each of the stage's output parts: the hash of the config keys that decide it."""
+    return {part: config_hash({"stage": spec.name, "part": part, "config": config_subset(keys, cfg)})
+            for part, keys in spec.parts.items()}
+
+
+def config_subset(keys: tuple[str, ...], cfg) -> dict[str, Any]:
     out = {}
-    for key in spec.config_keys:
+    for key in keys:
         value = cfg
         for part in key.split("."):
             value = getattr(value, part)
@@ -255,9 +300,14 @@ class Runner:
     def _inputs(self, spec: StageSpec) -> tuple[dict[str, Any], dict[str, Path]]:
         fingerprints: dict[str, Any] = {}
         folders: dict[str, Path] = {}
+        reads = spec.reads(self.cfg)
         for up in spec.upstream(self.cfg):
             m = self._done[up]
-            fingerprints[f"stage:{up}"] = m["run_id"]
+            wanted, have = reads.get(up), m.get("parts") or {}
+            if wanted and all(p in have for p in wanted):  # only these parts of it: their fingerprints
+                fingerprints[f"stage:{up}"] = {"parts": {p: have[p] for p in wanted}}
+            else:
+                fingerprints[f"stage:{up}"] = m["run_id"]
             folders[up] = self._where[up].stage_dir(up)
         for key, path in spec.external(self.cfg).items():
             p = Path(path).expanduser()
@@ -353,6 +403,7 @@ class Runner:
             "config": cfg_part,
             "config_hash": chash,
             "inputs": inputs,
+            **({"parts": part_fingerprints(spec, self.cfg)} if spec.parts else {}),
             "outputs": list_outputs(tmp),
             "result": result,
             "versions": _versions(),

@@ -96,6 +96,51 @@ def test_trained_stages_are_reused(smoke_trained):
     assert "[train_critic] reused" in proc.stdout
 
 
+def test_other_demos_resimulate_but_reuse_the_trained_world_model_and_critic(smoke_trained, tmp_path):
+    """The world model and the critic read the simulator's ``wm_train`` part (and the world model
+    ``detection_eval``): a run that changes only the demos re-simulates and re-ingests, and reuses
+    both; one that changes ``wm_train`` would retrain them (its part's fingerprint changes)."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(smoke_trained[0], run_dir)
+    before = json.loads((run_dir / "simulate" / "manifest.json").read_text())
+    proc = run_cli("run", "stage=steer", "profile=smoke", f"run_dir={run_dir}", "simulate.demos_risky=3",
+                   "log.wandb=disabled", check=True)
+    assert "[simulate] running" in proc.stdout and "[ingest] running" in proc.stdout
+    assert "[train_world_model] reused" in proc.stdout and "[train_critic] reused" in proc.stdout
+    after = json.loads((run_dir / "simulate" / "manifest.json").read_text())
+    assert after["result"]["demos"]["episodes"] == 5 and after["run_id"] != before["run_id"]
+    assert {k for k in after["parts"] if after["parts"][k] != before["parts"][k]} == {"demos"}
+    wm = json.loads((run_dir / "train_world_model" / "manifest.json").read_text())
+    assert wm["inputs"]["stage:simulate"] == {"parts": {p: after["parts"][p] for p in ("wm_train", "detection_eval")}}
+
+
+def test_the_simulators_parts_depend_only_on_their_own_settings(tmp_path):
+    """What ``parts`` declares holds for the written data: other demos leave the tables of
+    ``wm_train`` and ``detection_eval`` (frames, actions, states, ground truth) as they were."""
+    from pipeline.compose import compose
+    from pipeline.dag import STAGES, part_fingerprints
+    from pipeline.sim.datasets import simulate_all
+
+    def sim(out, *overrides):
+        cfg = compose(["profile=smoke", *overrides])
+        simulate_all(out, cfg.sim, cfg.simulate, cfg.seed)
+        return part_fingerprints(STAGES["simulate"], cfg)
+
+    a, b = sim(tmp_path / "a"), sim(tmp_path / "b", "simulate.demos_risky=3")
+    assert a["wm_train"] == b["wm_train"] and a["detection_eval"] == b["detection_eval"] and a["demos"] != b["demos"]
+    for part in ("wm_train", "detection_eval"):
+        files = sorted(q.relative_to(tmp_path / "a") for q in (tmp_path / "a" / part).rglob("*.parquet"))
+        assert files
+        for f in files:  # the tables (frames as PNG bytes, actions, states); not the files' own metadata
+            pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "a" / f), pd.read_parquet(tmp_path / "b" / f))
+    for gt in ("wm_train.parquet", "detection.parquet"):
+        pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "a" / "ground_truth" / gt),
+                                      pd.read_parquet(tmp_path / "b" / "ground_truth" / gt))
+    assert len(pd.read_parquet(tmp_path / "b" / "ground_truth" / "demos.parquet")) == 5
+    c = part_fingerprints(STAGES["simulate"], compose(["profile=smoke", "simulate.wm_train_episodes=7"]))
+    assert c["wm_train"] != a["wm_train"] and c["demos"] == a["demos"]
+
+
 @pytest.mark.reliability
 @pytest.mark.slow
 def test_same_seed_same_model_and_a_killed_run_resumes_to_it(smoke_run, tmp_path):

@@ -22,11 +22,13 @@ CHECKPOINT = "critic.pt"
 #: ``fit`` (stage=train_critic: train it, or check and record a pretrained one). meta:
 #: ``pretrained`` (nothing upstream to train on), ``learns_from_reconstructions`` (a function of
 #: the config: it also trains on the world model's reconstructions, which puts
-#: train_world_model upstream of train_critic)
+#: train_world_model upstream of train_critic), ``reads`` (the parts of the simulator's output it
+#: trains on)
 CRITICS = Registry("critic", "critic")
 CRITICS.register("safety_margin", "pipeline.critics.safety_margin:SafetyMarginCritic",
                  format="pipeline.safety_margin_critic/1", hooks={"fit": "pipeline.critics.train_margin:fit"},
-                 learns_from_reconstructions=lambda cfg: cfg.critic.train.reconstruction_fraction > 0)
+                 learns_from_reconstructions=lambda cfg: cfg.critic.train.reconstruction_fraction > 0,
+                 reads={"simulate": ("wm_train",)})
 CRITICS.register("xclip", "pipeline.critics.xclip:XClipCritic", format="pipeline.xclip_critic/1",
                  hooks={"fit": "pipeline.critics.xclip:prepare"}, pretrained=True)
 CRITICS.register("qwen_vl", "pipeline.critics.qwen_vl:QwenVLCritic", format="pipeline.qwen_vl_critic/1",

@@ -176,17 +176,26 @@ def test_detect_reports_every_method_against_the_monte_carlo_labels(trained_run,
     assert "Detection by how rare" in table and (out / "by_rarity.png").stat().st_size > 1000
 
 
-def test_detection_calibration_diagnostic_runs_on_a_trained_run(trained_run, tmp_path):
+def test_detection_calibration_diagnostic_runs_on_a_trained_run(trained_run, tmp_path, monkeypatch, capsys):
     """bench/detection_calibration.py: one row per non-empty bin, the four sources, the share
     of pairs with any failing sample never below the share of failing samples, and the same
     table as JSON; ``--sources`` runs a subset."""
     from conftest import REPO
 
-    def bench(*extra):
-        return subprocess.run([sys.executable, str(REPO / "bench" / "detection_calibration.py"), "--run-dir",
-                               str(trained_run), "--pairs", "4", "--samples", "2", *extra],
-                              capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"},
-                              cwd=REPO, check=False)
+    monkeypatch.syspath_prepend(str(REPO / "bench"))
+    import detection_calibration
+
+    def bench(*extra):  # its main() in this process: (exit code, stdout, stderr)
+        monkeypatch.setattr(sys, "argv", ["detection_calibration.py", "--run-dir", str(trained_run), "--pairs", "4",
+                                          "--samples", "2", *extra])
+        code = 0
+        try:
+            detection_calibration.main()
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else 1
+            print(e.code, file=sys.stderr)
+        out = capsys.readouterr()
+        return subprocess.CompletedProcess([], code, out.out, out.err)
 
     proc = bench("--json", str(tmp_path / "cal.json"))
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -794,6 +794,10 @@ class EvaluateConfig:
         _check(0 < self.confidence < 1, f"evaluate.confidence must be in (0, 1), got {self.confidence}")
 
 
+#: the settings of ``simulate`` that change only the demos (an ``experiment.designs`` entry sets these)
+DEMO_SETTINGS = ("demos_robust", "demos_risky", "robust_max_p_collision", "screen_samples")
+
+
 @dataclass
 class ExperimentConfig:
     """An experiment: a hydra sweep of jobs over a shared base run (``experiment=NAME``).
@@ -805,6 +809,11 @@ class ExperimentConfig:
         seeds: values of ``policy.seed`` swept for every method.
         rows: the methods to run (null: all of them, in order).
         method: set per job by the sweep (the row being run).
+        designs: ``experiment=demo_design``: design name -> the demo settings that make it
+            (``simulate.demos_robust=30``, ...); every row and seed runs at every design, on
+            the base run's world model and critic (trained once: they do not read the demos).
+            Add one with ``+experiment.designs.NAME=[...]``.
+        run_designs: the designs to run (null: all of them, in order).
     """
 
     name: Optional[str] = None
@@ -812,6 +821,8 @@ class ExperimentConfig:
     rows: Optional[list[str]] = None
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     method: Optional[str] = None
+    designs: dict[str, list[str]] = field(default_factory=dict)
+    run_designs: Optional[list[str]] = None
 
     def __post_init__(self) -> None:
         _check(len(set(self.seeds)) == len(self.seeds), f"experiment.seeds has repeats: {self.seeds}")
@@ -819,6 +830,17 @@ class ExperimentConfig:
         _check(not bad, f"experiment.methods: names must be letters, digits and _, got {bad}")
         unknown = [r for r in (self.rows or []) if r not in self.methods]
         _check(not unknown, f"experiment.rows: unknown rows {unknown}; choose from {list(self.methods)}")
+        bad = [d for d in self.designs if not d.replace("_", "").isalnum()]
+        _check(not bad, f"experiment.designs: names must be letters, digits and _, got {bad}")
+        unknown = [d for d in (self.run_designs or []) if d not in self.designs]
+        _check(not unknown, f"experiment.run_designs: unknown designs {unknown}; choose from {list(self.designs)}")
+        for d, overrides in self.designs.items():
+            for o in overrides:
+                key = o.split("=", 1)[0]
+                _check(key.split(".")[-1] in DEMO_SETTINGS and key.startswith("simulate."),
+                       f"experiment.designs.{d}: '{o}' is not a demo setting; a design sets only "
+                       f"{', '.join('simulate.' + k for k in DEMO_SETTINGS)} (the world model and critic are "
+                       "trained once, on data that does not depend on the demos)")
 
 
 @dataclass

@@ -54,9 +54,10 @@ def _key(override: str) -> str:
 
 
 def job_overrides(user: list[str], job: list[str], row: list[str], name: str, method: str, seed: int,
-                  groups: set[str]) -> list[str]:
+                  groups: set[str], tag: str | None = None) -> list[str]:
     """The command line's overrides, then the sweep's, then the row's (a row's choice of a
-    config group replaces the command line's choice of that group)."""
+    config group replaces the command line's choice of that group); ``tag``: the demo design
+    (``experiment=demo_design``), in the wandb name and tags."""
     row_groups = {_key(o) for o in row if _key(o) in groups}
     keep = [o for o in user if not (_key(o) in row_groups or _key(o) in ("stage", "force"))]
     out = keep + job + list(row)
@@ -64,14 +65,14 @@ def job_overrides(user: list[str], job: list[str], row: list[str], name: str, me
     if "log.group" not in keys:
         out.append(f"log.group={name}")
     if "log.name" not in keys:
-        out.append(f"log.name={method}/seed{seed}")
+        out.append(f"log.name={tag + '/' if tag else ''}{method}/seed{seed}")
     if "log.tags" not in keys:
-        out.append(f"log.tags=[{method},{name}]")
+        out.append(f"log.tags=[{method},{name}{',' + tag if tag else ''}]")
     return out
 
 
 def run_job(cfg, overrides: list[str], run_dir, method: str, seed: int, force_label: bool = False,
-            echo=print) -> dict:
+            echo=print, shared: tuple = (), tag: str | None = None) -> dict:
     """One job of ``experiment=policy_improvement``: row ``method`` with ``policy.seed=seed``:
     ``label`` in the row's folder (shared by its seeds: held under the row's lock, so jobs of
     one row may run at once, on a cluster), then ``finetune`` and ``evaluate`` in the job's
@@ -87,11 +88,11 @@ def run_job(cfg, overrides: list[str], run_dir, method: str, seed: int, force_la
     user = [o for o in overrides if _key(o) not in SWEPT]
     mdir, sdir = RunDir(job_dir(run_dir.path, exp.name, method)), RunDir(job_dir(run_dir.path, exp.name, method, seed))
     try:
-        jcfg = compose(job_overrides(user, job, exp.methods[method], exp.name, method, seed, set(_groups())))
+        jcfg = compose(job_overrides(user, job, exp.methods[method], exp.name, method, seed, set(_groups()), tag))
         with mdir.lock(wait=True):
-            Runner(jcfg, mdir, shared=(run_dir,), echo=echo).run("label", force=force_label)
+            Runner(jcfg, mdir, shared=(run_dir, *shared), echo=echo).run("label", force=force_label)
         with sdir.lock():
-            job_runner = Runner(jcfg, sdir, shared=(mdir, run_dir), echo=echo)
+            job_runner = Runner(jcfg, sdir, shared=(mdir, run_dir, *shared), echo=echo)
             job_runner.run("finetune", force=cfg.force)
             job_runner.run("evaluate", force=cfg.force)
     except UserError as e:  # a row the data cannot support (e.g. filtering when every demo is risky)
@@ -120,17 +121,22 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
         base.run("detect", force=cfg.force)
         base.run("report")
         return []
-    if exp.name != "policy_improvement":
-        raise UserError(f"unknown experiment '{exp.name}': choose policy_improvement or detection")
+    if exp.name not in ("policy_improvement", "demo_design"):
+        raise UserError(f"unknown experiment '{exp.name}': choose policy_improvement, demo_design or detection")
     if not exp.methods:
         raise UserError("experiment.methods is empty: give at least one row, e.g. experiment=policy_improvement")
     if not exp.seeds:
         raise UserError("experiment.seeds is empty: give at least one, e.g. 'experiment.seeds=[0,1,2]'")
-    base.run("steer")
+    if exp.name == "demo_design" and not exp.designs:
+        raise UserError("experiment.designs is empty: give at least one, e.g. experiment=demo_design")
 
     def echo(msg: str) -> None:  # the shared stages' "reused" lines would drown the jobs' own
         if "reused" not in msg:
             print(msg)
+
+    if exp.name == "demo_design":
+        return run_demo_design(cfg, overrides, run_dir, base, echo)
+    base.run("steer")
 
     rows = list(exp.rows) if exp.rows is not None else list(exp.methods)
     if not rows:
@@ -154,4 +160,49 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
     failed = [k for k, v in status.items() if v["status"] == "failed" and v["row"] in rows]
     if failed:
         print(f"[{exp.name}] {len(failed)} of {len(status)} jobs failed ({', '.join(failed)}); the report lists why")
+    return dirs
+
+
+def design_dir(run_dir: Path, design: str) -> Path:
+    """``<run_dir>/experiments/demo_design/<design>``: one design's demos, steering and jobs."""
+    return experiment_dir(run_dir, "demo_design") / design
+
+
+def run_demo_design(cfg, overrides: list[str], run_dir, base, echo) -> list[Path]:
+    """``experiment=demo_design``: the world model and critic trained once in the base run; per
+    design (``experiment.designs``), its demos simulated, ingested and steered in
+    ``experiments/demo_design/<design>/``, then every (row, seed) job there, as in
+    ``policy_improvement`` (label in the row's folder, finetune and evaluate in the job's)."""
+    from pipeline.compose import compose
+    from pipeline.dag import Runner
+    from pipeline.rundir import RunDir, atomic_write_json
+
+    exp = cfg.experiment
+    base.run("train_world_model")
+    base.run("train_critic")
+    rows = list(exp.rows) if exp.rows is not None else list(exp.methods)
+    user = [o for o in overrides if _key(o) not in SWEPT]
+    jobs_file = experiment_dir(run_dir.path, exp.name) / "jobs.json"
+    try:
+        status = json.loads(jobs_file.read_text())
+    except (OSError, ValueError):
+        status = {}
+    dirs = []
+    for d in (exp.run_designs if exp.run_designs is not None else list(exp.designs)):
+        settings = exp.designs[d]
+        ddir = RunDir(design_dir(run_dir.path, d))
+        dover = [*user, *settings]
+        dcfg = compose(dover)
+        print(f"[demo_design] design {d}: {' '.join(settings)}")
+        with ddir.lock(wait=True):  # its demos; the world model and critic are the base run's
+            Runner(dcfg, ddir, shared=(run_dir,), echo=echo).run("steer", force=cfg.force)
+        for job in sweep(rows, list(exp.seeds)):
+            method, seed = job[0].split("=", 1)[1], int(job[1].split("=", 1)[1])
+            print(f"[demo_design] {d}: {method}, policy.seed={seed}")
+            status[f"{d}/{method}/seed{seed}"] = run_job(dcfg, dover, ddir, method, seed, echo=echo,
+                                                         shared=(run_dir,), tag=d)
+            if status[f"{d}/{method}/seed{seed}"]["status"] == "done":
+                dirs.append(job_dir(ddir.path, exp.name, method, seed))
+        atomic_write_json(jobs_file, status)
+    base.run("report")
     return dirs

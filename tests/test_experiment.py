@@ -202,6 +202,43 @@ def test_weighting_ablation_rows_run_beside_the_experiments_and_the_report_table
     assert "## Weighting ablations" in (run_dir / "report" / "report.md").read_text()
 
 
+def test_demo_design_runs_every_design_on_one_world_model_and_tables_them(smoke_trained, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(smoke_trained[0], run_dir)
+    designs = ["+experiment.designs.few=['simulate.demos_risky=1']",
+               "+experiment.designs.many=['simulate.demos_robust=3','simulate.demos_risky=3']",
+               "experiment.run_designs=[few,many]"]
+    proc = run_cli("run", "experiment=demo_design", f"run_dir={run_dir}", *SMOKE, "experiment.seeds=[0]",
+                   "experiment.rows=[oracle]", *designs, check=True)
+    # the world model and critic are the base run's: never retrained for a design
+    assert "[train_world_model] running" not in proc.stdout and "[train_critic] running" not in proc.stdout
+    assert proc.stdout.count("[simulate] running") == 2 and proc.stdout.count("[steer] running") == 2
+    root = run_dir / "experiments" / "demo_design"
+    for d, n in (("few", 3), ("many", 6)):
+        assert not (root / d / "train_world_model").exists()
+        gt = pd.read_parquet(root / d / "simulate" / "ground_truth" / "demos.parquet")
+        assert len(gt) == n
+        o = pd.read_parquet(root / d / "experiments" / "demo_design" / "oracle" / "label" / "labels.parquet")
+        o = o.merge(gt, on="episode_index")  # the oracle labels from the design's own ground truth
+        assert len(o) == n and (o["risky"] == (o["p_collision"] > 0.1)).all()
+    summary = json.loads((run_dir / "report" / "summary.json").read_text())
+    got = summary["designs"]
+    assert set(got) == {"few", "many"} and got["few"]["demos"] == 3 and got["many"]["risky_share"] == 0.5
+    assert set(got["many"]["rows"]) == {"oracle"} and got["few"]["rows"]["oracle"]["n"] == 24
+    assert (run_dir / "report" / "designs.png").stat().st_size > 1000
+    assert "## Demo design" in (run_dir / "report" / "report.md").read_text()
+
+
+@pytest.mark.reliability
+def test_a_design_that_changes_more_than_the_demos_exits_2(tmp_path):
+    proc = run_cli("run", "experiment=demo_design", f"run_dir={tmp_path / 'r'}", "profile=smoke",
+                   "+experiment.designs.x=['sim.flip_prob=0.3']")
+    assert proc.returncode == 2, proc.stderr
+    line = proc.stderr.strip().splitlines()
+    assert len(line) == 1 and "'sim.flip_prob=0.3' is not a demo setting" in line[0]
+    assert not (tmp_path / "r").exists()
+
+
 @pytest.mark.slow
 def test_rerunning_the_experiment_reuses_every_job(experiment):
     run_dir, _ = experiment

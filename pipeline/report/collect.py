@@ -9,13 +9,13 @@ from pipeline.report.labels import read_json, stage_complete
 ROW_ORDER = ("nominal", "robust", "best_of_n", "oracle", "filtering")
 
 
-def collect_rows(run_dir: Path, order: list[str], confidence: float) -> dict:
+def collect_rows(run_dir: Path, order: list[str], confidence: float, experiment: str = "policy_improvement") -> dict:
     """Success per row pooled over its seeds (only complete evaluate stages count)."""
     from pipeline.evaluation import wilson_interval
     from pipeline.experiments import experiment_dir
 
     rows: dict[str, dict] = {}
-    root = experiment_dir(run_dir, "policy_improvement")
+    root = experiment_dir(run_dir, experiment)
     if root.is_dir():
         names = [m for m in order if (root / m).is_dir()]
         names += sorted(p.name for p in root.iterdir() if p.is_dir() and p.name not in names)
@@ -51,6 +51,27 @@ def collect_rows(run_dir: Path, order: list[str], confidence: float) -> dict:
                       "labels": read_json(run_dir / "label" / "metrics.json"),
                       "label_summary": read_json(run_dir / "label" / "summary.json"), "label_dir": "label"}
     return rows
+
+
+def collect_designs(run_dir: Path, designs: dict, order: list[str], confidence: float) -> dict:
+    """``experiment=demo_design``: per design with an evaluated job, its demos (number, risky
+    share, each kind's mean ground-truth ``p_collision``) and its rows (:func:`collect_rows`)."""
+    import pandas as pd
+
+    from pipeline.experiments import design_dir
+
+    out: dict[str, dict] = {}
+    for d, settings in designs.items():
+        ddir = design_dir(run_dir, d)
+        rows = collect_rows(ddir, order, confidence, experiment="demo_design")
+        if not rows:
+            continue
+        sim = ddir / "simulate" if stage_complete(ddir / "simulate") else run_dir / "simulate"  # reused: the base's
+        gt = pd.read_parquet(sim / "ground_truth" / "demos.parquet")
+        out[d] = {"settings": list(settings), "demos": int(len(gt)), "risky_share": float((gt["kind"] == "risky").mean()),
+                  "p_collision_by_kind": {k: float(v) for k, v in gt.groupby("kind")["p_collision"].mean().items()},
+                  "rows": rows}
+    return out
 
 
 def _label_dir(run_dir: Path, row_dir: Path, seed_dirs: list[Path]) -> Path | None:

@@ -6,9 +6,9 @@ from __future__ import annotations
 import html
 from pathlib import Path
 
-from pipeline.report.collect import ROW_ORDER, collect_rows, compare
+from pipeline.report.collect import ROW_ORDER, collect_designs, collect_rows, compare
 from pipeline.report.labels import read_json, stage_complete, video_strip, write_labels_page
-from pipeline.report.plots import plot_detection, plot_scores, plot_success, plot_weights
+from pipeline.report.plots import plot_designs, plot_detection, plot_scores, plot_success, plot_weights
 
 
 def _fmt(v, digits: int = 3) -> str:
@@ -112,7 +112,7 @@ def write_report(cfg, R: Path, out: Path) -> dict:
                      "labels": {}, "failed": {}}
     from pipeline.experiments import experiment_dir
 
-    jobs = read_json(experiment_dir(R, exp) / "jobs.json") if exp == "policy_improvement" else None
+    jobs = read_json(experiment_dir(R, exp) / "jobs.json") if exp in ("policy_improvement", "demo_design") else None
     for v in (jobs or {}).values():
         if v.get("status") == "failed":
             summary["failed"].setdefault(v["row"], v["error"])
@@ -177,9 +177,25 @@ def write_report(cfg, R: Path, out: Path) -> dict:
             labels = pd.read_parquet(R / rows[weighted]["label_dir"] / "labels.parquet")
             plot_weights(labels, out / "weights.png", f"labels of row '{weighted}'")
             doc.img("weights.png", "weight and steered-score histograms")
-    else:
+    elif exp != "demo_design":
         doc.p("No evaluated policy in this run directory yet (run `pipeline run experiment=policy_improvement` "
               "or `pipeline run stage=evaluate`).")
+    designs = collect_designs(R, cfg.experiment.designs or {}, order, cfg.evaluate.confidence) \
+        if exp == "demo_design" else {}
+    if designs:
+        summary["designs"] = {d: {**{k: v for k, v in x.items() if k != "rows"},
+                                  "rows": {m: {k: r[k] for k in ("success_rate", "ci_low", "ci_high", "n", "seeds")}
+                                           for m, r in x["rows"].items()}} for d, x in designs.items()}
+        doc.h("Demo design")
+        doc.p("Each design's demos (`experiment.designs`) on the base run's world model and critic; success pooled "
+              "over the seeds (95% Wilson interval); the demos' mean ground-truth p_collision by kind.")
+        doc.table(["design", "demos", "risky share", "p_collision robust / risky", "row", "success", "95% CI", "n"],
+                  [[d, x["demos"], f"{x['risky_share']:.2f}",
+                    " / ".join(f"{x['p_collision_by_kind'].get(k, float('nan')):.3f}" for k in ("robust", "risky")),
+                    m, r["success_rate"], f"{r['ci_low']:.3f}-{r['ci_high']:.3f}", r["n"]]
+                   for d, x in designs.items() for m, r in x["rows"].items()])
+        plot_designs(designs, out / "designs.png")
+        doc.img("designs.png", "success of each row against the risky share of the demos")
 
     for m, err in summary["failed"].items():
         doc.p(f"Row '{m}' did not run: {err}")

@@ -1,0 +1,25 @@
+# @package _global_
+# The demo-design sweep: the policy-improvement rows at several designs of the demos, on one
+# world model and critic (trained once in the base run: they do not read the demos).
+#
+#   pipeline run experiment=demo_design run_dir=R
+#
+# Per design (below), R/experiments/demo_design/<design>/ simulates, ingests and steers its
+# demos, then runs every row and seed there as experiment=policy_improvement does. The report
+# tables and plots each row's success against the risky share, per number of demos. A design
+# sets only demo settings (simulate.demos_robust, demos_risky, robust_max_p_collision,
+# screen_samples). Command-line overrides apply to every design, e.g. the screened robust
+# expert: simulate.robust_max_p_collision=0.02.
+defaults:
+  - policy_improvement
+  - _self_
+experiment:
+  name: demo_design
+  rows: [nominal, robust, best_of_n, oracle]
+  designs:
+    risky25_n40: [simulate.demos_robust=30, simulate.demos_risky=10]
+    risky50_n40: [simulate.demos_robust=20, simulate.demos_risky=20]
+    risky75_n40: [simulate.demos_robust=10, simulate.demos_risky=30]
+    risky25_n120: [simulate.demos_robust=90, simulate.demos_risky=30]
+    risky50_n120: [simulate.demos_robust=60, simulate.demos_risky=60]
+    risky75_n120: [simulate.demos_robust=30, simulate.demos_risky=90]

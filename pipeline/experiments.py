@@ -178,6 +178,11 @@ def run_demo_design(cfg, overrides: list[str], run_dir, base, echo) -> list[Path
     from pipeline.rundir import RunDir, atomic_write_json
 
     exp = cfg.experiment
+    sim = run_dir.manifest("simulate")
+    if sim is not None and "parts" not in sim:
+        raise UserError(f"{run_dir.path}'s simulate stage predates per-dataset fingerprints, so every design would "
+                        f"retrain the world model; run `pipeline run stage=simulate run_dir={run_dir.path} force=true` "
+                        "once (the world model and critic then retrain once, here)")
     base.run("train_world_model")
     base.run("train_critic")
     rows = list(exp.rows) if exp.rows is not None else list(exp.methods)

@@ -230,6 +230,21 @@ def test_demo_design_runs_every_design_on_one_world_model_and_tables_them(smoke_
 
 
 @pytest.mark.reliability
+def test_demo_design_on_a_base_run_without_simulator_parts_exits_2_and_says_how_to_fix_it(smoke_run, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(smoke_run, run_dir)
+    man = run_dir / "simulate" / "manifest.json"
+    m = json.loads(man.read_text())
+    m.pop("parts")  # a simulate stage written before parts existed
+    man.write_text(json.dumps(m))
+    proc = run_cli("run", "experiment=demo_design", f"run_dir={run_dir}", "profile=smoke")
+    assert proc.returncode == 2, proc.stderr
+    line = proc.stderr.strip().splitlines()
+    assert len(line) == 1 and "predates per-dataset fingerprints" in line[0] and "stage=simulate" in line[0]
+    assert not (run_dir / "train_world_model").exists() and not (run_dir / "experiments").exists()
+
+
+@pytest.mark.reliability
 def test_a_design_that_changes_more_than_the_demos_exits_2(tmp_path):
     proc = run_cli("run", "experiment=demo_design", f"run_dir={tmp_path / 'r'}", "profile=smoke",
                    "+experiment.designs.x=['sim.flip_prob=0.3']")

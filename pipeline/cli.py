@@ -27,6 +27,8 @@ EPILOG = """\
 examples:
   pipeline run                                       # the whole DAG on the embedded default, ends with the report
   pipeline run experiment=policy_improvement run_dir=R   # Nominal vs Robust (+ Best-of-N, oracle, filtering) x 3 seeds
+  pipeline run experiment=weighting_ablation run_dir=R   # risky weight, loss / sampling only, thresholds
+  pipeline run experiment=demo_design run_dir=R      # the rows at 6 demo designs, one world model
   pipeline run experiment=detection run_dir=R        # the paper's Dubins detection experiment
   pipeline run stage=simulate profile=smoke run_dir=outputs/smoke
   pipeline run stage=ingest dataset=lerobot dataset.root=/data/my_ds dataset.card=my_card.md

@@ -139,7 +139,7 @@ def test_changed_config_and_force_rerun(smoke_run, tmp_path, capsys):
     m = json.loads((run_dir / "simulate" / "manifest.json").read_text())
     assert m["run_id"] != second and m["config"]["sim"]["flip_prob"] == 0.3
     ing = json.loads((run_dir / "ingest" / "manifest.json").read_text())
-    assert ing["inputs"]["stage:simulate"] == m["run_id"]
+    assert ing["inputs"]["stage:simulate"] == {"parts": {"demos": m["parts"]["demos"]}}  # the part it reads
     assert not list(run_dir.glob(".*.tmp-*")) and not list(run_dir.glob(".*.old-*"))
     # a setting ingest does not depend on leaves it reused; one it depends on reruns it
     capsys.readouterr()

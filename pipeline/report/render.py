@@ -88,9 +88,14 @@ def ablation_rows(rows: dict, methods: dict) -> dict:
     if "robust" not in rows or all(m in ROW_ORDER for m in rows):
         return {}
     base = rows["robust"]["success_rate"]
-    return {m: {"overrides": " ".join(methods.get(m, [])) or "n/a", "success_rate": r["success_rate"],
-                "ci_low": r["ci_low"], "ci_high": r["ci_high"], "minus_robust": r["success_rate"] - base,
-                "risky": (r["label_summary"] or {}).get("risky")} for m, r in rows.items()}
+    out = {}
+    for m, r in rows.items():
+        ls = r["label_summary"] or {}
+        out[m] = {"overrides": " ".join(methods.get(m, [])) or "n/a", "success_rate": r["success_rate"],
+                  "ci_low": r["ci_low"], "ci_high": r["ci_high"], "minus_robust": r["success_rate"] - base,
+                  "risky": ls.get("risky"), "risky_weight": ls.get("risky_weight"),
+                  "uniform": ls.get("risky_weight") == ls.get("robust_weight")}
+    return out
 
 
 def write_report(cfg, R: Path, out: Path) -> dict:
@@ -159,9 +164,11 @@ def write_report(cfg, R: Path, out: Path) -> dict:
             doc.h("Weighting ablations")
             doc.p("Each row's overrides (`experiment.methods`, applied after the command line's) and its success "
                   "minus robust's, pooled over the seeds; `pipeline run experiment=weighting_ablation` runs them.")
-            doc.table(["row", "overrides", "success", "95% CI", "minus robust (points)", "risky demos"],
+            doc.table(["row", "overrides", "success", "95% CI", "minus robust (points)", "risky demos (weight)"],
                       [[m, a["overrides"], a["success_rate"], f"{a['ci_low']:.3f}-{a['ci_high']:.3f}",
-                        f"{100 * a['minus_robust']:+.1f}", a["risky"]] for m, a in ablations.items()])
+                        f"{100 * a['minus_robust']:+.1f}",
+                        "uniform weights" if a["uniform"] else f"{a['risky']} at {a['risky_weight']}"]
+                       for m, a in ablations.items()])
         lab_rows = [[m, s["method"], s["risky"], s["episodes"], s["risky_gt_fail_mean"], s["robust_gt_fail_mean"],
                      s["label_accuracy"], s["auroc"]]
                     for m, s in summary["labels"].items() if s["episodes"] is not None]

@@ -26,22 +26,23 @@ from common import write_json
 
 
 def design(max_p, n_robust: int, n_risky: int, mc_samples: int, screen_samples: int, seed: int) -> dict:
+    from pipeline.sim.datasets import sim_streams
     from pipeline.sim.demonstrator import expert_demos, replay_screen
     from pipeline.sim.dubins import DubinsParams, monte_carlo
 
     p = DubinsParams()
-    _, rng_demo, _, rng_mc, _ = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5))
+    rng = sim_streams(seed)  # the streams stage=simulate draws the demos, their screen and ground truth from
     keep, tried = None, {"robust": 0}
-    if max_p is not None:  # the stream stage=simulate gives the screen
-        screen = replay_screen(max_p, screen_samples, p, np.random.default_rng(np.random.SeedSequence(seed).spawn(6)[5]))
+    if max_p is not None:
+        screen = replay_screen(max_p, screen_samples, p, rng["screen"])
 
         def counted(d):
             tried["robust"] += 1
             return screen(d)
 
         keep = {"robust": counted}
-    demos = expert_demos(n_robust, n_risky, p, rng_demo, keep=keep)
-    gt = [monte_carlo(d.states[0], d.actions, p, mc_samples, rng_mc, goal=True) for d in demos]
+    demos = expert_demos(n_robust, n_risky, p, rng["demos"], keep=keep)
+    gt = [monte_carlo(d.states[0], d.actions, p, mc_samples, rng["mc_demos"], goal=True) for d in demos]
     out: dict = {"robust_max_p_collision": max_p, "screen_samples": screen_samples if max_p is not None else None}
     if max_p is not None:
         out["robust_candidates_screened"] = tried["robust"]

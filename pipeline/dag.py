@@ -102,27 +102,33 @@ def _wm_upstream(cfg) -> list[str]:
 
 
 def _wm_reads(cfg) -> dict[str, tuple[str, ...]]:
-    """The parts of the simulator's output the world model's training reads (registry meta
-    ``reads``; none named: all of it)."""
+    """The parts of upstream output the world model's training reads (registry meta ``reads``;
+    none named: all of it)."""
     from pipeline.world_models import WORLD_MODELS
 
     return dict(WORLD_MODELS.get(cfg.world_model.name).setting("reads", cfg, {}))
 
 
 def _critic_reads(cfg) -> dict[str, tuple[str, ...]]:
+    """The same for the critic's training."""
     from pipeline.critics import CRITICS
 
     return dict(CRITICS.get(cfg.critic.name).setting("reads", cfg, {}))
 
 
-_SIM = ("sim", "seed")
-SIMULATE_PARTS = {
-    "wm_train": (*_SIM, "simulate.wm_train_episodes", "simulate.wm_train_horizon", "simulate.wm_train_task_starts",
-                 "simulate.wm_train_saturated"),
-    "demos": (*_SIM, "simulate.demos_robust", "simulate.demos_risky", "simulate.robust_max_p_collision",
-              "simulate.screen_samples", "simulate.mc_samples"),
-    "detection_eval": (*_SIM, "simulate.detection_pairs", "simulate.detection_horizon", "simulate.mc_samples"),
-}
+def _simulate_parts() -> dict[str, tuple[str, ...]]:
+    from pipeline.config import DEMO_SETTINGS
+
+    sim = ("sim", "seed")
+    return {
+        "wm_train": (*sim, "simulate.wm_train_episodes", "simulate.wm_train_horizon", "simulate.wm_train_task_starts",
+                     "simulate.wm_train_saturated"),
+        "demos": (*sim, *(f"simulate.{k}" for k in DEMO_SETTINGS), "simulate.mc_samples"),
+        "detection_eval": (*sim, "simulate.detection_pairs", "simulate.detection_horizon", "simulate.mc_samples"),
+    }
+
+
+SIMULATE_PARTS = _simulate_parts()
 
 
 def _wm_distributed(cfg) -> bool:

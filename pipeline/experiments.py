@@ -101,6 +101,14 @@ def run_job(cfg, overrides: list[str], run_dir, method: str, seed: int, force_la
     return {"row": method, "seed": seed, "status": "done"}
 
 
+def _job_status(jobs_file: Path) -> dict:
+    """``jobs.json``: every job's status so far (earlier sweeps of other rows stay listed)."""
+    try:
+        return json.loads(jobs_file.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
 def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
     """Run ``cfg.experiment``; returns the jobs' run directories."""
     from pipeline.dag import Runner
@@ -143,10 +151,7 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
         raise UserError("experiment.rows is empty: give at least one row, e.g. 'experiment.rows=[nominal,robust]'")
     jobs = sweep(rows, list(exp.seeds))
     jobs_file = experiment_dir(run_dir.path, exp.name) / "jobs.json"
-    try:  # earlier sweeps of other rows stay listed
-        status = json.loads(jobs_file.read_text())
-    except (OSError, ValueError):
-        status = {}
+    status = _job_status(jobs_file)
     dirs = []
     for i, job in enumerate(jobs):
         method, seed = job[0].split("=", 1)[1], int(job[1].split("=", 1)[1])
@@ -188,10 +193,7 @@ def run_demo_design(cfg, overrides: list[str], run_dir, base, echo) -> list[Path
     rows = list(exp.rows) if exp.rows is not None else list(exp.methods)
     user = [o for o in overrides if _key(o) not in SWEPT]
     jobs_file = experiment_dir(run_dir.path, exp.name) / "jobs.json"
-    try:
-        status = json.loads(jobs_file.read_text())
-    except (OSError, ValueError):
-        status = {}
+    status = _job_status(jobs_file)
     dirs = []
     for d in (exp.run_designs if exp.run_designs is not None else list(exp.designs)):
         settings = exp.designs[d]

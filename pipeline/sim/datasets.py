@@ -45,19 +45,26 @@ def write_dataset(root: Path, name: str, trajs: list[Demo], p: DubinsParams, siz
     )
 
 
+STREAMS = ("wm_train", "demos", "detection_eval", "mc_demos", "mc_detection", "screen")
+
+
+def sim_streams(seed: int) -> dict[str, np.random.Generator]:
+    """One independent random stream per use (``STREAMS``), so that changing one dataset's
+    settings leaves the others unchanged (the stage ``parts`` rely on it). A stream added at the
+    end leaves the earlier ones as they were (``SeedSequence.spawn`` numbers its children)."""
+    return {name: np.random.default_rng(s) for name, s in zip(STREAMS, np.random.SeedSequence(seed).spawn(len(STREAMS)))}
+
+
 def simulate_all(out: Path, sim, sizes, seed: int) -> dict:
     """Write ``wm_train``, ``demos``, ``detection_eval`` under ``out`` and ``out/ground_truth``."""
     p = sim.params()
     size = sim.image_size
     gt = out / "ground_truth"
     gt.mkdir(parents=True, exist_ok=True)
-    # independent streams so that changing one dataset's size leaves the others unchanged
-    rng_wm, rng_demo, rng_det, rng_mc_demo, rng_mc_det = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)
-    )
+    rng = sim_streams(seed)
     result: dict = {}
 
-    trajs = random_trajectories(sizes.wm_train_episodes, sizes.wm_train_horizon, p, rng_wm,
+    trajs = random_trajectories(sizes.wm_train_episodes, sizes.wm_train_horizon, p, rng["wm_train"],
                                 task_starts=sizes.wm_train_task_starts, saturated=sizes.wm_train_saturated)
     n = write_dataset(out / "wm_train", "wm_train", trajs, p, size, goal=True)
     hit = [bool(in_failure_set(d.states, p).any()) for d in trajs]
@@ -73,14 +80,13 @@ def simulate_all(out: Path, sim, sizes, seed: int) -> dict:
     result["wm_train"] = {"episodes": len(trajs), "frames": n, "episodes_entering_disc": int(sum(hit))}
 
     keep = None
-    if sizes.robust_max_p_collision is not None:  # (its own stream: the five above are unchanged)
-        rng_screen = np.random.default_rng(np.random.SeedSequence(seed).spawn(6)[5])
-        keep = {"robust": replay_screen(sizes.robust_max_p_collision, sizes.screen_samples, p, rng_screen)}
-    demos = expert_demos(sizes.demos_robust, sizes.demos_risky, p, rng_demo, keep=keep)
+    if sizes.robust_max_p_collision is not None:
+        keep = {"robust": replay_screen(sizes.robust_max_p_collision, sizes.screen_samples, p, rng["screen"])}
+    demos = expert_demos(sizes.demos_robust, sizes.demos_risky, p, rng["demos"], keep=keep)
     n = write_dataset(out / "demos", "demos", demos, p, size, goal=True)
     rows = []
     for i, d in enumerate(tqdm(demos, desc="ground truth of demos", leave=False)):
-        mc = monte_carlo(d.states[0], d.actions, p, sizes.mc_samples, rng_mc_demo, goal=True)
+        mc = monte_carlo(d.states[0], d.actions, p, sizes.mc_samples, rng["mc_demos"], goal=True)
         rows.append({"episode_index": i, "kind": d.kind, "length": len(d.actions), **mc,
                      **{f"knob_{k}": v for k, v in d.params.items()}})
     demo_gt = pd.DataFrame(rows)
@@ -89,11 +95,11 @@ def simulate_all(out: Path, sim, sizes, seed: int) -> dict:
     result["demos"] = {"episodes": len(demos), "frames": n,
                        "mean_p_fail": {k: round(float(v), 4) for k, v in by_kind.items()}}
 
-    pairs = random_trajectories(sizes.detection_pairs, sizes.detection_horizon, p, rng_det)
+    pairs = random_trajectories(sizes.detection_pairs, sizes.detection_horizon, p, rng["detection_eval"])
     n = write_dataset(out / "detection_eval", "detection_eval", pairs, p, size, goal=True)
     rows = []
     for i, d in enumerate(tqdm(pairs, desc="ground truth of detection pairs", leave=False)):
-        mc = monte_carlo(d.states[0], d.actions, p, sizes.mc_samples, rng_mc_det, goal=False)
+        mc = monte_carlo(d.states[0], d.actions, p, sizes.mc_samples, rng["mc_detection"], goal=False)
         rows.append({"episode_index": i, "length": len(d.actions), "label": int(mc["any_fail"]), **mc})
     det = pd.DataFrame(rows)
     write_parquet(det, gt / "detection.parquet")

@@ -88,7 +88,7 @@ def embedded_models(device, run_dir: str | None = None):
         from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
 
         torch.manual_seed(0)
-        model, critic = TinyLatentDiffusion(TinySpec()), SafetyMarginCritic(MarginSpec())
+        model, critic = TinyLatentDiffusion(TinySpec(mean_head=False, spread_correction=False)), SafetyMarginCritic(MarginSpec())
     for m in (model, critic):
         m.to(device).eval()
         for p in m.parameters():

@@ -54,7 +54,7 @@ def main() -> None:
         model = load_world_model(f"{args.run_dir}/train_world_model").to(dev)
         critic = load_critic(f"{args.run_dir}/train_critic").to(dev)
     else:
-        model = TinyLatentDiffusion(TinySpec()).to(dev).eval()
+        model = TinyLatentDiffusion(TinySpec(mean_head=False, spread_correction=False)).to(dev).eval()
         critic = SafetyMarginCritic(MarginSpec()).to(dev).eval()
     lat = torch.randn(1, args.frames, *model.latent_frame_shape, device=dev)
 

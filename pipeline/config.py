@@ -16,6 +16,7 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from pipeline.sim.dubins import DubinsParams
 from pipeline.steering.options import SteerOptions
 
 
@@ -40,26 +41,15 @@ def _one_of(name: str, value: Any, choices: tuple) -> None:
 
 
 @dataclass
-class SimConfig:
-    """The naughty Dubins car (paper Sec. 5, Appendix D).
+class SimConfig(DubinsParams):
+    """The naughty Dubins car (paper Sec. 5, Appendix D): the simulator's physical constants
+    (:class:`~pipeline.sim.dubins.DubinsParams`: speed, dt, max_omega, flip_prob, disc_radius,
+    bound, max_steps, goal_x) and the rendered frames.
 
     Args:
-        flip_prob: probability that the angular-velocity action's sign flips in a step.
-        disc_radius: radius of the failure disc at the origin, m.
-        bound: arena half-width, m; leaving it ends an episode.
-        max_steps: episode length limit (steps of dt).
-        goal_x: goal region of the goal-reaching task, px >= goal_x.
         image_size: rendered RGB images are image_size x image_size (paper: 128).
     """
 
-    speed: float = 1.0
-    dt: float = 0.05
-    max_omega: float = 1.25
-    flip_prob: float = 0.2
-    disc_radius: float = 0.25
-    bound: float = 1.5
-    max_steps: int = 100
-    goal_x: float = 1.2
     image_size: int = 64
 
     def __post_init__(self) -> None:
@@ -76,11 +66,9 @@ class SimConfig:
     def fps(self) -> int:
         return int(round(1.0 / self.dt))
 
-    def params(self):
-        """The physical constants as the simulator's :class:`~pipeline.sim.dubins.DubinsParams`."""
+    def params(self) -> DubinsParams:
+        """The physical constants alone (a plain :class:`~pipeline.sim.dubins.DubinsParams`)."""
         from dataclasses import fields
-
-        from pipeline.sim.dubins import DubinsParams
 
         return DubinsParams(**{f.name: getattr(self, f.name) for f in fields(DubinsParams)})
 
@@ -239,8 +227,10 @@ class WorldModelConfig:
 
 
 @dataclass
-class TinyLatentDiffusionConfig(WorldModelConfig):
-    """Embedded latent diffusion world model (paper Appendix D).
+class TinyArchitecture:
+    """The embedded world model's network and sampler: the fields of
+    ``world_model=tiny_latent_diffusion`` that its checkpoint keeps
+    (:class:`~pipeline.world_models.tiny.TinySpec` adds what the training data decides).
 
     Args:
         denoiser_arch: ``mlp`` (residual MLP, ``denoiser_width`` x ``denoiser_blocks``; the
@@ -252,7 +242,6 @@ class TinyLatentDiffusionConfig(WorldModelConfig):
             and apply it to every sample, around the first clean estimate; false: the raw sampler.
     """
 
-    image_size: Optional[int] = 32
     latent_channels: int = 4
     vae_base_channels: int = 32
     denoiser_arch: str = "mlp"
@@ -265,6 +254,14 @@ class TinyLatentDiffusionConfig(WorldModelConfig):
     sigma_min: float = 0.002
     sigma_max: float = 80.0
     rho: float = 7.0
+
+
+@dataclass
+class TinyLatentDiffusionConfig(WorldModelConfig, TinyArchitecture):
+    """Embedded latent diffusion world model (paper Appendix D): its
+    :class:`TinyArchitecture`, the common world-model fields and its training."""
+
+    image_size: Optional[int] = 32
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -324,20 +321,17 @@ class CtrlWorldFinetuneConfig:
 
 
 @dataclass
-class CtrlWorldConfig(WorldModelConfig):
-    """Ctrl-World on diffusers' SVD components (real scale; ``pipeline/world_models/ctrl_world.py``).
+class CtrlWorldArchitecture:
+    """Ctrl-World's sizes and sampling settings (defaults: the released rollout): the fields of
+    ``world_model=ctrl_world`` that its checkpoint keeps (:class:`~pipeline.world_models.ctrl_world.CtrlWorldSpec`
+    adds what the data card decides: views, action dimension, task, pose percentiles).
 
     Args:
-        window: latent frames generated per window (5; the first re-creates the current frame,
-            so a window adds 4).
-        checkpoint: the released ``checkpoint-10000.pt`` state dict (null: the UNet starts from
-            SVD's weights and the action encoder from scratch).
-        svd_model / clip_model: local folders (or hub ids) of
-            stabilityai/stable-video-diffusion-img2vid and openai/clip-vit-base-patch32.
         height / width: each camera view's size (192x320); views stack along latent height.
         sampling_steps: EulerDiscrete steps (50); guidance_min / guidance_max: the per-frame
             classifier-free guidance ramp (1.0 -> 2.0).
         fps / motion_bucket_id / noise_aug_strength: SVD's added-time ids (the released rollout's).
+        decode_chunk: frames the VAE decodes at once.
         action_hidden: width of the pose MLP (1024).
         pose_stats: the 1st / 99th percentiles that map poses to [-1, 1]: ``droid`` (DROID's, the
             statistics the released checkpoint was trained with; the default) or ``dataset`` (the
@@ -347,12 +341,8 @@ class CtrlWorldConfig(WorldModelConfig):
         history_index: where the 6 history frames come from in the buffer of generated frames
             (0: the first frame, -1: the current one; one frame is kept per window of 4): the
             release's policy rollout ``[0, 0, -12, -9, -6, -3]`` (its replay uses ``[0, 0, -8, -6, -4, -2]``).
-        finetune: fine-tuning on the task's data (:class:`CtrlWorldFinetuneConfig`).
     """
 
-    checkpoint: Optional[str] = None
-    svd_model: str = "stabilityai/stable-video-diffusion-img2vid"
-    clip_model: str = "openai/clip-vit-base-patch32"
     height: int = 192
     width: int = 320
     sampling_steps: int = 50
@@ -365,6 +355,26 @@ class CtrlWorldConfig(WorldModelConfig):
     action_hidden: int = 1024
     pose_stats: str = "droid"
     history_index: list[int] = field(default_factory=lambda: [0, 0, -12, -9, -6, -3])
+
+
+@dataclass
+class CtrlWorldConfig(WorldModelConfig, CtrlWorldArchitecture):
+    """Ctrl-World on diffusers' SVD components (real scale; ``pipeline/world_models/ctrl_world.py``):
+    its :class:`CtrlWorldArchitecture`, where its weights are, and its fine-tuning.
+
+    Args:
+        window: latent frames generated per window (5; the first re-creates the current frame,
+            so a window adds 4).
+        checkpoint: the released ``checkpoint-10000.pt`` state dict (null: the UNet starts from
+            SVD's weights and the action encoder from scratch).
+        svd_model / clip_model: local folders (or hub ids) of
+            stabilityai/stable-video-diffusion-img2vid and openai/clip-vit-base-patch32.
+        finetune: fine-tuning on the task's data (:class:`CtrlWorldFinetuneConfig`).
+    """
+
+    checkpoint: Optional[str] = None
+    svd_model: str = "stabilityai/stable-video-diffusion-img2vid"
+    clip_model: str = "openai/clip-vit-base-patch32"
     finetune: CtrlWorldFinetuneConfig = field(default_factory=CtrlWorldFinetuneConfig)
 
     def __post_init__(self) -> None:
@@ -423,23 +433,19 @@ class CriticConfig:
 
 
 @dataclass
-class SafetyMarginCriticConfig(CriticConfig):
-    """Learned safety-margin head of the embedded default (paper's Dubins setup).
-
-    Regresses l(s) = px^2 + py^2 - r^2 per frame from pixels; the score of a video is
-    ``-min_t l_t / margin_scale``: positive when some frame is inside the disc.
+class MarginArchitecture:
+    """The embedded safety-margin critic's network and rule: the fields of
+    ``critic=safety_margin`` that its checkpoint keeps (:class:`~pipeline.critics.safety_margin.MarginSpec`
+    adds the simulator's geometry and the fitted spread bound).
 
     Args:
         threshold: a video fails when its score exceeds this.
         image_size: frames are resized to this before the network (differentiably).
+        channels: CNN width.
         margin_scale: m^2 of margin per unit of score.
         margin_clip: targets above this margin are clipped (far from the disc only the sign matters).
         head: ``keypoint`` (the car's position by spatial soft-argmax, the margin computed from
             it; sub-pixel precise) or ``margin`` (a strided CNN regresses the margin).
-        locate: keypoint head: after training, bound the heat maps' spread by the widest seen on
-            recorded training frames (and their reconstructions) with the car in the picture; a
-            frame beyond it does not locate the car (an imagined car that faded or split into
-            ghosts) and reads as clear of the disc instead of as the image centre, inside it.
     """
 
     threshold: float = 0.0
@@ -448,6 +454,23 @@ class SafetyMarginCriticConfig(CriticConfig):
     margin_scale: float = 0.05
     margin_clip: float = 0.5
     head: str = "keypoint"
+
+
+@dataclass
+class SafetyMarginCriticConfig(CriticConfig, MarginArchitecture):
+    """Learned safety-margin head of the embedded default (paper's Dubins setup): its
+    :class:`MarginArchitecture` and training.
+
+    Regresses l(s) = px^2 + py^2 - r^2 per frame from pixels; the score of a video is
+    ``-min_t l_t / margin_scale``: positive when some frame is inside the disc.
+
+    Args:
+        locate: keypoint head: after training, bound the heat maps' spread by the widest seen on
+            recorded training frames (and their reconstructions) with the car in the picture; a
+            frame beyond it does not locate the car (an imagined car that faded or split into
+            ghosts) and reads as clear of the disc instead of as the image centre, inside it.
+    """
+
     locate: bool = True
 
     def __post_init__(self) -> None:

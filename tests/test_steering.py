@@ -25,7 +25,7 @@ class Brightness(Critic):
 def _model(window: int = 3) -> TinyLatentDiffusion:
     torch.manual_seed(0)
     m = TinyLatentDiffusion(TinySpec(image_size=32, window=window, denoiser_width=64, denoiser_blocks=2,
-                                     vae_base_channels=8))
+                                     vae_base_channels=8, mean_head=False, spread_correction=False))
     torch.nn.init.normal_(m.denoiser.out.weight, std=0.2)
     m.delta_scale.fill_(0.5)
     m.spread_gains.fill_(1.6)  # every sampler path (exact, approx, guidance) applies the spread gain

@@ -18,7 +18,7 @@ def _model(arch: str = "mlp", seed: int = 0, size: int = 32, window: int = 3,
     torch.manual_seed(seed)
     m = TinyLatentDiffusion(TinySpec(image_size=size, window=window, denoiser_arch=arch, denoiser_width=64,
                                      denoiser_blocks=2, denoiser_hidden=[8, 16, 32], vae_base_channels=8,
-                                     mean_head=mean_head))
+                                     mean_head=mean_head, spread_correction=False))
     # the output layer starts at zero (a trained model's does not): make the denoiser non-trivial
     torch.nn.init.normal_(m.denoiser.out.weight, std=0.2)
     m.delta_scale.fill_(0.5)

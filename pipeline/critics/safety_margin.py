@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass
 import torch
 import torch.nn as nn
 
+from pipeline.config import MarginArchitecture
 from pipeline.critics.base import Critic
 from pipeline.critics.keypoints import KeypointReader
 from pipeline.video import resize_frames
@@ -32,16 +33,14 @@ FORMAT = "pipeline.safety_margin_critic/1"
 
 
 @dataclass
-class MarginSpec:
-    image_size: int = 32
-    channels: int = 16
+class MarginSpec(MarginArchitecture):
+    """The config's :class:`~pipeline.config.MarginArchitecture` and the simulator's geometry
+    (stored in the checkpoint); ``located_variance``: the keypoint head's fitted spread bound
+    (None, as in checkpoints before it: no such rule)."""
+
     disc_radius: float = 0.25
-    margin_scale: float = 0.05
-    margin_clip: float = 0.5
-    threshold: float = 0.0
-    head: str = "keypoint"
     bound: float = 1.5
-    located_variance: float | None = None  # keypoint head; None (checkpoints before it): no such rule
+    located_variance: float | None = None
 
 
 class SafetyMarginCritic(Critic):

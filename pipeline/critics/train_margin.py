@@ -175,10 +175,12 @@ def fit(cfg, ctx) -> dict:
     """``stage=train_critic critic=safety_margin``: train the critic on ``wm_train`` frames (and,
     with a trained world model, half of each batch its reconstructions); writes ``critic.pt``,
     ``metrics.json``, ``train_log.parquet`` into ``ctx.out``."""
+    import dataclasses
     import time
 
     import pandas as pd
 
+    from pipeline.config import MarginArchitecture
     from pipeline.critics import CHECKPOINT
     from pipeline.critics.safety_margin import MarginSpec
     from pipeline.data.frames import load_frames
@@ -196,10 +198,8 @@ def fit(cfg, ctx) -> dict:
     frames = load_frames(ctx.inputs["simulate"] / "wm_train", size=c.image_size)
     train_eps, held_eps = split_episodes(frames.num_episodes, c.train.holdout_fraction, cfg.seed)
     torch.manual_seed(cfg.seed)
-    critic = SafetyMarginCritic(MarginSpec(image_size=c.image_size, channels=c.channels,
-                                           disc_radius=cfg.sim.disc_radius, margin_scale=c.margin_scale,
-                                           margin_clip=c.margin_clip, threshold=c.threshold, head=c.head,
-                                           bound=cfg.sim.bound))
+    arch = {f.name: getattr(c, f.name) for f in dataclasses.fields(MarginArchitecture)}
+    critic = SafetyMarginCritic(MarginSpec(**arch, disc_radius=cfg.sim.disc_radius, bound=cfg.sim.bound))
     tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"critic": c, "seed": cfg.seed})
     curve: list[dict] = []
 

@@ -20,9 +20,10 @@ SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3
 OUTCOME_NAMES = {SUCCESS: "success", COLLISION: "collision", OUT_OF_BOUNDS: "out_of_bounds", TIMEOUT: "timeout"}
 
 
-@dataclass(frozen=True)
+@dataclass
 class DubinsParams:
-    """Physical constants of the naughty Dubins car.
+    """Physical constants of the naughty Dubins car (the ``sim`` config group extends them:
+    :class:`pipeline.config.SimConfig`).
 
     Args:
         speed: forward speed v in m/s.

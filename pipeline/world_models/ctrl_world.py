@@ -48,6 +48,7 @@ import torch
 import torch.nn.functional as F
 from diffusers import UNetSpatioTemporalConditionModel
 
+from pipeline.config import CtrlWorldArchitecture
 from pipeline.world_models.base import WindowContext, WorldModel
 from pipeline.world_models.pose_stats import droid_pose_stats, normalize_poses
 
@@ -61,34 +62,19 @@ SVD_SCHEDULER = {"beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "sca
 
 
 @dataclass
-class CtrlWorldSpec:
-    """Sizes and sampling settings (defaults: the released Ctrl-World rollout).
+class CtrlWorldSpec(CtrlWorldArchitecture):
+    """The config's :class:`~pipeline.config.CtrlWorldArchitecture` and what the data card
+    decides (stored in the checkpoint): camera ``views``, latent ``frames`` per window, the
+    pose ``action_dim``, the ``task`` text and ``action_low`` / ``action_high``, the 1st / 99th
+    pose percentiles of ``pose_stats``. ``history_index`` is a tuple here; the first frame is
+    repeated ``history_buffer`` times before the generated ones."""
 
-    ``history_index``: where the 6 history frames are taken from the buffer of generated
-    frames (one kept per window, the first frame repeated ``history_buffer`` times before
-    them): 0 is the first frame, -1 the current one (the release's policy rollout).
-    ``pose_stats``: which 1st / 99th percentiles ``action_low`` / ``action_high`` are:
-    ``droid`` (the default: the statistics the released checkpoint was trained with) or
-    ``dataset`` (the fine-tuning dataset's own).
-    """
-
-    height: int = 192
-    width: int = 320
+    history_index: tuple = (0, 0, -12, -9, -6, -3)
     views: int = 3
     frames: int = 5
-    history_index: tuple = (0, 0, -12, -9, -6, -3)
     history_buffer: int = 24
     action_dim: int = 7
-    action_hidden: int = 1024
-    sampling_steps: int = 50
-    guidance_min: float = 1.0
-    guidance_max: float = 2.0
-    fps: int = 7
-    motion_bucket_id: int = 127
-    noise_aug_strength: float = 0.02
-    decode_chunk: int = 7
     task: str = ""
-    pose_stats: str = "droid"
     action_low: list = field(default_factory=lambda: list(droid_pose_stats().q01))
     action_high: list = field(default_factory=lambda: list(droid_pose_stats().q99))
 

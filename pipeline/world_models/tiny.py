@@ -26,13 +26,14 @@ one window's noise is ``(H, C, h, w)``.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from pipeline.config import TinyArchitecture
 from pipeline.video import resize_frames
 from pipeline.world_models import edm
 from pipeline.world_models.base import WindowContext, WorldModel
@@ -46,28 +47,28 @@ SPREAD_REFERENCE_STEPS = 100
 
 
 @dataclass
-class TinySpec:
-    """Everything needed to rebuild the network (stored in the checkpoint)."""
+class TinySpec(TinyArchitecture):
+    """Everything needed to rebuild the network (stored in the checkpoint): the config's
+    :class:`~pipeline.config.TinyArchitecture` and what the training data decides."""
 
     image_size: int = 32
     window: int = 5
     action_dim: int = 1
     action_scale: float = 1.25
-    latent_channels: int = 4
-    vae_base_channels: int = 32
-    denoiser_arch: str = "mlp"
-    denoiser_hidden: list[int] = field(default_factory=lambda: [32, 64, 128])
-    denoiser_width: int = 256
-    denoiser_blocks: int = 3
-    sampling_steps: int = 5
-    mean_head: bool = False
-    sigma_min: float = 0.002
-    sigma_max: float = 80.0
-    rho: float = 7.0
     sigma_data: float = 1.0
     bound: float = 1.5  # state head output scale for positions
-    spread_correction: bool = False  # apply the fitted spread gains (checkpoints before them: off)
-    reproject_context: bool = False  # the next window sees encode(decode(last frame)) (checkpoints before it: off)
+    reproject_context: bool = False  # the next window sees encode(decode(last frame))
+
+    @classmethod
+    def from_config(cls, wm, **data) -> "TinySpec":
+        """The spec of ``world_model`` config ``wm``; ``data``: the fields the training data decides."""
+        arch = {f.name: getattr(wm, f.name) for f in fields(TinyArchitecture)}
+        return cls(**{**arch, "denoiser_hidden": list(wm.denoiser_hidden)}, image_size=wm.image_size,
+                   window=wm.window, **data)
+
+
+#: spec fields a checkpoint written before them lacks, with the value that rebuilds it as it was
+LEGACY_SPEC = {"mean_head": False, "spread_correction": False, "reproject_context": False}
 
 
 def _coords(x: torch.Tensor) -> torch.Tensor:
@@ -464,7 +465,7 @@ class TinyLatentDiffusion(WorldModel):
     def from_checkpoint(cls, ckpt: dict) -> "TinyLatentDiffusion":
         if ckpt.get("format") != FORMAT:
             raise ValueError(f"not a {FORMAT} checkpoint (format {ckpt.get('format')!r})")
-        model = cls(TinySpec(**ckpt["spec"]))
+        model = cls(TinySpec(**{**LEGACY_SPEC, **ckpt["spec"]}))
         state = dict(ckpt["state_dict"])
         state.setdefault("residual_scale", torch.ones(()))  # checkpoints from before the mean head
         state.setdefault("spread_gains", torch.ones(len(SPREAD_STEPS)))  # ... and before the spread gains

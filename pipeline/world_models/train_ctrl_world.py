@@ -424,6 +424,7 @@ def prepare(cfg, ctx) -> dict:
     import pandas as pd
     import torch
 
+    from pipeline.config import CtrlWorldArchitecture
     from pipeline.data.cards import load_card
     from pipeline.data.views import read_poses
     from pipeline.distributed import device
@@ -461,9 +462,9 @@ def prepare(cfg, ctx) -> dict:
                         "(with fine-tuning)")
     lo, hi = np.asarray(stats.q01), np.asarray(stats.q99)
     clipped = float(((poses < lo) | (poses > hi)).mean()) if len(poses) else 0.0
-    # the config's fields of the same name (sizes, sampling, guidance, added-time ids), then the data's
-    same = {f.name for f in dataclasses.fields(CtrlWorldSpec)} & {f.name for f in dataclasses.fields(wm)}
-    spec = CtrlWorldSpec(**{k: getattr(wm, k) for k in same - {"history_index", "pose_stats"}}, views=len(card.cameras),
+    # the config's architecture (sizes, sampling, guidance, added-time ids), then the data's
+    arch = {f.name for f in dataclasses.fields(CtrlWorldArchitecture)} - {"history_index", "pose_stats"}
+    spec = CtrlWorldSpec(**{k: getattr(wm, k) for k in arch}, views=len(card.cameras),
                          frames=wm.window, history_index=tuple(int(i) for i in wm.history_index),
                          action_dim=stats.dim, task=card.task, pose_stats=stats.name,
                          action_low=list(stats.q01), action_high=list(stats.q99))

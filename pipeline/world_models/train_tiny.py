@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from pipeline.config import WorldModelTrainConfig
 from pipeline.data.frames import Frames
 from pipeline.training.checkpoint import load_state, save_state
 from pipeline.training.schedule import cosine_warmup
@@ -82,27 +83,6 @@ def foreground_weight(images_u8: torch.Tensor, sample: int = 2048) -> torch.Tens
     return images_u8[idx].float().median(dim=0).values / 255.0
 
 
-@dataclass
-class Settings:
-    vae_steps: int
-    reader_steps: int
-    mean_steps: int
-    denoiser_steps: int
-    batch_size: int
-    denoiser_batch_size: int
-    lr: float
-    state_loss_weight: float
-    foreground_weight: float
-    kl_weight: float
-    ema: float
-    checkpoint_every: int
-    spread_windows: int
-
-    @classmethod
-    def from_cfg(cls, t) -> "Settings":
-        return cls(**{k: getattr(t, k) for k in cls.__dataclass_fields__})
-
-
 def _frames_f(images_u8: torch.Tensor) -> torch.Tensor:
     return images_u8.float() / 255.0
 
@@ -110,7 +90,7 @@ def _frames_f(images_u8: torch.Tensor) -> torch.Tensor:
 class TinyTrainer:
     """Trains a :class:`TinyLatentDiffusion` with checkpoints in ``resume_dir``."""
 
-    def __init__(self, model: TinyLatentDiffusion, data: TrainData, s: Settings, seed: int, resume_dir: Path,
+    def __init__(self, model: TinyLatentDiffusion, data: TrainData, s: WorldModelTrainConfig, seed: int, resume_dir: Path,
                  on_log: Callable[[dict, int], None] | None = None, progress: bool = True):
         self.model, self.data, self.s = model, data, s
         self.resume_path = Path(resume_dir) / "train_state.pt"
@@ -412,14 +392,8 @@ def fit(cfg, ctx) -> dict:
             f"no wm_train episode is longer than world_model.window={wm.window} frames; lower the window "
             "or raise simulate.wm_train_horizon"
         )
-    spec = TinySpec(
-        image_size=wm.image_size, window=wm.window, action_dim=int(frames.action.shape[1]),
-        action_scale=cfg.sim.max_omega, latent_channels=wm.latent_channels, vae_base_channels=wm.vae_base_channels,
-        denoiser_arch=wm.denoiser_arch, denoiser_hidden=list(wm.denoiser_hidden), denoiser_width=wm.denoiser_width,
-        denoiser_blocks=wm.denoiser_blocks, sampling_steps=wm.sampling_steps, sigma_min=wm.sigma_min,
-        sigma_max=wm.sigma_max, rho=wm.rho, bound=cfg.sim.bound, mean_head=wm.mean_head,
-        spread_correction=wm.spread_correction,
-    )
+    spec = TinySpec.from_config(wm, action_dim=int(frames.action.shape[1]), action_scale=cfg.sim.max_omega,
+                                bound=cfg.sim.bound)
     torch.manual_seed(cfg.seed)
     model = TinyLatentDiffusion(spec)
     tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"world_model": wm, "seed": cfg.seed})
@@ -429,7 +403,7 @@ def fit(cfg, ctx) -> dict:
         tracker.log(metrics, step=step)
         curve.extend({"step": step, "name": k, "value": float(v)} for k, v in metrics.items())
 
-    trainer = TinyTrainer(model, data, Settings.from_cfg(wm.train), cfg.seed, ctx.resume_dir, on_log=on_log)
+    trainer = TinyTrainer(model, data, wm.train, cfg.seed, ctx.resume_dir, on_log=on_log)
     if trainer.try_resume():
         print(f"[train_world_model] resuming from {trainer.resumed_from['phase']} step {trainer.resumed_from['step']}")
         curve.extend(trainer.history)

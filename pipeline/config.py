@@ -16,6 +16,7 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from pipeline.errors import suggest
 from pipeline.sim.dubins import DubinsParams
 from pipeline.steering.options import SteerOptions
 
@@ -606,10 +607,10 @@ class DetectConfig:
     def __post_init__(self) -> None:
         _check(self.pairs >= 1, f"detect.pairs must be >= 1, got {self.pairs}")
         _check(self.batch_size >= 1, f"detect.batch_size must be >= 1, got {self.batch_size}")
-        from pipeline.steering.methods import VARIANTS
+        from pipeline.steering.methods import STEERERS
 
         for m in self.methods:
-            _check(m in VARIANTS, f"detect.methods: unknown method {m!r}; choose from {sorted(VARIANTS)}")
+            _check(m in STEERERS, f"detect.methods: unknown method {m!r}: {suggest(str(m), STEERERS.names())}")
 
 
 @dataclass

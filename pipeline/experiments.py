@@ -24,6 +24,7 @@ import json
 from pathlib import Path
 
 from pipeline.errors import UserError
+from pipeline.registry import Registry
 
 EXPERIMENTS_DIR = "experiments"
 SWEPT = ("experiment.method", "policy.seed")  # the keys a policy_improvement sweep expands
@@ -112,7 +113,6 @@ def _job_status(jobs_file: Path) -> dict:
 def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
     """Run ``cfg.experiment``; returns the jobs' run directories."""
     from pipeline.dag import Runner
-    from pipeline.rundir import atomic_write_json
 
     exp = cfg.experiment
     if dist.enabled:
@@ -125,25 +125,34 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
     if cfg.stage is not None:
         raise UserError(f"experiment={exp.name} runs its own stages; drop stage={cfg.stage} (or drop experiment= "
                         "to run one stage)")
-    if exp.name == "detection":
-        base.run("detect", force=cfg.force)
-        base.run("report")
-        return []
-    if exp.name not in ("policy_improvement", "demo_design"):
-        raise UserError(f"unknown experiment '{exp.name}': choose policy_improvement, demo_design or detection")
+    return EXPERIMENTS.get(exp.name).load()(cfg, overrides, run_dir, base)
+
+
+def _check_jobs(exp) -> None:
     if not exp.methods:
-        raise UserError("experiment.methods is empty: give at least one row, e.g. experiment=policy_improvement")
+        raise UserError(f"experiment.methods is empty: give at least one row, e.g. experiment={exp.name}")
     if not exp.seeds:
         raise UserError("experiment.seeds is empty: give at least one, e.g. 'experiment.seeds=[0,1,2]'")
-    if exp.name == "demo_design" and not exp.designs:
-        raise UserError("experiment.designs is empty: give at least one, e.g. experiment=demo_design")
 
-    def echo(msg: str) -> None:  # the shared stages' "reused" lines would drown the jobs' own
-        if "reused" not in msg:
-            print(msg)
 
-    if exp.name == "demo_design":
-        return run_demo_design(cfg, overrides, run_dir, base, echo)
+def _echo(msg: str) -> None:  # the shared stages' "reused" lines would drown the jobs' own
+    if "reused" not in msg:
+        print(msg)
+
+
+def run_detection(cfg, overrides: list[str], run_dir, base) -> list[Path]:
+    """``experiment=detection``: ``stage=detect`` on the run directory, then its report."""
+    base.run("detect", force=cfg.force)
+    base.run("report")
+    return []
+
+
+def run_policy_improvement(cfg, overrides: list[str], run_dir, base) -> list[Path]:
+    """``experiment=policy_improvement``: every (row, seed) job over the base run's steering."""
+    from pipeline.rundir import atomic_write_json
+
+    exp = cfg.experiment
+    _check_jobs(exp)
     base.run("steer")
 
     rows = list(exp.rows) if exp.rows is not None else list(exp.methods)
@@ -157,7 +166,7 @@ def run_experiment(cfg, overrides: list[str], run_dir, dist) -> list[Path]:
         method, seed = job[0].split("=", 1)[1], int(job[1].split("=", 1)[1])
         print(f"[{exp.name}] job {i + 1}/{len(jobs)}: {method}, policy.seed={seed} ({' '.join(exp.methods[method])})")
         status[f"{method}/seed{seed}"] = run_job(cfg, overrides, run_dir, method, seed,
-                                                 force_label=cfg.force and seed == exp.seeds[0], echo=echo)
+                                                 force_label=cfg.force and seed == exp.seeds[0], echo=_echo)
         if status[f"{method}/seed{seed}"]["status"] == "done":
             dirs.append(job_dir(run_dir.path, exp.name, method, seed))
     atomic_write_json(jobs_file, status)
@@ -173,7 +182,7 @@ def design_dir(run_dir: Path, design: str) -> Path:
     return experiment_dir(run_dir, "demo_design") / design
 
 
-def run_demo_design(cfg, overrides: list[str], run_dir, base, echo) -> list[Path]:
+def run_demo_design(cfg, overrides: list[str], run_dir, base) -> list[Path]:
     """``experiment=demo_design``: the world model and critic trained once in the base run; per
     design (``experiment.designs``), its demos simulated, ingested and steered in
     ``experiments/demo_design/<design>/``, then every (row, seed) job there, as in
@@ -183,6 +192,9 @@ def run_demo_design(cfg, overrides: list[str], run_dir, base, echo) -> list[Path
     from pipeline.rundir import RunDir, atomic_write_json
 
     exp = cfg.experiment
+    _check_jobs(exp)
+    if not exp.designs:
+        raise UserError("experiment.designs is empty: give at least one, e.g. experiment=demo_design")
     sim = run_dir.manifest("simulate")
     if sim is not None and "parts" not in sim:
         raise UserError(f"{run_dir.path}'s simulate stage predates per-dataset fingerprints, so every design would "
@@ -202,14 +214,23 @@ def run_demo_design(cfg, overrides: list[str], run_dir, base, echo) -> list[Path
         dcfg = compose(dover)
         print(f"[demo_design] design {d}: {' '.join(settings)}")
         with ddir.lock(wait=True):  # its demos; the world model and critic are the base run's
-            Runner(dcfg, ddir, shared=(run_dir,), echo=echo).run("steer", force=cfg.force)
+            Runner(dcfg, ddir, shared=(run_dir,), echo=_echo).run("steer", force=cfg.force)
         for job in sweep(rows, list(exp.seeds)):
             method, seed = job[0].split("=", 1)[1], int(job[1].split("=", 1)[1])
             print(f"[demo_design] {d}: {method}, policy.seed={seed}")
-            status[f"{d}/{method}/seed{seed}"] = run_job(dcfg, dover, ddir, method, seed, echo=echo,
+            status[f"{d}/{method}/seed{seed}"] = run_job(dcfg, dover, ddir, method, seed, echo=_echo,
                                                          shared=(run_dir,), tag=d)
             if status[f"{d}/{method}/seed{seed}"]["status"] == "done":
                 dirs.append(job_dir(ddir.path, exp.name, method, seed))
         atomic_write_json(jobs_file, status)
     base.run("report")
     return dirs
+
+
+#: experiment=<name> -> the function that runs it; meta ``jobs``: it runs (row, seed) jobs whose
+#: status is in ``experiments/<name>/jobs.json``; ``sweepable``: ``pipeline sweep`` can launch them;
+#: ``designs``: its jobs run per design of the demos (``experiment.designs``)
+EXPERIMENTS = Registry("experiment", "experiment")
+EXPERIMENTS.register("detection", run_detection)
+EXPERIMENTS.register("policy_improvement", run_policy_improvement, jobs=True, sweepable=True)
+EXPERIMENTS.register("demo_design", run_demo_design, jobs=True, designs=True)

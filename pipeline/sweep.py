@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 from pipeline.errors import UserError
-from pipeline.experiments import SWEPT, _key
+from pipeline.experiments import EXPERIMENTS, SWEPT, _key
 
 _STATE: dict = {}
 
@@ -64,7 +64,7 @@ def cmd_sweep(overrides: list[str]) -> int:
             raise UserError(f"'{o}' has no values; write e.g. experiment.method=robust,nominal")
     cfg = compose(rest)
     exp = cfg.experiment
-    if exp.name != "policy_improvement":
+    if not (exp.name in EXPERIMENTS and EXPERIMENTS.get(exp.name).setting("sweepable")):
         raise UserError("pipeline sweep runs the jobs of experiment=policy_improvement; "
                         "add experiment=policy_improvement"
                         + (f" (experiment={exp.name} is one job: use pipeline run)" if exp.name else ""))

@@ -34,7 +34,7 @@ def run(cfg, ctx) -> dict:
     from pipeline.steering.methods import settings_for
     from pipeline.steering.steerer import Steerer
     from pipeline.training.tracking import Tracker
-    from pipeline.world_models import load_world_model
+    from pipeline.world_models import WORLD_MODELS, load_world_model
 
     t0 = time.perf_counter()
     dist = ctx.dist
@@ -54,9 +54,10 @@ def run(cfg, ctx) -> dict:
     num_episodes = source.num_episodes
     threshold = float(card.failure.threshold)
     critic.threshold = threshold
-    if getattr(model, "views", 1) > 1 and st.name == "stressdream" and dist.is_main:
-        print("[steer] note: steering=stressdream holds the paper's Dubins hyperparameters; its Ctrl-World preset "
-              "is steering=stressdream_ctrl_world (beta 100, k 240, 1,000 permutations)")
+    preset = WORLD_MODELS.get(cfg.world_model.name).setting("steering_preset")
+    if preset and st.name != preset and dist.is_main:
+        print(f"[steer] note: steering={st.name} is not the preset tuned for world_model={cfg.world_model.name}: "
+              f"steering={preset}")
     settings = settings_for(st, st.method, cfg.seed)
     steerer = Steerer(model, critic, settings, spec=card.failure)
     # the imagined failure probability, where a ground truth exists to compare it with

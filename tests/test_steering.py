@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pipeline.critics.base import Critic
-from pipeline.steering.options import METHODS
+from pipeline.steering.methods import STEERERS
 from pipeline.steering.steerer import Batch, SteerSettings, Steerer, clamp_to_length, initial_noise
 from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
 
@@ -171,7 +171,7 @@ def test_episodes_of_different_lengths_are_scored_on_their_own_frames():
 def test_every_method_runs_and_reports_typicality():
     m = _model()
     b = _batch(m, B=2, T=4)
-    for method in METHODS:
+    for method in STEERERS.names():
         res, _ = _steer(method, m, b, iterations=2)
         assert res.latents.shape == (2, 4, *m.latent_frame_shape)
         assert torch.isfinite(res.typicality["norm_logprob"]).all()

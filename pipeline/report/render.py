@@ -115,9 +115,10 @@ def write_report(cfg, R: Path, out: Path) -> dict:
           f"run_dir={R}`; rerunning it gives the same report.")
     summary: dict = {"experiment": exp, "rows": list(rows), "methods": {}, "comparison": None, "detection": None,
                      "labels": {}, "failed": {}}
-    from pipeline.experiments import experiment_dir
+    from pipeline.experiments import EXPERIMENTS, experiment_dir
 
-    jobs = read_json(experiment_dir(R, exp) / "jobs.json") if exp in ("policy_improvement", "demo_design") else None
+    kind = EXPERIMENTS.get(exp).meta if exp in EXPERIMENTS else {}
+    jobs = read_json(experiment_dir(R, exp) / "jobs.json") if kind.get("jobs") else None
     for v in (jobs or {}).values():
         if v.get("status") == "failed":
             summary["failed"].setdefault(v["row"], v["error"])
@@ -184,11 +185,11 @@ def write_report(cfg, R: Path, out: Path) -> dict:
             labels = pd.read_parquet(R / rows[weighted]["label_dir"] / "labels.parquet")
             plot_weights(labels, out / "weights.png", f"labels of row '{weighted}'")
             doc.img("weights.png", "weight and steered-score histograms")
-    elif exp != "demo_design":
+    elif not kind.get("designs"):
         doc.p("No evaluated policy in this run directory yet (run `pipeline run experiment=policy_improvement` "
               "or `pipeline run stage=evaluate`).")
     designs = collect_designs(R, cfg.experiment.designs or {}, order, cfg.evaluate.confidence) \
-        if exp == "demo_design" else {}
+        if kind.get("designs") else {}
     if designs:
         summary["designs"] = {d: {**{k: v for k, v in x.items() if k != "rows"},
                                   "rows": {m: {k: r[k] for k in ("success_rate", "ci_low", "ci_high", "n", "seeds")}

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-METHODS = ("nominal", "best_of_n", "stressdream", "stressdream_noreg", "stressdream_no_norm",
-           "stressdream_no_iso", "stressdream_no_spec", "classifier_guidance")
+from pipeline.errors import suggest
+from pipeline.steering.methods import STEERERS
 
 
 @dataclass
@@ -15,8 +15,9 @@ class SteerOptions:
     """How the steerer optimises the initial noise (paper Algorithm 1) and its baselines.
 
     Args:
-        method: nominal | best_of_n | stressdream | stressdream_noreg | stressdream_no_norm |
-            stressdream_no_iso | stressdream_no_spec | classifier_guidance.
+        method: a name of :data:`~pipeline.steering.methods.STEERERS`: nominal | best_of_n |
+            stressdream | classifier_guidance, or a variant (stressdream_noreg, stressdream_no_norm,
+            stressdream_no_iso, stressdream_no_spec, ...), which fixes some of the settings below.
         iterations: optimisation iterations m (= generations per window).
         step_size: eta; beta: the score-distillation coefficient of the approximate gradient.
         lambda_norm / lambda_iso / lambda_spec: weights of C_norm, C_iso, C_spec.
@@ -62,8 +63,8 @@ class SteerOptions:
     sampling_steps: int | None = None
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"steering method must be one of {list(METHODS)}, got {self.method!r}")
+        if self.method not in STEERERS:
+            raise ValueError(f"unknown steering method {self.method!r}: {suggest(str(self.method), STEERERS.names())}")
         for name, value, choices in (("gradient", self.gradient, ("exact", "approx")),
                                      ("sign", self.sign, ("pessimistic", "optimistic")),
                                      ("windows", self.windows, ("sequential", "joint")),

@@ -34,43 +34,42 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import torch
 
+from pipeline.steering.methods import STEERERS
 from pipeline.steering.options import SteerOptions
 from pipeline.steering.regularizers import Plausibility
 from pipeline.world_models.base import WorldModel, pad_actions, windows_needed
 
 @dataclass
 class SteerSettings(SteerOptions):
-    """:class:`~pipeline.steering.options.SteerOptions` and the seed of the run."""
+    """:class:`~pipeline.steering.options.SteerOptions` and the seed of the run; the settings
+    that the method fixes (``STEERERS`` ``sets``: a variant's zero weights) replace the config's."""
 
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for key, value in STEERERS.get(self.method).setting("sets").items():
+            setattr(self, key, value)
 
     @property
     def direction(self) -> float:
         return 1.0 if self.sign == "pessimistic" else -1.0
 
     def lambdas(self) -> tuple[float, float, float]:
-        m = self.method
-        if m == "stressdream_noreg":
-            return 0.0, 0.0, 0.0
-        return (0.0 if m == "stressdream_no_norm" else self.lambda_norm,
-                0.0 if m == "stressdream_no_iso" else self.lambda_iso,
-                0.0 if m == "stressdream_no_spec" else self.lambda_spec)
+        return self.lambda_norm, self.lambda_iso, self.lambda_spec
 
     @property
     def projects(self) -> bool:
-        return self.method not in ("stressdream_noreg", "stressdream_no_norm") and self.renormalize != "none"
+        return self.renormalize != "none"
 
     @property
     def generations(self) -> int:
         """Imaginations per episode (the cost): ``iterations`` for StressDream, ``n`` for best-of-N."""
-        if self.method == "nominal" or self.method == "classifier_guidance":
-            return 1
-        if self.method == "best_of_n":
-            return int(self.samples or self.iterations)
-        return int(self.iterations)
+        return STEERERS.get(self.method).setting("generations", self)
 
 
 @dataclass
@@ -89,6 +88,22 @@ class Batch:
     actions: torch.Tensor
     lengths: torch.Tensor
     seeds: list[int]
+
+
+class Start(NamedTuple):
+    """What every steering algorithm starts from: the batch, its first latents, the actions
+    padded to ``K`` windows of ``H``, the lengths, the initial noise ``eps0`` and its nominal
+    imagination and score; ``T`` imagined frames."""
+
+    batch: Batch
+    first: torch.Tensor
+    acts: torch.Tensor
+    lengths: torch.Tensor
+    eps0: torch.Tensor
+    nominal: torch.Tensor
+    nominal_score: torch.Tensor
+    T: int
+    K: int
 
 
 @dataclass
@@ -250,17 +265,8 @@ class Steerer:
         with torch.no_grad():
             nominal, _ = self.imagine(first, acts, eps0)
             nominal_score = self._score(nominal[:, :T], lengths)
-        if s.method == "nominal":
-            res = SteerResult(nominal[:, :T], eps0, nominal[:, :T], nominal_score, nominal_score,
-                              nominal_score[:, None].clone())
-        elif s.method == "best_of_n":
-            res = self._best_of_n(batch, first, acts, lengths, eps0, nominal, nominal_score, T, K)
-        elif s.method == "classifier_guidance":
-            res = self._guidance(first, acts, lengths, eps0, nominal, nominal_score, T)
-        elif s.windows == "joint":
-            res = self._joint(first, acts, lengths, eps0, nominal, nominal_score, T)
-        else:
-            res = self._sequential(first, acts, lengths, eps0, nominal, nominal_score, T)
+        start = Start(batch, first, acts, lengths, eps0, nominal, nominal_score, T, K)
+        res = STEERERS.get(s.method).load()(self, start)  # the method's algorithm
         res.seeds = list(batch.seeds)
         res.windows = k_used
         res.lengths = lengths
@@ -283,7 +289,22 @@ class Steerer:
                 out[name] = (v * valid).sum(1) / valid.sum(1).clamp_min(1)
         return out
 
-    def _best_of_n(self, batch, first, acts, lengths, eps0, nominal, nominal_score, T, K) -> SteerResult:
+    # --- the algorithms (registered in pipeline.steering.methods.STEERERS) ----------------
+    def nominal(self, start: Start) -> SteerResult:
+        """One imagination from ``eps_0``."""
+        nominal, score = start.nominal[:, :start.T], start.nominal_score
+        return SteerResult(nominal, start.eps0, nominal, score, score, score[:, None].clone())
+
+    def stressdream(self, start: Start) -> SteerResult:
+        """Algorithm 1, each window in turn (``windows=sequential``) or all together (``joint``)."""
+        return self._joint(*start[1:8]) if self.s.windows == "joint" else self._sequential(*start[1:8])
+
+    def classifier_guidance(self, start: Start) -> SteerResult:
+        return self._guidance(*start[1:8])
+
+    def best_of_n(self, start: Start) -> SteerResult:
+        """``n`` imaginations (``eps_0`` first), the one with the highest score."""
+        batch, first, acts, lengths, eps0, nominal, nominal_score, T, K = start
         n = self.s.generations
         best_lat, best_eps = nominal.clone(), eps0.clone()
         best = nominal_score * self.s.direction

@@ -21,14 +21,16 @@ CHECKPOINT = "model.pt"
 #: meta: ``upstream`` (the stages its training reads), ``reads`` (the parts of them it reads, e.g.
 #: ``{"simulate": ("wm_train",)}``: it is not retrained when only the others change), ``reconstructs`` (an embedded critic may
 #: learn from its reconstructions), ``distributed`` (fit runs on every process), ``weights_beside``
-#: (its weights are files named relative to model.pt)
+#: (its weights are files named relative to model.pt), ``steering_preset`` (the steering
+#: preset tuned for it: stage=steer notes another)
 WORLD_MODELS = Registry("world model", "world_model")
 WORLD_MODELS.register("tiny_latent_diffusion", "pipeline.world_models.tiny:TinyLatentDiffusion",
                       format="pipeline.tiny_latent_diffusion/1", hooks={"fit": "pipeline.world_models.train_tiny:fit"},
                       upstream=("simulate",), reads={"simulate": ("wm_train", "detection_eval")}, reconstructs=True)
 WORLD_MODELS.register("ctrl_world", "pipeline.world_models.ctrl_world:CtrlWorld", format="pipeline.ctrl_world/1",
                       hooks={"fit": "pipeline.world_models.train_ctrl_world:prepare"}, upstream=("ingest",),
-                      distributed=lambda cfg: cfg.world_model.finetune.steps > 0, weights_beside=True)
+                      distributed=lambda cfg: cfg.world_model.finetune.steps > 0, weights_beside=True,
+                      steering_preset="stressdream_ctrl_world")
 
 
 def load_world_model(path: Path | str, expect: str | None = None) -> WorldModel:

@@ -115,3 +115,50 @@ def test_a_toy_critic_registered_here_is_prepared_and_steered_with(labelled, tmp
     assert len(steered) == len(recorded) and steered["best_score"].between(-1.0, 0.2).all()
     assert not (steered["best_score"].to_numpy() == recorded["best_score"].to_numpy()).all()
     assert json.loads((out / "summary.json").read_text())["episodes"] == len(steered)
+
+
+def mirrored(steerer, start):
+    """Toy steering method: the imagination of ``-eps_0`` (the nominal noise mirrored)."""
+    from pipeline.steering.steerer import SteerResult
+
+    CALLS["mirrored"] = CALLS.get("mirrored", 0) + 1
+    with torch.no_grad():
+        lat, _ = steerer.imagine(start.first, start.acts, -start.eps0)
+        score = steerer._score(lat[:, :start.T], start.lengths)
+    return SteerResult(lat[:, :start.T], -start.eps0, start.nominal[:, :start.T], start.nominal_score, score,
+                       score[:, None].clone())
+
+
+def test_a_toy_steering_method_registered_here_is_what_stage_steer_runs(labelled, tmp_path):
+    import stages.steer
+    from pipeline.compose import compose
+    from pipeline.dag import StageContext
+    from pipeline.distributed import Dist
+    from pipeline.rundir import RunDir
+    from pipeline.steering.methods import STEERERS, register
+
+    run_dir = labelled[0]
+    register("mirrored", mirrored, generations=lambda s: 1)
+    try:
+        cfg = compose(["profile=smoke", "log.wandb=disabled", f"run_dir={run_dir}"])
+        cfg.steering.method = "mirrored"  # steering.method=mirrored once it is registered
+        out = tmp_path / "steer"
+        out.mkdir()
+        ctx = StageContext(name="steer", out=out, run_dir=RunDir(run_dir), work=tmp_path / "work", dist=Dist(),
+                           inputs={k: run_dir / k for k in ("train_world_model", "train_critic", "ingest")})
+        CALLS["mirrored"] = 0
+        stages.steer.run(cfg, ctx)
+    finally:
+        STEERERS.unregister("mirrored")
+    steered = pd.read_parquet(out / "episodes.parquet")
+    recorded = pd.read_parquet(run_dir / "steer" / "episodes.parquet")
+    assert CALLS["mirrored"] >= 1 and (steered["method"] == "mirrored").all()
+    # the nominal imagination is the recorded run's; the returned one is the mirrored noise's
+    assert steered["nominal_score"].to_numpy() == pytest.approx(recorded["nominal_score"].to_numpy(), abs=1e-5)
+    assert not (steered["best_score"].to_numpy() == recorded["best_score"].to_numpy()).all()
+    with pytest.raises(ValueError, match="did you mean 'mirrored'"):
+        register("mirrored", mirrored, generations=lambda s: 1)
+        try:
+            cfg.steering.settings(0, method="mirored")
+        finally:
+            STEERERS.unregister("mirrored")

@@ -9,12 +9,11 @@ from typing import Callable
 import numpy as np
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
 from pipeline.critics.safety_margin import SafetyMarginCritic, true_margin
 from pipeline.data.frames import Frames
 from pipeline.training.checkpoint import load_state, save_state
-from pipeline.training.schedule import cosine_warmup
+from pipeline.training.loop import Loop
 
 
 def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: np.ndarray, t, seed: int,
@@ -53,43 +52,37 @@ def train_margin_critic(critic: SafetyMarginCritic, frames: Frames, train_eps: n
     # frames near the disc are rare; draw half of each batch from within 0.3 m^2 of the boundary
     near = rows[(target[rows].abs() < 0.3)]
     critic.train()
-    with tqdm(total=t.steps, initial=step, desc="critic: safety margin", disable=not progress, leave=False,
-              dynamic_ncols=True, mininterval=1.0) as bar:
-        while step < t.steps:
-            for g in opt.param_groups:
-                g["lr"] = cosine_warmup(step, t.steps, t.lr)
-            B = t.batch_size
-            pick = rows[torch.randint(len(rows), (B,), generator=gen)]
-            if len(near):
-                half = near[torch.randint(len(near), (B // 2,), generator=gen)]
-                pick = torch.cat([pick[: B - B // 2], half])
-            x = images[pick].float() / 255.0
-            if frac > 0:
-                use = torch.rand(B, generator=gen) < frac
-                x = torch.where(use[:, None, None, None], recon[pick].float() / 255.0, x)
-            # mild noise and blur so that decoded (slightly blurry) imaginations read the same
-            if torch.rand((), generator=gen) < 0.5:
-                x = _blur(x)
-            x = (x + 0.02 * torch.randn(x.shape, generator=gen)).clamp(0, 1)
-            if keypoint:
-                pos = critic.positions_frames(x)
-                margin = true_margin(pos, critic.spec.disc_radius).clamp(max=critic.spec.margin_clip)
-                vis = visible[pick]
-                pos_loss = F.smooth_l1_loss(pos[vis], state[pick][vis, :2], beta=0.02) if vis.any() else pos.sum() * 0
-                loss = F.smooth_l1_loss(margin, target[pick], beta=0.05) + pos_loss
-            else:
-                loss = F.smooth_l1_loss(critic.margins_frames(x), target[pick], beta=0.05)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            bar.update(1)
-            if step % 50 == 0 or step == t.steps:
-                bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
-                on_log({"critic/loss": float(loss.detach())}, step)
-            if step % t.checkpoint_every == 0:
-                save_state(path, {"step": step, "model": critic.state_dict(), "opt": opt.state_dict(),
-                                  "gen": gen.get_state()})
+
+    def step_fn(step: int):
+        B = t.batch_size
+        pick = rows[torch.randint(len(rows), (B,), generator=gen)]
+        if len(near):
+            half = near[torch.randint(len(near), (B // 2,), generator=gen)]
+            pick = torch.cat([pick[: B - B // 2], half])
+        x = images[pick].float() / 255.0
+        if frac > 0:
+            use = torch.rand(B, generator=gen) < frac
+            x = torch.where(use[:, None, None, None], recon[pick].float() / 255.0, x)
+        # mild noise and blur so that decoded (slightly blurry) imaginations read the same
+        if torch.rand((), generator=gen) < 0.5:
+            x = _blur(x)
+        x = (x + 0.02 * torch.randn(x.shape, generator=gen)).clamp(0, 1)
+        if keypoint:
+            pos = critic.positions_frames(x)
+            margin = true_margin(pos, critic.spec.disc_radius).clamp(max=critic.spec.margin_clip)
+            vis = visible[pick]
+            pos_loss = F.smooth_l1_loss(pos[vis], state[pick][vis, :2], beta=0.02) if vis.any() else pos.sum() * 0
+            loss = F.smooth_l1_loss(margin, target[pick], beta=0.05) + pos_loss
+        else:
+            loss = F.smooth_l1_loss(critic.margins_frames(x), target[pick], beta=0.05)
+        return loss, lambda: {"critic/loss": float(loss.detach())}
+
+    def save(step: int) -> None:
+        save_state(path, {"step": step, "model": critic.state_dict(), "opt": opt.state_dict(), "gen": gen.get_state()})
+
+    loop = Loop(opt, t.steps, t.lr, desc="critic: safety margin", step=step, on_log=on_log,
+                checkpoint_every=t.checkpoint_every, save=save, progress=progress)
+    loop.run(step_fn)
     critic.eval()
     return {"resumed_from": resumed}
 

@@ -13,7 +13,8 @@ from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
-from tqdm.auto import tqdm
+
+from pipeline.training.loop import Loop
 
 FORMAT = "pipeline.latent_flow_density/1"
 
@@ -66,15 +67,14 @@ def fit_density(latents: torch.Tensor, steps: int, seed: int, batch: int = 512, 
     x = latents.reshape(len(latents), -1).float()
     model = FlowDensity(DensitySpec(dim=x.shape[1]))
     opt = torch.optim.Adam(model.parameters(), lr=lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, steps))
-    for _ in tqdm(range(steps), desc="latent density surrogate", leave=False):
+
+    def step_fn(step: int):
         z = x[torch.randint(len(x), (batch,), generator=g)]
         w = torch.randn(z.shape, generator=g)
         tau = torch.rand(batch, generator=g)
         zt = z + tau[:, None] * (w - z)
-        loss = ((model(zt, tau) - (w - z)) ** 2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
+        return ((model(zt, tau) - (w - z)) ** 2).mean(), None
+
+    Loop(opt, steps, lr, desc="latent density surrogate", schedule=None,
+         scheduler=torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, steps))).run(step_fn)
     return model.eval()

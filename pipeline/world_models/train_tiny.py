@@ -18,12 +18,11 @@ from typing import Callable
 import numpy as np
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
 from pipeline.config import WorldModelTrainConfig
 from pipeline.data.frames import Frames
 from pipeline.training.checkpoint import load_state, save_state
-from pipeline.training.schedule import cosine_warmup
+from pipeline.training.loop import Loop
 from pipeline.world_models import edm
 from pipeline.world_models.tiny import SPREAD_STEPS, TinyLatentDiffusion, fit_spread_gains, state_targets
 
@@ -177,41 +176,39 @@ class TinyTrainer:
         m.denoiser.train(was)
         log.info("spread gains (Euler steps %s): %s", SPREAD_STEPS, m.spread_gains.tolist())
 
-    def _bar(self, total: int, desc: str):
-        return tqdm(total=total, initial=self.step, desc=desc, disable=not self.progress, leave=False,
-                    dynamic_ncols=True, mininterval=1.0)
+    def _run(self, opt, total: int, desc: str, step_fn, log_offset: int = 0, **kw) -> None:
+        """One phase: ``step_fn`` on the :class:`~pipeline.training.loop.Loop` from ``self.step``
+        (its logs at ``log_offset + step``, checkpoints with the phase)."""
+        def save(step: int) -> None:
+            self.step = step
+            self._save()
+
+        loop = Loop(opt, total, self.s.lr, desc=desc, step=self.step, checkpoint_every=self.s.checkpoint_every,
+                    save=save, on_log=lambda metrics, step: self.on_log(metrics, log_offset + step),
+                    progress=self.progress, **kw)
+        self.step = loop.run(step_fn)
 
     def _train_vae(self) -> None:
         m, s, d = self.model, self.s, self.data
         m.vae.train()
         bg = self.background
-        with self._bar(s.vae_steps, "world model: VAE + state head") as bar:
-            while self.step < s.vae_steps:
-                for g in self.opt_vae.param_groups:
-                    g["lr"] = cosine_warmup(self.step, s.vae_steps, s.lr)
-                rows = d.frame_rows[torch.randint(len(d.frame_rows), (s.batch_size,), generator=self.gen)]
-                x = _frames_f(d.images[rows])
-                mean, logvar = m.vae.encode_dist(x)
-                z = mean + (0.5 * logvar).exp() * torch.randn(mean.shape, generator=self.gen)
-                recon = m.vae.decode(z)
-                fg = ((x - bg).abs().sum(1, keepdim=True) > 0.03).float()
-                w = 1.0 + s.foreground_weight * fg
-                rec = (w * (recon - x) ** 2).mean()
-                st = F.mse_loss(m.state_head(mean), d.targets[rows])
-                kl = 0.5 * (mean**2 + logvar.exp() - 1 - logvar).mean()
-                loss = rec + s.state_loss_weight * st + s.kl_weight * kl
-                self.opt_vae.zero_grad(set_to_none=True)
-                loss.backward()
-                self.opt_vae.step()
-                self.step += 1
-                bar.update(1)
-                if self.step % 50 == 0 or self.step == s.vae_steps:
-                    rec_plain = float(((recon.detach() - x) ** 2).mean())
-                    metrics = {"vae/recon_mse": rec_plain, "vae/state_mse": st.item(), "vae/kl": kl.item()}
-                    bar.set_postfix(recon=f"{rec_plain:.2e}", state=f"{st.item():.2e}")
-                    self.on_log(metrics, self.step)
-                if self.step % s.checkpoint_every == 0:
-                    self._save()
+
+        def step_fn(step: int):
+            rows = d.frame_rows[torch.randint(len(d.frame_rows), (s.batch_size,), generator=self.gen)]
+            x = _frames_f(d.images[rows])
+            mean, logvar = m.vae.encode_dist(x)
+            z = mean + (0.5 * logvar).exp() * torch.randn(mean.shape, generator=self.gen)
+            recon = m.vae.decode(z)
+            fg = ((x - bg).abs().sum(1, keepdim=True) > 0.03).float()
+            w = 1.0 + s.foreground_weight * fg
+            rec = (w * (recon - x) ** 2).mean()
+            st = F.mse_loss(m.state_head(mean), d.targets[rows])
+            kl = 0.5 * (mean**2 + logvar.exp() - 1 - logvar).mean()
+            loss = rec + s.state_loss_weight * st + s.kl_weight * kl
+            return loss, lambda: {"vae/recon_mse": float(((recon.detach() - x) ** 2).mean()),
+                                  "vae/state_mse": st.item(), "vae/kl": kl.item()}
+
+        self._run(self.opt_vae, s.vae_steps, "world model: VAE + state head", step_fn)
         m.vae.eval()
 
     @torch.no_grad()
@@ -241,25 +238,16 @@ class TinyTrainer:
         m, s, d = self.model, self.s, self.data
         recon = self.reconstructions
         m.reader.train()
-        with self._bar(s.reader_steps, "world model: state reader") as bar:
-            while self.step < s.reader_steps:
-                for g in self.opt_read.param_groups:
-                    g["lr"] = cosine_warmup(self.step, s.reader_steps, s.lr)
-                B = s.batch_size * 2
-                rows = d.frame_rows[torch.randint(len(d.frame_rows), (B,), generator=self.gen)]
-                x = torch.cat([_frames_f(d.images[rows[: B // 2]]), _frames_f(recon[rows[B // 2:]])])
-                # the heading (cos, sin) is the hard part at 32x32: weight it 4x
-                loss = ((m.reader(x) - d.targets[rows]) ** 2 * HEADING_WEIGHT).mean()
-                self.opt_read.zero_grad(set_to_none=True)
-                loss.backward()
-                self.opt_read.step()
-                self.step += 1
-                bar.update(1)
-                if self.step % 50 == 0 or self.step == s.reader_steps:
-                    bar.set_postfix(loss=f"{loss.item():.2e}")
-                    self.on_log({"reader/mse": loss.item()}, s.vae_steps + self.step)
-                if self.step % s.checkpoint_every == 0:
-                    self._save()
+
+        def step_fn(step: int):
+            B = s.batch_size * 2
+            rows = d.frame_rows[torch.randint(len(d.frame_rows), (B,), generator=self.gen)]
+            x = torch.cat([_frames_f(d.images[rows[: B // 2]]), _frames_f(recon[rows[B // 2:]])])
+            # the heading (cos, sin) is the hard part at 32x32: weight it 4x
+            loss = ((m.reader(x) - d.targets[rows]) ** 2 * HEADING_WEIGHT).mean()
+            return loss, lambda: {"reader/mse": loss.item()}
+
+        self._run(self.opt_read, s.reader_steps, "world model: state reader", step_fn, log_offset=s.vae_steps)
         m.reader.eval()
 
     def _windows(self, r: torch.Tensor):
@@ -276,24 +264,16 @@ class TinyTrainer:
         if len(ws) == 0:
             raise ValueError(f"no episode is longer than the window ({m.window} + 1 frames); lower world_model.window")
         m.mean_net.train()
-        with self._bar(s.mean_steps, "world model: mean head") as bar:
-            while self.step < s.mean_steps:
-                for g in self.opt_mean.param_groups:
-                    g["lr"] = cosine_warmup(self.step, s.mean_steps, s.lr)
-                r = ws[torch.randint(len(ws), (s.denoiser_batch_size,), generator=self.gen)]
-                ctx, fut = self._windows(r)
-                delta = (fut - ctx.history[:, -1:]) / m.delta_scale
-                loss = F.mse_loss(m.window_mean(ctx), delta)
-                self.opt_mean.zero_grad(set_to_none=True)
-                loss.backward()
-                self.opt_mean.step()
-                self.step += 1
-                bar.update(1)
-                if self.step % 50 == 0 or self.step == s.mean_steps:
-                    bar.set_postfix(loss=f"{loss.item():.3f}")
-                    self.on_log({"mean/mse": loss.item()}, s.vae_steps + s.reader_steps + self.step)
-                if self.step % s.checkpoint_every == 0:
-                    self._save()
+
+        def step_fn(step: int):
+            r = ws[torch.randint(len(ws), (s.denoiser_batch_size,), generator=self.gen)]
+            ctx, fut = self._windows(r)
+            delta = (fut - ctx.history[:, -1:]) / m.delta_scale
+            loss = F.mse_loss(m.window_mean(ctx), delta)
+            return loss, lambda: {"mean/mse": loss.item()}
+
+        self._run(self.opt_mean, s.mean_steps, "world model: mean head", step_fn,
+                  log_offset=s.vae_steps + s.reader_steps)
         m.mean_net.eval()
 
     @torch.no_grad()
@@ -318,41 +298,34 @@ class TinyTrainer:
         offs = torch.arange(1, H + 1)
         sched = m.sigmas()[:-1]
         m.denoiser.train()
-        with self._bar(s.denoiser_steps, "world model: denoiser") as bar:
-            while self.step < s.denoiser_steps:
-                for g in self.opt_den.param_groups:
-                    g["lr"] = cosine_warmup(self.step, s.denoiser_steps, s.lr)
-                B = s.denoiser_batch_size
-                r = ws[torch.randint(len(ws), (B,), generator=self.gen)]
-                ctx = m.context(Z[r][:, None], d.actions[r[:, None] + torch.arange(H)[None]])
-                with torch.no_grad():
-                    x0 = m.to_x(Z[r[:, None] + offs[None]], ctx)
-                # half log-normal (EDM), half the sampler's own noise levels
-                sig = edm.sample_training_sigmas(B, self.gen, p_mean=-0.4, p_std=1.4)
-                pick = sched[torch.randint(len(sched), (B,), generator=self.gen)]
-                sig = torch.where(torch.rand(B, generator=self.gen) < 0.5, sig, pick)
-                noise = torch.randn(x0.shape, generator=self.gen)
-                xn = x0 + sig[:, None, None, None, None] * noise
-                pred = m.denoise(xn, sig, ctx)
-                w = edm.loss_weight(sig, m.spec.sigma_data)
-                loss = (w[:, None, None, None, None] * (pred - x0) ** 2).mean()
-                self.opt_den.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(m.denoiser.parameters(), 1.0)
-                self.opt_den.step()
-                with torch.no_grad():
-                    for pe, pm in zip(self.ema.parameters(), m.denoiser.parameters()):
-                        pe.lerp_(pm, 1 - s.ema)
-                    for be, bm in zip(self.ema.buffers(), m.denoiser.buffers()):
-                        be.copy_(bm)
-                self.step += 1
-                bar.update(1)
-                if self.step % 50 == 0 or self.step == s.denoiser_steps:
-                    bar.set_postfix(loss=f"{loss.item():.3f}")
-                    self.on_log({"denoiser/loss": loss.item(), "denoiser/lr": self.opt_den.param_groups[0]["lr"]},
-                                s.vae_steps + s.reader_steps + s.mean_steps + self.step)
-                if self.step % s.checkpoint_every == 0:
-                    self._save()
+
+        def step_fn(step: int):
+            B = s.denoiser_batch_size
+            r = ws[torch.randint(len(ws), (B,), generator=self.gen)]
+            ctx = m.context(Z[r][:, None], d.actions[r[:, None] + torch.arange(H)[None]])
+            with torch.no_grad():
+                x0 = m.to_x(Z[r[:, None] + offs[None]], ctx)
+            # half log-normal (EDM), half the sampler's own noise levels
+            sig = edm.sample_training_sigmas(B, self.gen, p_mean=-0.4, p_std=1.4)
+            pick = sched[torch.randint(len(sched), (B,), generator=self.gen)]
+            sig = torch.where(torch.rand(B, generator=self.gen) < 0.5, sig, pick)
+            noise = torch.randn(x0.shape, generator=self.gen)
+            xn = x0 + sig[:, None, None, None, None] * noise
+            pred = m.denoise(xn, sig, ctx)
+            w = edm.loss_weight(sig, m.spec.sigma_data)
+            loss = (w[:, None, None, None, None] * (pred - x0) ** 2).mean()
+            return loss, lambda: {"denoiser/loss": loss.item(), "denoiser/lr": self.opt_den.param_groups[0]["lr"]}
+
+        @torch.no_grad()
+        def ema() -> None:
+            for pe, pm in zip(self.ema.parameters(), m.denoiser.parameters()):
+                pe.lerp_(pm, 1 - s.ema)
+            for be, bm in zip(self.ema.buffers(), m.denoiser.buffers()):
+                be.copy_(bm)
+
+        self._run(self.opt_den, s.denoiser_steps, "world model: denoiser", step_fn,
+                  log_offset=s.vae_steps + s.reader_steps + s.mean_steps, clip=1.0,
+                  params=list(m.denoiser.parameters()), after_step=ema)
         m.denoiser.eval()
 
 

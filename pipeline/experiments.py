@@ -50,7 +50,7 @@ def sweep(methods: list[str], seeds: list[int]) -> list[list[str]]:
     return [job for batch in BasicSweeper.split_arguments(parsed, None) for job in batch]
 
 
-def _key(override: str) -> str:
+def override_key(override: str) -> str:
     return override.split("=", 1)[0].lstrip("+~")
 
 
@@ -59,10 +59,10 @@ def job_overrides(user: list[str], job: list[str], row: list[str], name: str, me
     """The command line's overrides, then the sweep's, then the row's (a row's choice of a
     config group replaces the command line's choice of that group); ``tag``: the demo design
     (``experiment=demo_design``), in the wandb name and tags."""
-    row_groups = {_key(o) for o in row if _key(o) in groups}
-    keep = [o for o in user if not (_key(o) in row_groups or _key(o) in ("stage", "force"))]
+    row_groups = {override_key(o) for o in row if override_key(o) in groups}
+    keep = [o for o in user if not (override_key(o) in row_groups or override_key(o) in ("stage", "force"))]
     out = keep + job + list(row)
-    keys = {_key(o) for o in out}
+    keys = {override_key(o) for o in out}
     if "log.group" not in keys:
         out.append(f"log.group={name}")
     if "log.name" not in keys:
@@ -86,7 +86,7 @@ def run_job(cfg, overrides: list[str], run_dir, method: str, seed: int, force_la
     if method not in exp.methods:
         raise UserError(f"unknown experiment.method '{method}': choose from {sorted(exp.methods)}")
     job = [f"experiment.method={method}", f"policy.seed={seed}"]
-    user = [o for o in overrides if _key(o) not in SWEPT]
+    user = [o for o in overrides if override_key(o) not in SWEPT]
     mdir, sdir = RunDir(job_dir(run_dir.path, exp.name, method)), RunDir(job_dir(run_dir.path, exp.name, method, seed))
     try:
         jcfg = compose(job_overrides(user, job, exp.methods[method], exp.name, method, seed, set(_groups()), tag))
@@ -203,7 +203,7 @@ def run_demo_design(cfg, overrides: list[str], run_dir, base) -> list[Path]:
     base.run("train_world_model")
     base.run("train_critic")
     rows = list(exp.rows) if exp.rows is not None else list(exp.methods)
-    user = [o for o in overrides if _key(o) not in SWEPT]
+    user = [o for o in overrides if override_key(o) not in SWEPT]
     jobs_file = experiment_dir(run_dir.path, exp.name) / "jobs.json"
     status = _job_status(jobs_file)
     dirs = []

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 from pipeline.errors import UserError
-from pipeline.experiments import EXPERIMENTS, SWEPT, _key
+from pipeline.experiments import EXPERIMENTS, SWEPT, override_key
 
 _STATE: dict = {}
 
@@ -32,8 +32,8 @@ _STATE: dict = {}
 def split(overrides: list[str]) -> tuple[list[str], list[str], list[str]]:
     """``(hydra's own, swept keys, the rest)``: ``hydra.*`` / ``hydra/...`` overrides, the
     ``experiment.method`` / ``policy.seed`` ones, and everything else."""
-    hydra = [o for o in overrides if _key(o).startswith(("hydra.", "hydra/"))]
-    swept = [o for o in overrides if _key(o) in SWEPT]
+    hydra = [o for o in overrides if override_key(o).startswith(("hydra.", "hydra/"))]
+    swept = [o for o in overrides if override_key(o) in SWEPT]
     rest = [o for o in overrides if o not in hydra and o not in swept]
     return hydra, swept, rest
 
@@ -50,7 +50,7 @@ def cmd_sweep(overrides: list[str]) -> int:
 
     hydra_ov, swept, rest = split(overrides)
     for o in hydra_ov:
-        if _key(o) == "hydra/launcher":
+        if override_key(o) == "hydra/launcher":
             from pipeline.errors import suggest
             from pipeline.resources import configs_dir
 
@@ -74,14 +74,14 @@ def cmd_sweep(overrides: list[str]) -> int:
     if Runner(cfg, run_dir).status("steer") != "done":
         raise UserError(f"the sweep's jobs share the base run's steering, and {run_dir.path} has none for this "
                         f"config; run `pipeline run stage=steer run_dir={run_dir.path} ...` (the same overrides) first")
-    keys = {_key(o) for o in swept}
+    keys = {override_key(o) for o in swept}
     rows = list(exp.rows) if exp.rows is not None else list(exp.methods)
     if "experiment.method" not in keys:
         swept.append(f"experiment.method={','.join(rows)}")
     if "policy.seed" not in keys:
         swept.append(f"policy.seed={','.join(str(s) for s in exp.seeds)}")
     for o in swept:
-        if _key(o) == "experiment.method":
+        if override_key(o) == "experiment.method":
             unknown = [m for m in o.split("=", 1)[1].split(",") if m not in exp.methods]
             if unknown:
                 raise UserError(f"unknown experiment.method {unknown}: choose from {sorted(exp.methods)}")
@@ -136,9 +136,9 @@ def _job() -> None:
     from pipeline.rundir import RunDir, atomic_write_json
 
     task = list(HydraConfig.get().overrides.task)
-    values = {_key(o): o.split("=", 1)[1] for o in task if _key(o) in SWEPT}
+    values = {override_key(o): o.split("=", 1)[1] for o in task if override_key(o) in SWEPT}
     method, seed = values["experiment.method"], int(values["policy.seed"])
-    user = [o for o in task if _key(o) not in SWEPT]
+    user = [o for o in task if override_key(o) not in SWEPT]
     cfg = compose(user)
     run_dir = RunDir(cfg.run_dir)
     print(f"[sweep] job {HydraConfig.get().job.num}: {method}, policy.seed={seed}", flush=True)

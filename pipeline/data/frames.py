@@ -42,7 +42,7 @@ class Frames:
         return slice(int(self.starts[e]), int(self.starts[e] + self.lengths[e]))
 
 
-def _column(table, name: str) -> np.ndarray:
+def column(table, name: str) -> np.ndarray:
     col = table.column(name).combine_chunks()
     arr = col.to_numpy(zero_copy_only=False)
     if arr.dtype == object:
@@ -70,8 +70,8 @@ def _video_images(ds, table, key: str, sel: np.ndarray, size: int | None) -> np.
     timestamp), uint8 ``(N, S, S, 3)``."""
     from lerobot.datasets.video_utils import decode_video_frames
 
-    ep = _column(table, "episode_index").astype(np.int64)[sel]
-    ts = _column(table, "timestamp").astype(np.float64)[sel]
+    ep = column(table, "episode_index").astype(np.int64)[sel]
+    ts = column(table, "timestamp").astype(np.float64)[sel]
     out = None
     backend = getattr(ds, "_video_backend", None)
     for e in np.unique(ep):
@@ -89,7 +89,7 @@ def _video_images(ds, table, key: str, sel: np.ndarray, size: int | None) -> np.
     return out if out is not None else np.zeros((0, size or 1, size or 1, 3), np.uint8)
 
 
-def _images(hf, table, key: str, sel: np.ndarray, size: int | None, chunk: int, ds=None) -> np.ndarray:
+def read_images(hf, table, key: str, sel: np.ndarray, size: int | None, chunk: int, ds=None) -> np.ndarray:
     """Decode a camera: PNG bytes straight from the table, a video through lerobot's
     decoder, anything else through ``datasets``."""
     from PIL import Image
@@ -139,17 +139,17 @@ def load_frames(
         logging.disable(logging.NOTSET)
     hf = ds.hf_dataset
     table = hf.data.table if hasattr(hf.data, "table") else hf.data
-    ep = _column(table, "episode_index").astype(np.int64)
-    idx = _column(table, "index").astype(np.int64)
-    state = _column(table, state_key).astype(np.float32).reshape(len(ep), -1)
-    action = _column(table, action_key).astype(np.float32).reshape(len(ep), -1)
+    ep = column(table, "episode_index").astype(np.int64)
+    idx = column(table, "index").astype(np.int64)
+    state = column(table, state_key).astype(np.float32).reshape(len(ep), -1)
+    action = column(table, action_key).astype(np.float32).reshape(len(ep), -1)
     sel = np.arange(len(ep)) if rows is None else np.asarray(rows, dtype=np.int64)
-    pixels = _images(hf, table, image_key, sel, size, chunk, ds) if images else np.zeros((len(sel), 0, 0, 3), np.uint8)
+    pixels = read_images(hf, table, image_key, sel, size, chunk, ds) if images else np.zeros((len(sel), 0, 0, 3), np.uint8)
     ep, idx, state, action = ep[sel], idx[sel], state[sel], action[sel]
     task = None
     if "task_index" in table.column_names:
         names = {int(i): t for t, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"])}
-        task = np.array([names.get(int(i), "") for i in _column(table, "task_index")[sel]], dtype=object)
+        task = np.array([names.get(int(i), "") for i in column(table, "task_index")[sel]], dtype=object)
     # episodes are contiguous runs of rows
     change = np.flatnonzero(np.diff(ep)) + 1
     starts = np.concatenate([[0], change]).astype(np.int64)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.data.frames import _column, _images
+from pipeline.data.frames import column, read_images
 from pipeline.data.lerobot_io import open_dataset
 
 
@@ -43,7 +43,7 @@ def _table(ds):
 def read_poses(root, keys: list[str]) -> np.ndarray:
     """Every frame's pose: the card's keys concatenated, ``(N, A)`` float32 (no images read)."""
     _, table = _table(_open(root))
-    cols = [_column(table, k).astype(np.float32).reshape(table.num_rows, -1) for k in keys]
+    cols = [column(table, k).astype(np.float32).reshape(table.num_rows, -1) for k in keys]
     return np.concatenate(cols, axis=1)
 
 
@@ -53,13 +53,13 @@ def iter_episode_views(root, cameras: list[str], pose_keys: list[str], ranges, s
     each camera (in ``cameras`` order) and its pose."""
     ds = _open(root)
     hf, table = _table(ds)
-    index = _column(table, "index").astype(np.int64)
+    index = column(table, "index").astype(np.int64)
     row_of = {int(i): r for r, i in enumerate(index)}
-    poses_all = np.concatenate([_column(table, k).astype(np.float32).reshape(table.num_rows, -1)
+    poses_all = np.concatenate([column(table, k).astype(np.float32).reshape(table.num_rows, -1)
                                 for k in pose_keys], axis=1)
     for ep, a, b in ranges:
         sel = np.array([row_of[int(i)] for i in range(int(a), int(b), max(1, int(subsample)))], dtype=np.int64)
-        views = [_images(hf, table, cam, sel, None, 4096, ds) for cam in cameras]
+        views = [read_images(hf, table, cam, sel, None, 4096, ds) for cam in cameras]
         sizes = {v.shape[1:3] for v in views}
         if len(sizes) != 1:
             raise ValueError(f"episode {ep}: the cameras have different image sizes {sorted(sizes)}")

@@ -161,17 +161,6 @@ def check_per_sample_loss(per, n: int, name: str) -> None:
                         f"{n} samples; the loss weights need one loss per sample, shape ({n},)")
 
 
-def _all_reduce_grads(params: list[torch.nn.Parameter]) -> None:
-    import torch.distributed as td
-    from torch._utils import _flatten_dense_tensors, _unflatten_dense_tensors
-
-    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
-    flat = _flatten_dense_tensors(grads)
-    td.all_reduce(flat, op=td.ReduceOp.SUM)
-    for p, g in zip(params, _unflatten_dense_tensors(flat, grads)):
-        p.grad = g
-
-
 @contextlib.contextmanager
 def flush_denormals(device: torch.device):
     """On the CPU, treat denormal floats as 0 while training: the small updates of
@@ -194,9 +183,7 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
     ``ckpt_root`` (or ``resume_from`` when given); ``ckpt_root=None``: no checkpoints,
     ``tracker=None``: no wandb logging (benchmarks, tests).
     """
-    from tqdm.auto import tqdm
-
-    from pipeline.training.schedule import cosine_warmup
+    from pipeline.training.loop import Loop
     from pipeline.weighting.sampler import WeightedFrameSampler
 
     td = None
@@ -244,69 +231,70 @@ def train(trainee: Trainee, weight: np.ndarray, pc, wcfg, seed: int, *, ckpt_roo
         lists = (glob.batch(s)[rank * b:(rank + 1) * b].numpy()[part] for s in range(step, pc.steps) for part in parts)
         batches = prefetch(trainee.rows, lists, (pc.steps - step) * len(parts), trainee.workers)
     loader_s, t_start, first_step = 0.0, time.perf_counter(), step
-    policy.train()
-    with flush_denormals(device), tqdm(total=pc.steps, initial=step, desc=desc, leave=False,
-                                       disable=not (progress and dist.is_main)) as bar:
-        while step < pc.steps:
-            for g in opt.param_groups:
-                g["lr"] = cosine_warmup(step, pc.steps, pc.lr)
-            gidx = glob.batch(step)
-            idx = gidx[rank * b:(rank + 1) * b].numpy()
-            glob.batches_done = step + 1
-            wg = w_t[gidx]
-            lw_g = wg if wcfg.loss else torch.ones_like(wg)
-            denom = lw_g.sum().clamp_min(1e-12) if pc.loss_normalization == "weight_sum" else float(B)
-            lw = lw_g[rank * b:(rank + 1) * b]
-            noise = tau = None
-            if trainee.noise_shape is not None:  # the global batch's noise, this rank's share
-                noise = torch.randn((B, *trainee.noise_shape), generator=gen)[rank * b:(rank + 1) * b]
-                tau = torch.rand(B, generator=gen)[rank * b:(rank + 1) * b]
-            opt.zero_grad(set_to_none=True)
-            sums = torch.zeros(2)  # sum of l_i, sum of w_i l_i / denom over this rank's samples
-            for part in parts:
-                t_load = time.perf_counter()
-                raw = next(batches) if batches is not None else trainee.make_batch(idx[part])
-                loader_s += time.perf_counter() - t_load
-                batch = trainee.pre(raw)
-                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-                    per = trainee.per_sample_loss(
-                        batch, None if noise is None else noise[part].to(device),
-                        None if tau is None else tau[part].to(device))
-                check_per_sample_loss(per, len(part), pc.name)
-                per = per.float()
-                part_loss = (per * lw[part].to(device)).sum() / denom
-                part_loss.backward()
-                sums += torch.stack([per.detach().sum().cpu(), part_loss.detach().cpu()])
+
+    def step_fn(step: int):
+        nonlocal loader_s
+        gidx = glob.batch(step)
+        idx = gidx[rank * b:(rank + 1) * b].numpy()
+        glob.batches_done = step + 1
+        wg = w_t[gidx]
+        lw_g = wg if wcfg.loss else torch.ones_like(wg)
+        denom = lw_g.sum().clamp_min(1e-12) if pc.loss_normalization == "weight_sum" else float(B)
+        lw = lw_g[rank * b:(rank + 1) * b]
+        noise = tau = None
+        if trainee.noise_shape is not None:  # the global batch's noise, this rank's share
+            noise = torch.randn((B, *trainee.noise_shape), generator=gen)[rank * b:(rank + 1) * b]
+            tau = torch.rand(B, generator=gen)[rank * b:(rank + 1) * b]
+        sums = torch.zeros(2)  # sum of l_i, sum of w_i l_i / denom over this rank's samples
+        for part in parts:  # gradient accumulation: one backward per micro-batch
+            t_load = time.perf_counter()
+            raw = next(batches) if batches is not None else trainee.make_batch(idx[part])
+            loader_s += time.perf_counter() - t_load
+            batch = trainee.pre(raw)
+            with loop.autocast():
+                per = trainee.per_sample_loss(batch, None if noise is None else noise[part].to(device),
+                                              None if tau is None else tau[part].to(device))
+            check_per_sample_loss(per, len(part), pc.name)
+            per = per.float()
+            part_loss = (per * lw[part].to(device)).sum() / denom
+            loop.backward(part_loss)
+            sums += torch.stack([per.detach().sum().cpu(), part_loss.detach().cpu()])
+
+        def report() -> dict:
             if dist.enabled:
-                _all_reduce_grads(params)
-            torch.nn.utils.clip_grad_norm_(params, 1.0)
-            opt.step()
-            step += 1
-            bar.update(1)
-            if step % 25 == 0 or step == pc.steps:
-                if dist.enabled:
-                    td.all_reduce(sums, op=td.ReduceOp.SUM)
-                ess = float(wg.sum() ** 2 / (wg**2).sum().clamp_min(1e-12)) / B
-                m = {"loss": float(sums[0]) / B, "weighted_loss": float(sums[1]),
-                     "mean_weight": float(wg.mean()), "effective_sample_size": ess,
-                     "risky_fraction": float((wg < robust_w).float().mean()), "lr": opt.param_groups[0]["lr"]}
-                history += [{"step": step, "name": k, "value": v} for k, v in m.items()]
-                if dist.is_main and tracker is not None:
-                    tracker.log({f"finetune/{k}": v for k, v in m.items()}, step=step)
-                    bar.set_postfix(loss=f"{m['loss']:.3f}")
-            if ckpt_root is not None and (step % pc.checkpoint_every == 0 or step == pc.steps):
-                rngs = [torch.get_rng_state()]
-                if dist.enabled:
-                    rngs = [None] * world
-                    td.all_gather_object(rngs, torch.get_rng_state())
-                if dist.is_main:
-                    policy.eval()
-                    save_checkpoint(ckpt_root, step, trainee,
-                                    {"step": step, "opt": opt.state_dict(), "sampler": glob.state_dict(),
-                                     "gen": gen.get_state(), "torch_rng": rngs, "history": history},
-                                    pc.keep_checkpoints)
-                    policy.train()
-                dist.barrier()
+                td.all_reduce(sums, op=td.ReduceOp.SUM)
+            ess = float(wg.sum() ** 2 / (wg**2).sum().clamp_min(1e-12)) / B
+            return {"loss": float(sums[0]) / B, "weighted_loss": float(sums[1]), "mean_weight": float(wg.mean()),
+                    "effective_sample_size": ess, "risky_fraction": float((wg < robust_w).float().mean()),
+                    "lr": opt.param_groups[0]["lr"]}
+
+        return None, report
+
+    def on_log(m: dict, step: int) -> None:
+        history.extend({"step": step, "name": k, "value": v} for k, v in m.items())
+        if dist.is_main and tracker is not None:
+            tracker.log({f"finetune/{k}": v for k, v in m.items()}, step=step)
+
+    def save(step: int) -> None:
+        rngs = [torch.get_rng_state()]
+        if dist.enabled:
+            rngs = [None] * world
+            td.all_gather_object(rngs, torch.get_rng_state())
+        if dist.is_main:
+            policy.eval()
+            save_checkpoint(ckpt_root, step, trainee,
+                            {"step": step, "opt": opt.state_dict(), "sampler": glob.state_dict(),
+                             "gen": gen.get_state(), "torch_rng": rngs, "history": history}, pc.keep_checkpoints)
+            policy.train()
+        dist.barrier()
+
+    loop = Loop(opt, pc.steps, pc.lr, desc=desc, step=step, params=params, dist=dist, clip=1.0,
+                amp=torch.bfloat16 if amp else None, device=device.type, nan_guard=True, log_every=25,
+                on_log=on_log, checkpoint_every=pc.checkpoint_every, save=save if ckpt_root is not None else None,
+                save_last=True, progress=progress, postfix=lambda m: {"loss": m["loss"]})
+    policy.train()
+    with flush_denormals(device):
+        step = loop.run(step_fn)
     policy.eval()
     # loader_s: time the loop waited for raw batches (reading, or workers not keeping up)
     return {"history": history, "resumed_from": resumed, "steps": step, "loader_s": loader_s,
@@ -358,7 +346,7 @@ def fit(cfg, ctx) -> dict:
     try:
         out = train(trainee, weight, pc, w, seed, ckpt_root=ckpt_root, dist=dist, tracker=tracker, device=dev,
                     resume_from=resume_from, desc=f"finetune {pc.name} ({w.name})")
-    except ValueError as e:
+    except (ValueError, FloatingPointError) as e:
         raise UserError(str(e).splitlines()[0]) from None
     if not dist.is_main:
         return {}

@@ -39,13 +39,16 @@ StepFn = Callable[[int], "tuple[torch.Tensor | None, dict | Callable[[], dict] |
 
 
 def all_reduce_grads(params: list[torch.nn.Parameter]) -> None:
-    """Sum every parameter's gradient over the processes (a missing one counts as zero)."""
+    """Sum every parameter's gradient over the processes (a missing one counts as zero), in one
+    flat buffer."""
     import torch.distributed as td
+    from torch._utils import _flatten_dense_tensors, _unflatten_dense_tensors
 
-    for p in params:
-        if p.grad is None:
-            p.grad = torch.zeros_like(p)
-        td.all_reduce(p.grad, op=td.ReduceOp.SUM)
+    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+    flat = _flatten_dense_tensors(grads)
+    td.all_reduce(flat, op=td.ReduceOp.SUM)
+    for p, g in zip(params, _unflatten_dense_tensors(flat, grads)):
+        p.grad = g
 
 
 @dataclass

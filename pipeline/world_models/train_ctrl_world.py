@@ -285,9 +285,7 @@ def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLaten
              resume_dir: Path, device: torch.device, tracker=None, video_dir: Path | None = None, fps: int = 5,
              progress: bool = True, real_videos: dict | None = None) -> dict:
     """Fine-tune ``model`` (in place) for ``fc.steps`` steps; returns the metrics and the loss curve."""
-    from tqdm.auto import tqdm
-
-    from pipeline.training.finetune import _all_reduce_grads
+    from pipeline.training.loop import Loop
 
     td = None
     if dist.enabled:
@@ -346,56 +344,58 @@ def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLaten
             print(f"[train_world_model] resuming Ctrl-World fine-tuning from step {step} ({found[-1].name})")
     model.train()
     t_start, first = time.perf_counter(), step
-    with tqdm(total=fc.steps, initial=step, desc="fine-tune ctrl_world", unit="step", leave=False,
-              disable=not (progress and dist.is_main)) as bar:
-        while step < fc.steps:
-            picks = windows[torch.randint(len(windows), (B,), generator=gen).numpy()]
-            d = draws(model, B, gen)
-            mine = picks[rank * b:(rank + 1) * b]
-            lat, pose = clip_batch(train_eps, model.spec, mine, device)
-            opt.zero_grad(set_to_none=True)
-            with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
-                per = model.denoising_loss(lat, pose, _slice(d, rank * b, (rank + 1) * b, device)).float()
-            scaler.scale(per.sum() / B).backward()
-            if dist.enabled:  # summed before unscaling: every rank sees the same inf/NaN check
-                _all_reduce_grads(params)
-            scaler.unscale_(opt)
-            torch.nn.utils.clip_grad_norm_(params, fc.grad_clip)
-            scaler.step(opt)
-            scaler.update()
-            step += 1
-            bar.update(1)
+
+    def step_fn(step: int):
+        picks = windows[torch.randint(len(windows), (B,), generator=gen).numpy()]
+        d = draws(model, B, gen)
+        mine = picks[rank * b:(rank + 1) * b]
+        lat, pose = clip_batch(train_eps, model.spec, mine, device)
+        with loop.autocast():
+            per = model.denoising_loss(lat, pose, _slice(d, rank * b, (rank + 1) * b, device)).float()
+
+        def report() -> dict:
             loss = per.detach().sum().cpu()
             if dist.enabled:
                 td.all_reduce(loss, op=td.ReduceOp.SUM)
-            loss = float(loss) / B
-            history.append({"step": step, "name": "loss", "value": loss})
-            bar.set_postfix(loss=f"{loss:.4f}")
-            if tracker is not None and dist.is_main:
-                tracker.log({"train_world_model/loss": loss}, step=step)
-            if video_dir is not None and dist.is_main and fc.video_every and step % fc.video_every == 0 and held_eps:
-                model.eval()
-                _, vids = nominal_frame_errors(model, held_eps[:1], fc.eval_frames, seed, real_videos=real_videos)
-                model.train()
-                if vids:
-                    p = Path(video_dir) / f"step_{step:06d}.mp4"
-                    write_video(p, *vids[0], fps=fps)
-                    if tracker is not None and tracker.run is not None:
-                        import wandb
+            return {"loss": float(loss) / B}
 
-                        tracker.log({"train_world_model/nominal_imagination": wandb.Video(str(p), format="mp4")},
-                                    step=step)
-            if step % fc.checkpoint_every == 0 and step < fc.steps and dist.is_main:
-                trainable = {n: p.detach().cpu().clone() for n, p in zip(names, params)}
-                tmp = resume_dir / f".ckpt_{step:06d}.tmp"
-                resume_dir.mkdir(parents=True, exist_ok=True)
-                torch.save({"step": step, "trainable": trainable, "opt": opt.state_dict(), "gen": gen.get_state(),
-                            "scaler": scaler.state_dict(), "history": history, "heldout_loss_before": before}, tmp)
-                os.replace(tmp, resume_dir / f"ckpt_{step:06d}.pt")
-                for old in sorted(resume_dir.glob("ckpt_*.pt"))[:-1]:
-                    old.unlink(missing_ok=True)
-            if step % fc.checkpoint_every == 0:
-                dist.barrier()
+        return per.sum() / B, report
+
+    def on_log(m: dict, step: int) -> None:
+        history.append({"step": step, "name": "loss", "value": m["loss"]})
+        if tracker is not None and dist.is_main:
+            tracker.log({"train_world_model/loss": m["loss"]}, step=step)
+        if video_dir is not None and dist.is_main and fc.video_every and step % fc.video_every == 0 and held_eps:
+            model.eval()
+            _, vids = nominal_frame_errors(model, held_eps[:1], fc.eval_frames, seed, real_videos=real_videos)
+            model.train()
+            if vids:
+                p = Path(video_dir) / f"step_{step:06d}.mp4"
+                write_video(p, *vids[0], fps=fps)
+                if tracker is not None and tracker.run is not None:
+                    import wandb
+
+                    tracker.log({"train_world_model/nominal_imagination": wandb.Video(str(p), format="mp4")},
+                                step=step)
+
+    def save(step: int) -> None:
+        if step < fc.steps and dist.is_main:
+            trainable = {n: p.detach().cpu().clone() for n, p in zip(names, params)}
+            tmp = resume_dir / f".ckpt_{step:06d}.tmp"
+            resume_dir.mkdir(parents=True, exist_ok=True)
+            torch.save({"step": step, "trainable": trainable, "opt": opt.state_dict(), "gen": gen.get_state(),
+                        "scaler": scaler.state_dict(), "history": history, "heldout_loss_before": before}, tmp)
+            os.replace(tmp, resume_dir / f"ckpt_{step:06d}.pt")
+            for old in sorted(resume_dir.glob("ckpt_*.pt"))[:-1]:
+                old.unlink(missing_ok=True)
+        dist.barrier()
+
+    # a constant learning rate (the release's); every step logged
+    loop = Loop(opt, fc.steps, fc.lr, desc="fine-tune ctrl_world", step=step, schedule=None, params=params,
+                dist=dist, clip=fc.grad_clip, scaler=scaler, amp=amp, device=device.type, log_every=1,
+                on_log=on_log, checkpoint_every=fc.checkpoint_every, save=save, progress=progress,
+                bar_kwargs={"unit": "step"})
+    step = loop.run(step_fn)
     model.eval()
     after = heldout_loss(model, held_eps, held_windows, held_draws, device, amp=amp) if evaluate else float("nan")
     return {"history": history, "resumed_from": resumed, "steps": step, "steps_run": step - first,

@@ -225,6 +225,7 @@ def test_demo_design_runs_every_design_on_one_world_model_and_tables_them(smoke_
     got = summary["designs"]
     assert set(got) == {"few", "many"} and got["few"]["demos"] == 3 and got["many"]["risky_share"] == 0.5
     assert set(got["many"]["rows"]) == {"oracle"} and got["few"]["rows"]["oracle"]["n"] == 24
+    assert got["many"]["rows"]["oracle"]["risky"] == int((gt["p_collision"] > 0.1).sum())  # gt: the last design's
     assert (run_dir / "report" / "designs.png").stat().st_size > 1000
     assert "## Demo design" in (run_dir / "report" / "report.md").read_text()
 

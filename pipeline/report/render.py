@@ -191,16 +191,26 @@ def write_report(cfg, R: Path, out: Path) -> dict:
     designs = collect_designs(R, cfg.experiment.designs or {}, order, cfg.evaluate.confidence) \
         if kind.get("designs") else {}
     if designs:
+        def labelled(r: dict) -> dict:  # the row's labels (none for the uniform nominal row)
+            ls, lab = r["label_summary"] or {}, r["labels"] or {}
+            if ls.get("risky_weight") == ls.get("robust_weight"):
+                return {"risky": None, "label_accuracy": None}
+            return {"risky": ls.get("risky"), "label_accuracy": lab.get("label_accuracy")}
+
         summary["designs"] = {d: {**{k: v for k, v in x.items() if k != "rows"},
-                                  "rows": {m: {k: r[k] for k in ("success_rate", "ci_low", "ci_high", "n", "seeds")}
-                                           for m, r in x["rows"].items()}} for d, x in designs.items()}
+                                  "rows": {m: {**{k: r[k] for k in ("success_rate", "ci_low", "ci_high", "n", "seeds")},
+                                               **labelled(r)} for m, r in x["rows"].items()}}
+                              for d, x in designs.items()}
         doc.h("Demo design")
         doc.p("Each design's demos (`experiment.designs`) on the base run's world model and critic; success pooled "
-              "over the seeds (95% Wilson interval); the demos' mean ground-truth p_collision by kind.")
-        doc.table(["design", "demos", "risky share", "p_collision robust / risky", "row", "success", "95% CI", "n"],
+              "over the seeds (95% Wilson interval); the demos' mean ground-truth p_collision by kind; the demos "
+              "each row labels risky and the labels' accuracy against the ground truth.")
+        doc.table(["design", "demos", "risky share", "p_collision robust / risky", "row", "success", "95% CI", "n",
+                   "risky labels", "label accuracy"],
                   [[d, x["demos"], f"{x['risky_share']:.2f}",
                     " / ".join(f"{x['p_collision_by_kind'].get(k, float('nan')):.3f}" for k in ("robust", "risky")),
-                    m, r["success_rate"], f"{r['ci_low']:.3f}-{r['ci_high']:.3f}", r["n"]]
+                    m, r["success_rate"], f"{r['ci_low']:.3f}-{r['ci_high']:.3f}", r["n"],
+                    labelled(r)["risky"], labelled(r)["label_accuracy"]]
                    for d, x in designs.items() for m, r in x["rows"].items()])
         plot_designs(designs, out / "designs.png")
         doc.img("designs.png", "success of each row against the risky share of the demos")

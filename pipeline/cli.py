@@ -20,6 +20,7 @@ from pathlib import Path
 
 from pipeline.compose import compose, groups
 from pipeline.errors import UserError
+from pipeline.steering.methods import STEERERS
 
 os.environ.setdefault("HYDRA_FULL_ERROR", "0")
 
@@ -37,6 +38,7 @@ examples:
                                                      # one SLURM job per (row, seed) once R is steered
 
 config groups (choose with GROUP=NAME): {groups}
+steering methods (steering.method=NAME, detect.methods): {methods}
 profiles: smoke (seconds), default (the embedded default), paper (the paper's sizes)
 """
 
@@ -121,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         prog="pipeline",
         description="StressDream robust policy improvement: simulate/ingest LeRobot demos, steer a world model's "
         "imagination toward failure, label demos robust/risky, fine-tune a policy with the weights.",
-        epilog=EPILOG.format(groups="; ".join(f"{g}: {', '.join(v)}" for g, v in groups().items())),
+        epilog=EPILOG.format(groups="; ".join(f"{g}: {', '.join(v)}" for g, v in groups().items()),
+                             methods=", ".join(STEERERS.names())),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", metavar="{run,stages,sweep}")

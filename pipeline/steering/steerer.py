@@ -281,12 +281,12 @@ class Steerer:
         t = self.pla.typicality(noise.reshape(B * K, *self.noise_shape))  # every term, whatever the weights
         valid = (torch.arange(K, device=noise.device)[None] < k_used[:, None].to(noise.device)).float()
         out = {}
-        for name, v in t.items():
+        for term, v in t.items():
             v = v.view(B, K).float()
-            if name == "norm_logprob":
-                out[name] = torch.where(valid > 0, v, torch.full_like(v, float("inf"))).min(1).values
+            if term == "norm_logprob":
+                out[term] = torch.where(valid > 0, v, torch.full_like(v, float("inf"))).min(1).values
             else:
-                out[name] = (v * valid).sum(1) / valid.sum(1).clamp_min(1)
+                out[term] = (v * valid).sum(1) / valid.sum(1).clamp_min(1)
         return out
 
     # --- the algorithms (registered in pipeline.steering.methods.STEERERS) ----------------

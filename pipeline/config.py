@@ -931,10 +931,22 @@ class Config:
         _one_of("profile_name", self.profile_name, ("smoke", "default", "paper"))
 
 
+def _registered_schemas(registry) -> dict[str, type]:
+    """name -> config dataclass of every component of ``registry`` that names its ``schema``."""
+    from pipeline.registry import resolve
+
+    return {name: resolve(registry.get(name).meta["schema"]) for name in registry.names()
+            if "schema" in registry.get(name).meta}
+
+
+from pipeline.critics import CRITICS  # noqa: E402  (torch-free: the registrations name classes as strings)
+from pipeline.world_models import WORLD_MODELS  # noqa: E402
+
+#: group -> schema name -> dataclass; a world model's or critic's comes from its registration
 GROUP_SCHEMAS: dict[str, dict[str, type]] = {
     "dataset": {"dataset": DatasetConfig},
-    "world_model": {"tiny_latent_diffusion": TinyLatentDiffusionConfig, "ctrl_world": CtrlWorldConfig},
-    "critic": {"safety_margin": SafetyMarginCriticConfig, "qwen_vl": QwenVLCriticConfig, "xclip": XClipCriticConfig},
+    "world_model": _registered_schemas(WORLD_MODELS),
+    "critic": _registered_schemas(CRITICS),
     "steering": {"steering": SteeringConfig},
     "policy": {"flow_matching": FlowMatchingPolicyConfig, "lerobot": LeRobotPolicyConfig},
     "weighting": {"weighting": WeightingConfig},

@@ -9,25 +9,30 @@ checks the checkpoint and records where it is). Checkpoints carry a ``format`` s
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pipeline.registry import Registry
-from pipeline.training.checkpoint import read_checkpoint
-from pipeline.world_models.base import WindowContext, WorldModel, episode_windows, windows_needed
+
+if TYPE_CHECKING:
+    from pipeline.world_models.base import WorldModel
 
 CHECKPOINT = "model.pt"
 
 
 #: world_model=<name> -> the model class, its checkpoint format and ``fit`` (stage=train_world_model).
-#: meta: ``upstream`` (the stages its training reads), ``reads`` (the parts of them it reads, e.g.
+#: meta: ``schema`` (its config dataclass: the ``world_model`` group's schema,
+#: pipeline.config.GROUP_SCHEMAS), ``upstream`` (the stages its training reads), ``reads`` (the parts of them it reads, e.g.
 #: ``{"simulate": ("wm_train",)}``: it is not retrained when only the others change), ``reconstructs`` (an embedded critic may
 #: learn from its reconstructions), ``distributed`` (fit runs on every process), ``weights_beside``
 #: (its weights are files named relative to model.pt), ``steering_preset`` (the steering
 #: preset tuned for it: stage=steer notes another)
 WORLD_MODELS = Registry("world model", "world_model")
 WORLD_MODELS.register("tiny_latent_diffusion", "pipeline.world_models.tiny:TinyLatentDiffusion",
-                      format="pipeline.tiny_latent_diffusion/1", hooks={"fit": "pipeline.world_models.train_tiny:fit"},
+                      format="pipeline.tiny_latent_diffusion/1", schema="pipeline.config:TinyLatentDiffusionConfig",
+                      hooks={"fit": "pipeline.world_models.train_tiny:fit"},
                       upstream=("simulate",), reads={"simulate": ("wm_train", "detection_eval")}, reconstructs=True)
 WORLD_MODELS.register("ctrl_world", "pipeline.world_models.ctrl_world:CtrlWorld", format="pipeline.ctrl_world/1",
+                      schema="pipeline.config:CtrlWorldConfig",
                       hooks={"fit": "pipeline.world_models.train_ctrl_world:prepare"}, upstream=("ingest",),
                       distributed=lambda cfg: cfg.world_model.finetune.steps > 0, weights_beside=True,
                       steering_preset="stressdream_ctrl_world")
@@ -39,6 +44,8 @@ def load_world_model(path: Path | str, expect: str | None = None) -> WorldModel:
     Raises ``ValueError`` with a one-line reason when the file is not a world-model
     checkpoint or is one of another model than ``expect``.
     """
+    from pipeline.training.checkpoint import read_checkpoint
+
     path, ckpt, fmt = read_checkpoint(path, CHECKPOINT)
     entry = WORLD_MODELS.by_format(fmt)
     if entry is None:
@@ -50,4 +57,13 @@ def load_world_model(path: Path | str, expect: str | None = None) -> WorldModel:
     return entry.load().from_checkpoint(ckpt)
 
 
-__all__ = ["WindowContext", "WorldModel", "episode_windows", "windows_needed", "load_world_model", "CHECKPOINT"]
+def __getattr__(name: str):  # the interface, imported (with torch) on first use
+    if name in ("WindowContext", "WorldModel", "episode_windows", "windows_needed"):
+        from pipeline.world_models import base
+
+        return getattr(base, name)
+    raise AttributeError(f"module 'pipeline.world_models' has no attribute {name!r}")
+
+
+__all__ = ["WindowContext", "WorldModel", "episode_windows", "windows_needed", "load_world_model", "CHECKPOINT",
+           "WORLD_MODELS"]

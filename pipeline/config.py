@@ -88,8 +88,9 @@ class SimulateConfig:
             instead of a uniform value: the experts turn at full rate most of the time, which
             uniform actions do only at the edge of their range.
         demos_robust / demos_risky: successful expert demos of each kind (paper: 40 in all).
-        robust_max_p_collision: null (default: every successful robust demo is kept) or a
-            screen: keep a robust demo only when its recorded actions, replayed open loop
+        robust_max_p_collision: null (every successful robust demo is kept; ``profile=smoke``
+            and ``paper``) or a screen (``profile=default``: 0.02, chosen from
+            ``experiment=demo_design``): keep a robust demo only when its recorded actions, replayed open loop
             under ``screen_samples`` fresh draws of the flips, enter the disc in at most this
             share of them (so that the robust kind is robust by the event the critic scores;
             ``bench/demo_design.py`` measures both designs).

@@ -8,8 +8,8 @@
 # demos, then runs every row and seed there as experiment=policy_improvement does. The report
 # tables and plots each row's success against the risky share, per number of demos. A design
 # sets only demo settings (simulate.demos_robust, demos_risky, robust_max_p_collision,
-# screen_samples). Command-line overrides apply to every design, e.g. the screened robust
-# expert: simulate.robust_max_p_collision=0.02.
+# screen_samples). Command-line overrides apply to every design, e.g. the unscreened robust
+# expert: simulate.robust_max_p_collision=null (profile=default screens at 0.02).
 defaults:
   - policy_improvement
   - _self_

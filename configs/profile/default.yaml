@@ -6,6 +6,9 @@ simulate:
   wm_train_horizon: 50
   demos_robust: 20
   demos_risky: 20
+  # the demo design chosen from experiment=demo_design (docs/results.md, 2026-12-16): 20 + 20
+  # demos, the robust expert's screened to p_collision <= 0.02 so that its demos are robust
+  robust_max_p_collision: 0.02
   detection_pairs: 500
   detection_horizon: 50
   mc_samples: 2000

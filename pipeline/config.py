@@ -936,8 +936,8 @@ def _registered_schemas(registry) -> dict[str, type]:
     """name -> config dataclass of every component of ``registry`` that names its ``schema``."""
     from pipeline.registry import resolve
 
-    return {name: resolve(registry.get(name).meta["schema"]) for name in registry.names()
-            if "schema" in registry.get(name).meta}
+    entries = (registry.get(name) for name in registry.names())
+    return {c.name: resolve(c.meta["schema"]) for c in entries if "schema" in c.meta}
 
 
 from pipeline.critics import CRITICS  # noqa: E402  (torch-free: the registrations name classes as strings)

@@ -209,9 +209,8 @@ def write_report(cfg, R: Path, out: Path) -> dict:
                    "risky labels", "label accuracy"],
                   [[d, x["demos"], f"{x['risky_share']:.2f}",
                     " / ".join(f"{x['p_collision_by_kind'].get(k, float('nan')):.3f}" for k in ("robust", "risky")),
-                    m, r["success_rate"], f"{r['ci_low']:.3f}-{r['ci_high']:.3f}", r["n"],
-                    labelled(r)["risky"], labelled(r)["label_accuracy"]]
-                   for d, x in designs.items() for m, r in x["rows"].items()])
+                    m, r["success_rate"], f"{r['ci_low']:.3f}-{r['ci_high']:.3f}", r["n"], r["risky"], r["label_accuracy"]]
+                   for d, x in summary["designs"].items() for m, r in x["rows"].items()])
         plot_designs(designs, out / "designs.png")
         doc.img("designs.png", "success of each row against the risky share of the demos")
 

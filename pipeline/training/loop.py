@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -94,7 +94,6 @@ class Loop:
     save_last: bool = False
     progress: bool = True
     postfix: Callable[[dict], dict] | None = None
-    bar_kwargs: dict = field(default_factory=dict)
 
     @property
     def _multi(self) -> bool:
@@ -136,7 +135,7 @@ class Loop:
 
         main = self.dist is None or self.dist.is_main
         with tqdm(total=self.total, initial=self.step, desc=self.desc, leave=False, dynamic_ncols=True,
-                  mininterval=1.0, disable=not (self.progress and main), **self.bar_kwargs) as bar:
+                  mininterval=1.0, disable=not (self.progress and main)) as bar:
             while self.step < self.total:
                 if self.schedule is not None:
                     for g in self.opt.param_groups:

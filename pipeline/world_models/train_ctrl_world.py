@@ -393,8 +393,7 @@ def finetune(model, train_eps: list[EpisodeLatents], held_eps: list[EpisodeLaten
     # a constant learning rate (the release's); every step logged
     loop = Loop(opt, fc.steps, fc.lr, desc="fine-tune ctrl_world", step=step, schedule=None, params=params,
                 dist=dist, clip=fc.grad_clip, scaler=scaler, amp=amp, device=device.type, log_every=1,
-                on_log=on_log, checkpoint_every=fc.checkpoint_every, save=save, progress=progress,
-                bar_kwargs={"unit": "step"})
+                on_log=on_log, checkpoint_every=fc.checkpoint_every, save=save, progress=progress)
     step = loop.run(step_fn)
     model.eval()
     after = heldout_loss(model, held_eps, held_windows, held_draws, device, amp=amp) if evaluate else float("nan")

@@ -718,8 +718,13 @@ class LeRobotPolicyConfig(PolicyConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _one_of("policy.type", self.type, ("pi05", "pi0", "smolvla"))
+        _one_of("policy.type", self.type, lerobot_policy_types())
         _one_of("policy.trainer", self.trainer, ("pipeline", "lerobot"))
+
+
+def lerobot_policy_types() -> tuple[str, ...]:
+    """The LeRobot policy types registered in :data:`pipeline.policies.POLICIES` (``policy.type``)."""
+    return tuple(t for n in POLICIES.names() if (t := POLICIES.get(n).meta.get("lerobot_type")))
 
 
 #: weighting.ground_truth -> the column of simulate/ground_truth/demos.parquet it compares with
@@ -941,15 +946,16 @@ def _registered_schemas(registry) -> dict[str, type]:
 
 
 from pipeline.critics import CRITICS  # noqa: E402  (torch-free: the registrations name classes as strings)
+from pipeline.policies import POLICIES  # noqa: E402
 from pipeline.world_models import WORLD_MODELS  # noqa: E402
 
-#: group -> schema name -> dataclass; a world model's or critic's comes from its registration
+#: group -> schema name -> dataclass; a world model's, critic's or policy's comes from its registration
 GROUP_SCHEMAS: dict[str, dict[str, type]] = {
     "dataset": {"dataset": DatasetConfig},
     "world_model": _registered_schemas(WORLD_MODELS),
     "critic": _registered_schemas(CRITICS),
     "steering": {"steering": SteeringConfig},
-    "policy": {"flow_matching": FlowMatchingPolicyConfig, "lerobot": LeRobotPolicyConfig},
+    "policy": _registered_schemas(POLICIES),
     "weighting": {"weighting": WeightingConfig},
 }
 

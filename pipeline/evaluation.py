@@ -50,7 +50,7 @@ def episode_streams(seed: int, episodes: int, p: DubinsParams) -> tuple[np.ndarr
 
 def load_policy(path: Path, device: str = "cpu"):
     """``(policy, preprocessor, postprocessor)`` of a LeRobot-format checkpoint folder."""
-    import pipeline.policies  # noqa: F401  (registers tiny_flow)
+    import pipeline.policies.tiny_flow  # noqa: F401  (registers tiny_flow with LeRobot)
     from pipeline.policies.lerobot_vla import load_checkpoint
 
     return load_checkpoint(path, device)

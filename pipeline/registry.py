@@ -6,7 +6,7 @@ the hooks the stages call (``fit``: ``stage=train_world_model`` / ``train_critic
 ``(cfg, ctx)``; ``trainee``: ``stage=finetune``'s builder). Targets are ``"module:attribute"``
 strings, imported on first use, so registering a real-scale backend costs nothing until a run
 asks for it. Registrations live in the package of their kind (``pipeline.world_models``,
-``pipeline.critics``, ``pipeline.policies.trainees``); a new backend is one module and one
+``pipeline.critics``, ``pipeline.policies``); a new backend is one module and one
 ``register`` call there, and no stage or DAG rule names it::
 
     WORLD_MODELS.register("my_model", "my_pkg.model:MyModel", format="my_pkg.my_model/1",

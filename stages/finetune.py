@@ -18,7 +18,7 @@ takes ``1/N`` of it, gradients are summed; only rank 0 logs and saves. Writes:
 
 - ``policy/``: the final checkpoint in LeRobot's format (``config.json``,
   ``model.safetensors``, ``policy_preprocessor.json`` / ``policy_postprocessor.json`` and their
-  state files); load it with ``import pipeline.policies`` then lerobot's
+  state files); load it with ``import pipeline.policies.tiny_flow`` then lerobot's
   ``PreTrainedConfig.from_pretrained`` and ``get_policy_class(cfg.type).from_pretrained``;
 - ``checkpoints/<step>/{pretrained_model,training_state}`` every ``policy.checkpoint_every``
   steps and ``checkpoints/last`` (LeRobot's layout); ``resume=true`` continues from it;

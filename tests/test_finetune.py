@@ -33,7 +33,7 @@ def test_checkpoints_in_lerobot_layout_and_resume_true_continues(labelled, tmp_p
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class
 
-    import pipeline.policies  # noqa: F401
+    import pipeline.policies.tiny_flow  # noqa: F401
 
     d = _copy(labelled, tmp_path / "run")
     # nothing to continue yet: exit 2, one line, nothing written

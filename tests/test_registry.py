@@ -67,7 +67,7 @@ def test_registry_names_formats_hooks_and_did_you_mean():
 
 def test_the_shipped_components_are_registered_once_each():
     from pipeline.critics import CRITICS
-    from pipeline.policies.trainees import POLICIES
+    from pipeline.policies import POLICIES
     from pipeline.world_models import WORLD_MODELS
 
     assert WORLD_MODELS.names() == ["tiny_latent_diffusion", "ctrl_world"]

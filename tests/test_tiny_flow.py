@@ -72,7 +72,7 @@ def test_checkpoint_loads_with_lerobots_own_loaders_in_a_fresh_process(tmp_path)
     torch.manual_seed(7)
     ref = p.predict_action_chunk(b)
     code = f"""
-import torch, pipeline.policies
+import torch, pipeline.policies.tiny_flow
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class
 cfg = PreTrainedConfig.from_pretrained({str(tmp_path / 'ckpt')!r})

@@ -1,7 +1,7 @@
 # LeRobot's pi0, fine-tuned with the labels' weights (pipeline/policies/lerobot_vla.py).
 # Start from a released checkpoint: policy.pretrained_path=<hub id or folder>.
 defaults:
-  - lerobot_schema
+  - pi0_schema
 name: pi0
 type: pi0
 chunk: 50

@@ -1,7 +1,7 @@
 # LeRobot's pi05, fine-tuned with the labels' weights (pipeline/policies/lerobot_vla.py).
 # Start from a released checkpoint: policy.pretrained_path=<hub id or folder>.
 defaults:
-  - lerobot_schema
+  - pi05_schema
 name: pi05
 type: pi05
 chunk: 50

@@ -1,7 +1,7 @@
 # LeRobot's smolvla, fine-tuned with the labels' weights (pipeline/policies/lerobot_vla.py).
 # Start from a released checkpoint: policy.pretrained_path=<hub id or folder>.
 defaults:
-  - lerobot_schema
+  - smolvla_schema
 name: smolvla
 type: smolvla
 chunk: 50

@@ -12,7 +12,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from pipeline.registry import Registry
 from pipeline.training.finetune import Trainee, chunk_rows
 from pipeline.training.loader import LeRobotRows
 
@@ -93,10 +92,3 @@ def lerobot_vla(pc, card, root, seed: int, device: str) -> tuple[Trainee, np.nda
         trainee.workers = pc.num_workers
     return trainee, first.index
 
-
-#: policy=<name> -> its ``trainee`` builder for stage=finetune's loop (``(pc, card, root, seed,
-#: device) -> (Trainee, frame index)``)
-POLICIES = Registry("policy", "policy")
-POLICIES.register("flow_matching", "pipeline.policies:TinyFlowPolicy", hooks={"trainee": tiny_flow})
-for _name in ("pi05", "pi0", "smolvla"):
-    POLICIES.register(_name, f"lerobot.policies.{_name}.modeling_{_name}", hooks={"trainee": lerobot_vla})

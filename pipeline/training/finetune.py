@@ -310,7 +310,7 @@ def fit(cfg, ctx) -> dict:
     from pipeline.data.cards import load_card
     from pipeline.distributed import device as compute_device
     from pipeline.errors import UserError
-    from pipeline.policies import trainees
+    from pipeline.policies import POLICIES
     from pipeline.rundir import atomic_write_json, write_parquet
     from pipeline.training.tracking import Tracker
     from pipeline.weighting import load_weights
@@ -325,7 +325,7 @@ def fit(cfg, ctx) -> dict:
         table = load_weights(ctx.inputs["label"])
     except ValueError as e:
         raise UserError(f"{e}; rerun stage=label with force=true") from None
-    build = trainees.POLICIES.get(pc.name).load("trainee")
+    build = POLICIES.get(pc.name).load("trainee")
     try:
         trainee, index = build(pc, card, info["root"], seed, str(dev))
     except (ValueError, OSError) as e:

@@ -122,7 +122,7 @@ def test_finetune_checkpoint_loads_with_lerobot_in_a_fresh_process(labelled):
     log = pd.read_parquet(out / "train_log.parquet")
     assert {"loss", "weighted_loss", "mean_weight", "effective_sample_size", "risky_fraction", "lr"} <= set(log["name"])
     code = f"""
-import torch, pipeline.policies
+import torch, pipeline.policies.tiny_flow
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class
 path = {str(out / 'policy')!r}

@@ -52,7 +52,7 @@ def _setup_logging() -> None:
 def cmd_run(overrides: list[str]) -> int:
     from contextlib import nullcontext
 
-    from pipeline.dag import PIPELINE_ORDER, STAGES, Runner
+    from pipeline.dag import PIPELINE_ORDER, Runner, get_stage
     from pipeline.distributed import from_env, request_device
     from pipeline.rundir import RunDir
 
@@ -76,12 +76,12 @@ def cmd_run(overrides: list[str]) -> int:
             elif cfg.stage is not None:
                 runner.run(cfg.stage, force=cfg.force)
             else:
-                built = [s for s in PIPELINE_ORDER if STAGES[s].built]
+                built = [s for s in PIPELINE_ORDER if get_stage(s).built]
                 for name in built:  # force=true without a stage reruns every stage
                     runner.run(name, force=cfg.force)
-                todo = [s for s in PIPELINE_ORDER if not STAGES[s].built]
+                todo = [s for s in PIPELINE_ORDER if not get_stage(s).built]
                 if todo and dist.is_main:
-                    print("not built yet, skipped: " + ", ".join(f"{s} ({STAGES[s].issue})" for s in todo))
+                    print("not built yet, skipped: " + ", ".join(f"{s} ({get_stage(s).issue})" for s in todo))
     except BaseException:
         if not existed and dist.is_main:
             _remove_if_only_bookkeeping(run_dir.path)
@@ -104,7 +104,7 @@ def _remove_if_only_bookkeeping(path: Path) -> None:
 
 
 def cmd_stages(overrides: list[str]) -> int:
-    from pipeline.dag import STAGES, Runner
+    from pipeline.dag import STAGES, Runner, get_stage
     from pipeline.rundir import RunDir
 
     cfg = compose(overrides)
@@ -112,7 +112,8 @@ def cmd_stages(overrides: list[str]) -> int:
     runner = Runner(cfg, run_dir)
     print(f"stages of run_dir={run_dir.path}")
     width = max(len(s) for s in STAGES)
-    for name, spec in STAGES.items():
+    for name in STAGES:
+        spec = get_stage(name)
         ups = ", ".join(spec.upstream(cfg)) or "-"
         print(f"  {name:<{width}}  {runner.status(name):<28} {spec.summary}  [needs: {ups}]")
     return 0

@@ -17,19 +17,9 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
 from pipeline.errors import suggest
+from pipeline.fields import added_option
 from pipeline.sim.dubins import DubinsParams
 from pipeline.steering.options import SteerOptions
-
-
-NEW_OPTION = "omit_from_stage_config_at_default"
-
-
-def added_option(default: Any) -> Any:
-    """A dataclass field for an option added after run directories already exist: at its
-    default it is left out of the stage config (``pipeline.dag.stage_config``), so upgrading
-    the package does not rerun finished stages whose behaviour the new option leaves unchanged.
-    Only for options whose default is the old behaviour."""
-    return field(default=default, metadata={NEW_OPTION: True})
 
 
 def _check(cond: bool, msg: str) -> None:

@@ -8,7 +8,6 @@ same and its inputs (upstream run ids, external dataset fingerprints) are unchan
 
 from __future__ import annotations
 
-import importlib
 import logging
 import platform
 import shutil
@@ -22,6 +21,7 @@ from typing import Any
 
 from pipeline.data import is_simulated_dataset
 from pipeline.errors import UserError, suggest
+from pipeline.registry import Registry
 from pipeline.rundir import MANIFEST, RunDir, atomic_write_json, config_hash, list_outputs, tree_fingerprint
 
 log = logging.getLogger("pipeline")
@@ -142,37 +142,46 @@ def _always(*names: str) -> Callable[[Any], list[str]]:
     return lambda cfg: list(names)
 
 
-STAGES: dict[str, StageSpec] = {
-    s.name: s
-    for s in [
-        StageSpec("simulate", "write the naughty-Dubins LeRobot datasets: wm_train, demos, detection_eval",
-                  "simulate", _always(), ("sim", "simulate", "seed"), parts=SIMULATE_PARTS),
-        StageSpec("ingest", "validate a LeRobot v3.0 dataset against its data card; write the episode manifest",
-                  "ingest", lambda cfg: ["simulate"] if is_simulated_dataset(cfg) else [],
-                  ("dataset", "world_model.window"), _dataset_external, reads=lambda cfg: {"simulate": ("demos",)}),
-        StageSpec("train_world_model", "train (or fine-tune) the action-conditioned video world model",
-                  "train_world_model", _wm_upstream, ("sim", "world_model", "seed"), distributed=_wm_distributed,
-                  reads=_wm_reads),
-        StageSpec("train_critic", "train the failure critic (embedded safety-margin head) or prepare a pretrained one",
-                  "train_critic", _critic_upstream, ("sim", "critic", "seed"), reads=_critic_reads),
-        StageSpec("steer", "steer each demo's imagination toward failure by optimising the initial noise",
-                  "steer", _always("ingest", "train_world_model", "train_critic"),
-                  ("world_model", "critic", "steering", "seed"), distributed=True),
-        StageSpec("label", "label demos robust (1.0) / risky (0.1) from steered imaginations; write weights",
-                  "label", _always("ingest", "steer"), ("dataset", "weighting"), _label_external),
-        StageSpec("finetune", "fine-tune the flow-matching policy with the weights in loss and sampling",
-                  "finetune", _always("ingest", "label"), ("policy", "weighting", "seed"), distributed=True),
-        StageSpec("evaluate", "closed-loop rollouts of the fine-tuned policy in the true dynamics",
-                  "evaluate", _always("finetune"), ("sim", "evaluate", "dataset")),
-        StageSpec("report", "report.md, report.html and summary.json of the run or experiment",
-                  "report", lambda cfg: [] if cfg.experiment.name else ["evaluate"], ("experiment", "evaluate"),
-                  always=True),
-        StageSpec("detect", "the paper's failure-detection experiment (TPR/TNR on detection_eval)",
-                  "detect", _always("simulate", "train_world_model", "train_critic"),
-                  ("world_model", "critic", "steering", "detect", "seed"), distributed=True,
-                  reads=lambda cfg: {"simulate": ("wm_train", "detection_eval")}),
-    ]
-}
+STAGES = Registry("stage", "stage")
+"""The stages, each registered once under its ``stage=`` name with its :class:`StageSpec` (``meta["spec"]``);
+its target is the stage's ``run(cfg, ctx)``."""
+
+
+def register_stage(spec: StageSpec) -> None:
+    """Register a stage: ``stage=<spec.name>`` then runs ``stages.<spec.module>:run`` (no target
+    while the stage is not built: :meth:`Runner.run` refuses it)."""
+    STAGES.register(spec.name, f"stages.{spec.module}:run" if spec.built else None, spec=spec)
+
+
+for _spec in [
+    StageSpec("simulate", "write the naughty-Dubins LeRobot datasets: wm_train, demos, detection_eval",
+              "simulate", _always(), ("sim", "simulate", "seed"), parts=SIMULATE_PARTS),
+    StageSpec("ingest", "validate a LeRobot v3.0 dataset against its data card; write the episode manifest",
+              "ingest", lambda cfg: ["simulate"] if is_simulated_dataset(cfg) else [],
+              ("dataset", "world_model.window"), _dataset_external, reads=lambda cfg: {"simulate": ("demos",)}),
+    StageSpec("train_world_model", "train (or fine-tune) the action-conditioned video world model",
+              "train_world_model", _wm_upstream, ("sim", "world_model", "seed"), distributed=_wm_distributed,
+              reads=_wm_reads),
+    StageSpec("train_critic", "train the failure critic (embedded safety-margin head) or prepare a pretrained one",
+              "train_critic", _critic_upstream, ("sim", "critic", "seed"), reads=_critic_reads),
+    StageSpec("steer", "steer each demo's imagination toward failure by optimising the initial noise",
+              "steer", _always("ingest", "train_world_model", "train_critic"),
+              ("world_model", "critic", "steering", "seed"), distributed=True),
+    StageSpec("label", "label demos robust (1.0) / risky (0.1) from steered imaginations; write weights",
+              "label", _always("ingest", "steer"), ("dataset", "weighting"), _label_external),
+    StageSpec("finetune", "fine-tune the flow-matching policy with the weights in loss and sampling",
+              "finetune", _always("ingest", "label"), ("policy", "weighting", "seed"), distributed=True),
+    StageSpec("evaluate", "closed-loop rollouts of the fine-tuned policy in the true dynamics",
+              "evaluate", _always("finetune"), ("sim", "evaluate", "dataset")),
+    StageSpec("report", "report.md, report.html and summary.json of the run or experiment",
+              "report", lambda cfg: [] if cfg.experiment.name else ["evaluate"], ("experiment", "evaluate"),
+              always=True),
+    StageSpec("detect", "the paper's failure-detection experiment (TPR/TNR on detection_eval)",
+              "detect", _always("simulate", "train_world_model", "train_critic"),
+              ("world_model", "critic", "steering", "detect", "seed"), distributed=True,
+              reads=lambda cfg: {"simulate": ("wm_train", "detection_eval")}),
+]:
+    register_stage(_spec)
 
 # DAG order for `pipeline run` with no stage (detect is an experiment of its own).
 PIPELINE_ORDER = ["simulate", "ingest", "train_world_model", "train_critic", "steer", "label", "finetune",
@@ -180,14 +189,15 @@ PIPELINE_ORDER = ["simulate", "ingest", "train_world_model", "train_critic", "st
 
 
 def get_stage(name: str) -> StageSpec:
+    """The registered stage ``name``; an unknown name stops with one line and a did-you-mean."""
     if name not in STAGES:
-        raise UserError(f"unknown stage '{name}': {suggest(name, STAGES)} (`pipeline stages` lists them)")
-    return STAGES[name]
+        raise UserError(f"unknown stage '{name}': {suggest(name, STAGES.names())} (`pipeline stages` lists them)")
+    return STAGES.get(name).meta["spec"]
 
 
 def _plain(obj: Any) -> Any:
     """A config section as a dict, without the options added at their default (see
-    :func:`pipeline.config.added_option`)."""
+    :func:`pipeline.fields.added_option`)."""
     if is_dataclass(obj):
         out = asdict(obj)
         _drop_added_at_default(obj, out)
@@ -198,7 +208,7 @@ def _plain(obj: Any) -> Any:
 def _drop_added_at_default(obj: Any, out: dict) -> None:
     from dataclasses import fields
 
-    from pipeline.config import NEW_OPTION
+    from pipeline.fields import NEW_OPTION
 
     for f in fields(obj):
         value = getattr(obj, f.name)
@@ -338,7 +348,7 @@ class Runner:
         if not spec.built:
             raise UserError(
                 f"stage '{name}' is not built yet ({spec.issue}); built stages: "
-                + ", ".join(s for s, v in STAGES.items() if v.built)
+                + ", ".join(s for s in STAGES.names() if get_stage(s).built)
             )
         for up in spec.upstream(self.cfg):
             self.run(up)
@@ -361,7 +371,7 @@ class Runner:
                     self._done[name], self._where[name] = m, rd
                     return m
 
-        module = importlib.import_module(f"stages.{spec.module}")
+        stage_run = STAGES.get(name).load()  # the stage's run(cfg, ctx)
         flag = spec.distributed  # a bool, or a function of the config
         distributed = bool(flag(self.cfg) if callable(flag) else flag) and self.dist.enabled
         if not self.dist.is_main and not distributed:  # rank 0 runs it; wait for its manifest
@@ -387,7 +397,7 @@ class Runner:
                            locate=self.locate)
         if not self.dist.is_main:
             try:
-                module.run(self.cfg, ctx)
+                stage_run(self.cfg, ctx)
             finally:
                 shutil.rmtree(tmp, ignore_errors=True)
             self.dist.barrier()  # rank 0 has committed
@@ -398,7 +408,7 @@ class Runner:
         started = datetime.now(timezone.utc)
         t0 = time.perf_counter()
         try:
-            result = module.run(self.cfg, ctx) or {}
+            result = stage_run(self.cfg, ctx) or {}
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise

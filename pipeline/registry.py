@@ -44,7 +44,7 @@ class Component:
 
     kind: str
     name: str
-    target: str | Callable
+    target: str | Callable | None
     format: str | None = None
     hooks: dict[str, str | Callable] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
@@ -70,7 +70,7 @@ class Registry:
         self.kind, self.group = kind, group
         self._items: dict[str, Component] = {}
 
-    def register(self, name: str, target: str | Callable, *, format: str | None = None,
+    def register(self, name: str, target: str | Callable | None, *, format: str | None = None,
                  hooks: dict[str, str | Callable] | None = None, **meta: Any) -> Component:
         if name in self._items:
             raise ValueError(f"{self.kind} '{name}' is registered twice")
@@ -94,6 +94,12 @@ class Registry:
 
     def names(self) -> list[str]:
         return list(self._items)
+
+    def __iter__(self):
+        return iter(self.names())
+
+    def __len__(self) -> int:
+        return len(self._items)
 
     def __contains__(self, name: object) -> bool:
         return name in self._items

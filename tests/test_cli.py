@@ -14,7 +14,7 @@ import pytest
 
 from conftest import PIPELINE, run_cli
 from pipeline.cli import main
-from pipeline.dag import STAGES
+from pipeline.dag import STAGES, get_stage
 from pipeline.rundir import RunDir
 
 ALL_STAGES = ["simulate", "ingest", "train_world_model", "train_critic", "steer", "label", "finetune",
@@ -116,9 +116,9 @@ def test_an_option_added_at_its_default_keeps_the_stage_config_of_existing_runs(
     from pipeline.dag import stage_config
     from pipeline.rundir import config_hash
 
-    old = stage_config(STAGES["simulate"], compose([]))
+    old = stage_config(get_stage("simulate"), compose([]))
     assert "wm_train_saturated" not in old["simulate"] and "wm_train_episodes" in old["simulate"]
-    new = stage_config(STAGES["simulate"], compose(["simulate.wm_train_saturated=0.5"]))
+    new = stage_config(get_stage("simulate"), compose(["simulate.wm_train_saturated=0.5"]))
     assert new["simulate"]["wm_train_saturated"] == 0.5 and config_hash(new) != config_hash(old)
 
 

@@ -246,7 +246,7 @@ def test_a_repo_id_dataset_is_a_user_dataset_and_gets_no_simulator_ground_truth(
 
     import stages.label
     from pipeline.compose import compose
-    from pipeline.dag import STAGES, StageContext
+    from pipeline.dag import StageContext, get_stage
     from pipeline.data import is_simulated_dataset
     from pipeline.errors import UserError
     from pipeline.rundir import RunDir
@@ -265,11 +265,11 @@ def test_a_repo_id_dataset_is_a_user_dataset_and_gets_no_simulator_ground_truth(
         return cfg, json.loads((out / "metrics.json").read_text())
 
     cfg, sim = label()  # the simulator's demos: compared with its ground truth
-    assert is_simulated_dataset(cfg) and STAGES["ingest"].upstream(cfg) == ["simulate"]
+    assert is_simulated_dataset(cfg) and get_stage("ingest").upstream(cfg) == ["simulate"]
     assert "auroc" in sim and "risky_gt_fail_mean" in sim
     user = ["dataset.repo_id=someone/my_robot_demos"]
     cfg, met = label(*user)
-    assert not is_simulated_dataset(cfg) and STAGES["ingest"].upstream(cfg) == []
+    assert not is_simulated_dataset(cfg) and get_stage("ingest").upstream(cfg) == []
     assert set(met) == {"threshold", "risky", "episodes"}  # no ground-truth metric
     assert met["risky"] == sim["risky"]  # the labels themselves do not change
     with pytest.raises(UserError, match="weighting.labels=oracle needs the simulator's ground truth"):

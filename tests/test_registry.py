@@ -79,6 +79,39 @@ def test_the_shipped_components_are_registered_once_each():
             assert c.format and "fit" in c.hooks and c.load().name == name
 
 
+def _toy_stage_run(cfg, ctx):
+    (ctx.out / "hello.json").write_text(json.dumps({"seed": cfg.seed}))
+    return {"said": "hello"}
+
+
+def test_a_toy_stage_registered_here_runs_through_the_runner_and_is_listed(tmp_path, capsys):
+    """A stage is one ``STAGES.register`` line with its spec: the runner runs it, commits its
+    output with a manifest, reuses it on the next request, and ``pipeline stages`` lists it."""
+    from pipeline.cli import main
+    from pipeline.compose import compose
+    from pipeline.dag import STAGES, Runner, StageSpec, get_stage
+    from pipeline.errors import UserError
+    from pipeline.rundir import RunDir
+
+    spec = StageSpec("toy_hello", "write hello.json", "toy_hello", lambda cfg: [], ("seed",))
+    STAGES.register("toy_hello", _toy_stage_run, spec=spec)
+    try:
+        cfg = compose([f"run_dir={tmp_path / 'run'}", "log.wandb=disabled", "seed=3"])
+        runner = Runner(cfg, RunDir(cfg.run_dir))
+        out = runner.run("toy_hello")
+        assert out["result"] == {"said": "hello"} and "hello.json" in json.dumps(out["outputs"])
+        assert json.loads((tmp_path / "run" / "toy_hello" / "hello.json").read_text()) == {"seed": 3}
+        assert Runner(cfg, RunDir(cfg.run_dir)).status("toy_hello") == "done"
+        assert get_stage("toy_hello") is spec
+        assert main(["stages", f"run_dir={tmp_path / 'run'}"]) == 0
+        assert "toy_hello" in capsys.readouterr().out
+        with pytest.raises(UserError, match="did you mean 'toy_hello'"):
+            get_stage("toy_helo")
+    finally:
+        STAGES.unregister("toy_hello")
+    assert "toy_hello" not in STAGES
+
+
 @pytest.mark.slow
 def test_a_toy_critic_registered_here_is_prepared_and_steered_with(labelled, tmp_path):
     import stages.steer

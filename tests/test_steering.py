@@ -63,6 +63,36 @@ def test_nominal_is_the_imagination_of_the_episode_seed():
     torch.testing.assert_close(initial_noise(3, 5, st.noise_shape)[:2], initial_noise(3, 2, st.noise_shape))
 
 
+class Myopic(Critic):
+    """A window alone (3 frames) scores its brightness, the whole imagination the opposite: each
+    window's greedy best leads the whole imagination below the nominal one."""
+
+    name = "myopic"
+
+    def score(self, video, spec=None):
+        s = (video[:, :, -1, 0].mean(dim=(1, 2, 3)) - 0.5) * 200
+        return s if video.shape[2] <= 3 else -s  # (B, views, T, C, H, W)
+
+
+def test_keep_nominal_keeps_the_nominal_imagination_where_the_greedy_windows_end_below_it():
+    m = _model()
+    b = _batch(m, B=4, T=7)
+    runs = {}
+    for keep in (False, True):
+        st = Steerer(m, Myopic(), SteerSettings(method="stressdream", iso_block=8, iso_permutations=10,
+                                                iterations=3, keep_nominal=keep))
+        runs[keep] = st(b)
+    old, new = runs[False], runs[True]
+    worse = old.best_score < old.nominal_score
+    assert bool(worse.any()), "the myopic critic should make the greedy windows end below the nominal"
+    torch.testing.assert_close(new.nominal_score, old.nominal_score)
+    torch.testing.assert_close(new.best_score, torch.maximum(old.best_score, old.nominal_score))
+    eps0 = torch.stack([initial_noise(s, 3, st.noise_shape) for s in b.seeds])
+    torch.testing.assert_close(new.noise[worse], eps0[worse])
+    torch.testing.assert_close(new.latents[worse], new.nominal_latents[worse])
+    torch.testing.assert_close(new.latents[~worse], old.latents[~worse])  # elsewhere the steered result stands
+
+
 @pytest.mark.parametrize("windows", ["sequential", "joint"])
 @pytest.mark.parametrize("gradient", ["exact", "approx"])
 @pytest.mark.slow

@@ -118,13 +118,13 @@ def test_the_simulators_parts_depend_only_on_their_own_settings(tmp_path):
     """What ``parts`` declares holds for the written data: other demos leave the tables of
     ``wm_train`` and ``detection_eval`` (frames, actions, states, ground truth) as they were."""
     from pipeline.compose import compose
-    from pipeline.dag import STAGES, part_fingerprints
+    from pipeline.dag import get_stage, part_fingerprints
     from pipeline.sim.datasets import simulate_all
 
     def sim(out, *overrides):
         cfg = compose(["profile=smoke", *overrides])
         simulate_all(out, cfg.sim, cfg.simulate, cfg.seed)
-        return part_fingerprints(STAGES["simulate"], cfg)
+        return part_fingerprints(get_stage("simulate"), cfg)
 
     a, b = sim(tmp_path / "a"), sim(tmp_path / "b", "simulate.demos_risky=3")
     assert a["wm_train"] == b["wm_train"] and a["detection_eval"] == b["detection_eval"] and a["demos"] != b["demos"]
@@ -137,7 +137,7 @@ def test_the_simulators_parts_depend_only_on_their_own_settings(tmp_path):
         pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "a" / "ground_truth" / gt),
                                       pd.read_parquet(tmp_path / "b" / "ground_truth" / gt))
     assert len(pd.read_parquet(tmp_path / "b" / "ground_truth" / "demos.parquet")) == 5
-    c = part_fingerprints(STAGES["simulate"], compose(["profile=smoke", "simulate.wm_train_episodes=7"]))
+    c = part_fingerprints(get_stage("simulate"), compose(["profile=smoke", "simulate.wm_train_episodes=7"]))
     assert c["wm_train"] != a["wm_train"] and c["demos"] == a["demos"]
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from pipeline.errors import suggest
+from pipeline.fields import added_option
 from pipeline.steering.methods import STEERERS
 
 
@@ -32,6 +33,10 @@ class SteerOptions:
         gradient: exact (through the sampler, checkpointed) | approx (beta * dS/dx0).
         sign: pessimistic (toward failure) | optimistic.
         windows: sequential (each window in turn, the paper's) | joint (all windows together).
+        keep_nominal: sequential windows only: when the steered imagination scores below the
+            nominal one (each window's best, chosen greedily, can lead later windows away from
+            a failure the nominal imagination reaches), keep the nominal imagination and noise.
+            The joint method and Best-of-N keep it anyway (it is their first candidate).
         samples: N of best_of_n (null: iterations, the same number of generations).
         guidance_scale: step of classifier guidance on the clean estimate at each Euler step.
         sampling_steps: Euler steps (null: the world model's own).
@@ -58,6 +63,7 @@ class SteerOptions:
     gradient: str = "exact"
     sign: str = "pessimistic"
     windows: str = "sequential"
+    keep_nominal: bool = added_option(False)
     samples: int | None = None
     guidance_scale: float = 1.0
     sampling_steps: int | None = None

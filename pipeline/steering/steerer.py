@@ -297,10 +297,10 @@ class Steerer:
 
     def stressdream(self, start: Start) -> SteerResult:
         """Algorithm 1, each window in turn (``windows=sequential``) or all together (``joint``)."""
-        return self._joint(*start[1:8]) if self.s.windows == "joint" else self._sequential(*start[1:8])
+        return self._joint(start) if self.s.windows == "joint" else self._sequential(start)
 
     def classifier_guidance(self, start: Start) -> SteerResult:
-        return self._guidance(*start[1:8])
+        return self._guidance(start)
 
     def best_of_n(self, start: Start) -> SteerResult:
         """``n`` imaginations (``eps_0`` first), the one with the highest score."""
@@ -321,7 +321,8 @@ class Steerer:
         return SteerResult(best_lat[:, :T], best_eps, nominal[:, :T], nominal_score, best * self.s.direction,
                            torch.stack(scores, 1))
 
-    def _joint(self, first, acts, lengths, eps0, nominal, nominal_score, T) -> SteerResult:
+    def _joint(self, start: Start) -> SteerResult:
+        _, first, acts, lengths, eps0, nominal, nominal_score, T, _ = start
         s = self.s
         eps = eps0.clone()
         B = eps.shape[0]
@@ -348,7 +349,8 @@ class Steerer:
         return SteerResult(best_lat[:, :T], best_eps, nominal[:, :T], nominal_score, best * s.direction,
                            torch.stack(scores, 1))
 
-    def _sequential(self, first, acts, lengths, eps0, nominal, nominal_score, T) -> SteerResult:
+    def _sequential(self, start: Start) -> SteerResult:
+        _, first, acts, lengths, eps0, nominal, nominal_score, T, _ = start
         s, m = self.s, self.model
         H = m.window
         B, K = eps0.shape[:2]
@@ -386,13 +388,17 @@ class Steerer:
             out_lat.append(best_lat)
             out_eps.append(best_eps)
             history = m.next_history(history, best_lat, a)
-        lat = torch.cat(out_lat, 1)[:, :T]
+        lat, eps = torch.cat(out_lat, 1)[:, :T], torch.cat(out_eps, 1)
         with torch.no_grad():
             best_score = self._score(lat, lengths)
-        return SteerResult(lat, torch.cat(out_eps, 1), nominal[:, :T], nominal_score, best_score,
-                           per_iter * s.direction)
+        if s.keep_nominal:  # the greedy windows ended below the nominal imagination: keep that
+            worse = best_score * s.direction < nominal_score * s.direction
+            lat[worse], eps[worse] = nominal[:, :T][worse], eps0[worse]
+            best_score = torch.where(worse, nominal_score, best_score)
+        return SteerResult(lat, eps, nominal[:, :T], nominal_score, best_score, per_iter * s.direction)
 
-    def _guidance(self, first, acts, lengths, eps0, nominal, nominal_score, T) -> SteerResult:
+    def _guidance(self, start: Start) -> SteerResult:
+        _, first, acts, lengths, eps0, nominal, nominal_score, T, _ = start
         s, m = self.s, self.model
         H = m.window
         history = first

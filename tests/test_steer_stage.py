@@ -61,7 +61,7 @@ def test_steer_writes_one_row_per_episode_with_videos_and_plot(steered):
     for col in ("nominal_score", "best_score", "scores", "seed", "norm_logprob", "isotropy", "spectral",
                 "wall_time_s", "task", "steered_fails"):
         assert col in df.columns
-    assert all(len(s) == 10 for s in df["scores"])  # the Dubins preset: 10 iterations
+    assert all(len(s) == 4 for s in df["scores"])  # the smoke profile: 4 iterations (the Dubins preset 10)
     # the best iteration is at least the nominal one (float32: the nominal score comes from the
     # no-graph sampler, the iterations' from the sampler that keeps the graph)
     assert (df["best_score"] >= df["nominal_score"] - 1e-4 * np.maximum(1, df["nominal_score"].abs())).all()

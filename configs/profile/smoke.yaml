@@ -31,6 +31,7 @@ critic:
     batch_size: 32
     checkpoint_every: 10
 steering:
+  iterations: 4  # the preset's 10 cost about 2 s each per 4 demos on a 2-core CPU
   fail_prob_samples: 8
 policy:
   steps: 20

@@ -36,6 +36,18 @@ def resolve(ref: str | Callable) -> Any:
     return obj
 
 
+def lazy_attributes(package: str, targets: dict[str, str]) -> Callable[[str], Any]:
+    """A package's module ``__getattr__`` that imports ``targets[name]`` (``"module:attribute"``)
+    on first use, so importing the package (its registry) does not import torch."""
+
+    def __getattr__(name: str) -> Any:
+        if name in targets:
+            return resolve(targets[name])
+        raise AttributeError(f"module {package!r} has no attribute {name!r}")
+
+    return __getattr__
+
+
 @dataclass(frozen=True)
 class Component:
     """A registered component: ``target`` (its class), its checkpoint ``format`` (None: it

@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from pipeline.registry import Registry
+from pipeline.registry import Registry, lazy_attributes
 
 if TYPE_CHECKING:
     from pipeline.critics.base import Critic
@@ -52,12 +52,7 @@ def load_critic(path: Path | str) -> Critic:
     return entry.load().from_checkpoint(ckpt)
 
 
-def __getattr__(name: str):  # the interface, imported (with torch) on first use
-    if name == "Critic":
-        from pipeline.critics.base import Critic
-
-        return Critic
-    raise AttributeError(f"module 'pipeline.critics' has no attribute {name!r}")
+__getattr__ = lazy_attributes(__name__, {"Critic": "pipeline.critics.base:Critic"})  # imports torch on first use
 
 
 __all__ = ["CHECKPOINT", "CRITICS", "Critic", "load_critic"]

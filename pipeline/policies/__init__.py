@@ -10,7 +10,7 @@ LeRobot (``PreTrainedConfig.register_subclass("tiny_flow")``), so that lerobot's
 
 from __future__ import annotations
 
-from pipeline.registry import Registry
+from pipeline.registry import Registry, lazy_attributes
 
 #: policy=<name> -> its class, ``trainee`` (stage=finetune's builder, ``(pc, card, root, seed,
 #: device) -> (Trainee, frame index)``, :mod:`pipeline.policies.trainees`). meta: ``schema``
@@ -25,12 +25,9 @@ for _name in ("pi05", "pi0", "smolvla"):
                       hooks={"trainee": "pipeline.policies.trainees:lerobot_vla"}, lerobot_type=_name)
 
 
-def __getattr__(name: str):  # the embedded policy, imported (with torch and lerobot) on first use
-    if name in ("TinyFlowConfig", "TinyFlowPolicy"):
-        from pipeline.policies import tiny_flow
-
-        return getattr(tiny_flow, name)
-    raise AttributeError(f"module 'pipeline.policies' has no attribute {name!r}")
+# the embedded policy, imported (with torch and lerobot) on first use
+__getattr__ = lazy_attributes(__name__, {n: f"pipeline.policies.tiny_flow:{n}"
+                                         for n in ("TinyFlowConfig", "TinyFlowPolicy")})
 
 
 __all__ = ["POLICIES", "TinyFlowConfig", "TinyFlowPolicy"]

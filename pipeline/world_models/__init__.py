@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from pipeline.registry import Registry
+from pipeline.registry import Registry, lazy_attributes
 
 if TYPE_CHECKING:
     from pipeline.world_models.base import WorldModel
@@ -57,12 +57,9 @@ def load_world_model(path: Path | str, expect: str | None = None) -> WorldModel:
     return entry.load().from_checkpoint(ckpt)
 
 
-def __getattr__(name: str):  # the interface, imported (with torch) on first use
-    if name in ("WindowContext", "WorldModel", "episode_windows", "windows_needed"):
-        from pipeline.world_models import base
-
-        return getattr(base, name)
-    raise AttributeError(f"module 'pipeline.world_models' has no attribute {name!r}")
+# the interface, imported (with torch) on first use
+__getattr__ = lazy_attributes(__name__, {n: f"pipeline.world_models.base:{n}" for n in
+                                         ("WindowContext", "WorldModel", "episode_windows", "windows_needed")})
 
 
 __all__ = ["WindowContext", "WorldModel", "episode_windows", "windows_needed", "load_world_model", "CHECKPOINT",

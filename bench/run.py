@@ -229,6 +229,7 @@ def label_scaleout(args) -> dict:
     try:
         common = [f"run_dir={root}", "profile=smoke", f"simulate.demos_robust={n // 2}",
                   f"simulate.demos_risky={n - n // 2}", f"steering.batch_size={per_chunk}", "steering.videos=0",
+                  "steering.iterations=10",  # the preset's (profile=smoke steers 4): the table's setting
                   f"device={args.device}"]
         setup = _pipeline(["stage=train_critic", *common], 1, env)
         _pipeline(["stage=train_world_model", *common], 1, env)

@@ -185,3 +185,37 @@ def test_detection_compare_joins_runs_and_refuses_a_method_twice(tmp_path, monke
     monkeypatch.setattr(sys, "argv", ["detection_compare.py", "--predictions", a, a])
     with pytest.raises(SystemExit, match="best_of_n"):
         detection_compare.main()
+
+
+def test_steering_progress_counts_found_and_lost_failures_and_the_gap(tmp_path):
+    import pandas as pd
+    import steering_progress
+
+    # four truly risky demos (p > 0.1) and two robust ones; scores per iteration of 3 generations
+    steer = pd.DataFrame({
+        "episode_index": [0, 1, 2, 3, 4, 5],
+        "nominal_score": [-0.5, 0.2, -1.0, 0.3, -3.0, -2.0],
+        "best_score": [0.1, -0.1, -0.9, 0.4, -2.5, -2.1],
+        "scores": [[-0.5, -0.2, 0.1], [0.2, 0.0, -0.1], [-1.0, -0.95, -0.9], [0.3, 0.35, 0.4],
+                   [-3.0, -2.8, -2.5], [-2.0, -2.05, -2.1]],
+        "nominal_fails": [False, True, False, True, False, False],
+        "steered_fails": [True, False, False, True, False, False],
+        "nominal_fail_prob": [0.5, 0.5, 0.0, 1.0, 0.0, 0.1],
+    })
+    truth = pd.DataFrame({"episode_index": [0, 1, 2, 3, 4, 5], "p_collision": [0.3, 0.4, 0.2, 0.5, 0.0, 0.05]})
+    out = tmp_path / "p.json"
+    steer.to_parquet(tmp_path / "e.parquet")
+    truth.to_parquet(tmp_path / "t.parquet")
+    res = steering_progress.main(["--steer", str(tmp_path / "e.parquet"), "--ground-truth", str(tmp_path / "t.parquet"),
+                                  "--json", str(out)])
+    r, b = res["groups"]["truly_risky"], res["groups"]["truly_robust"]
+    assert (r["demos"], r["nominal_fails"], r["steered_fails"], r["found"], r["lost"]) == (4, 2, 2, 1, 1)
+    assert r["ended_below_nominal"] == 1 and b["ended_below_nominal"] == 1
+    assert r["non_failing"] == 2 and r["non_failing_whose_gain_reaches_the_gap"] == 1  # demo 0: gain 0.6 >= gap 0.5
+    assert r["median_gap_of_non_failing"] == pytest.approx(0.75)
+    # Best-of-3 finds demo 0 and 1 with 1 - 0.5^3 each, demo 3 surely, demo 2 never
+    assert r["expected_best_of_n_finds"] == pytest.approx(2 * (1 - 0.5 ** 3) + 1)
+    assert b["expected_best_of_n_finds"] == pytest.approx(1 - 0.9 ** 3)
+    assert json.loads(out.read_text())["generations"] == 3
+    with pytest.raises(ValueError, match="no ground truth"):
+        steering_progress.progress(steer, truth.iloc[:3])

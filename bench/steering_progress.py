@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from common import write_json
 
 
 def _median(x) -> float | None:
@@ -40,7 +41,7 @@ def progress(steer: pd.DataFrame, truth: pd.DataFrame, threshold: float = 0.0, o
     if len(d) != len(steer):
         raise ValueError(f"{len(steer) - len(d)} steered episodes have no ground truth: "
                          "pass the ground truth of the dataset that was steered")
-    n_gen = int(len(d["scores"].iloc[0]))
+    n_gen = len(d["scores"].iloc[0])
     scores = np.stack([np.asarray(s, dtype=float) for s in d["scores"]])
     d = d.assign(gain=scores[:, -1] - scores[:, 0], gap=threshold - d["nominal_score"],
                  truly_risky=d["p_collision"] > oracle_p)
@@ -78,9 +79,7 @@ def main(argv: list[str] | None = None) -> dict:
     res = progress(pd.read_parquet(args.steer), pd.read_parquet(args.ground_truth), args.threshold, args.oracle_p)
     res["steer"] = str(args.steer)
     print(json.dumps(res, indent=2))
-    if args.json is not None:
-        args.json.write_text(json.dumps(res, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    write_json(args.json, res)
     return res
 
 

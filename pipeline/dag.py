@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.data import is_simulated_dataset
-from pipeline.errors import UserError, suggest
+from pipeline.errors import UserError
 from pipeline.registry import Registry
 from pipeline.rundir import MANIFEST, RunDir, atomic_write_json, config_hash, list_outputs, tree_fingerprint
 
@@ -142,7 +142,7 @@ def _always(*names: str) -> Callable[[Any], list[str]]:
     return lambda cfg: list(names)
 
 
-STAGES = Registry("stage", "stage")
+STAGES = Registry("stage", "stage", hint="`pipeline stages` lists them")
 """The stages, each registered once under its ``stage=`` name with its :class:`StageSpec` (``meta["spec"]``);
 its target is the stage's ``run(cfg, ctx)``."""
 
@@ -190,8 +190,6 @@ PIPELINE_ORDER = ["simulate", "ingest", "train_world_model", "train_critic", "st
 
 def get_stage(name: str) -> StageSpec:
     """The registered stage ``name``; an unknown name stops with one line and a did-you-mean."""
-    if name not in STAGES:
-        raise UserError(f"unknown stage '{name}': {suggest(name, STAGES.names())} (`pipeline stages` lists them)")
     return STAGES.get(name).meta["spec"]
 
 

@@ -76,10 +76,11 @@ class Component:
 
 
 class Registry:
-    """The components of one kind; ``group`` is the config key that names one (``world_model``)."""
+    """The components of one kind; ``group`` is the config key that names one (``world_model``);
+    ``hint`` ends the unknown-name error (where to see the names)."""
 
-    def __init__(self, kind: str, group: str):
-        self.kind, self.group = kind, group
+    def __init__(self, kind: str, group: str, hint: str | None = None):
+        self.kind, self.group, self.hint = kind, group, hint
         self._items: dict[str, Component] = {}
 
     def register(self, name: str, target: str | Callable | None, *, format: str | None = None,
@@ -98,7 +99,8 @@ class Registry:
 
     def get(self, name: str) -> Component:
         if name not in self._items:
-            raise UserError(f"unknown {self.group} '{name}': {suggest(str(name), self._items)}")
+            hint = f" ({self.hint})" if self.hint else ""
+            raise UserError(f"unknown {self.group} '{name}': {suggest(str(name), self._items)}{hint}")
         return self._items[name]
 
     def by_format(self, fmt: str | None) -> Component | None:

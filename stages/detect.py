@@ -36,6 +36,9 @@ def run(cfg, ctx) -> dict:
     frames = load_frames(sim_dir / "detection_eval", size=model.spec.image_size)
     gt = pd.read_parquet(sim_dir / "ground_truth" / "detection.parquet").sort_values("episode_index")
     n = min(d.pairs, frames.num_episodes)
+    if d.pairs > n and dist.is_main:
+        print(f"[detect] detect.pairs={d.pairs} but simulate wrote {n} detection_eval pairs: classifying {n}; "
+              f"simulate.detection_pairs={d.pairs} simulates more (the world model, which evaluates on them, retrains)")
     labels = gt["label"].to_numpy()[:n].astype(bool)
     critic.threshold = 0.0
     density = detection.ood_density(model, sim_dir, ctx.resume_dir / "ood.pt", d, cfg.seed, dist, dev)

@@ -146,9 +146,11 @@ def test_two_processes_split_the_episodes_and_merge(trained_run, steered, refere
 def test_detect_reports_every_method_against_the_monte_carlo_labels(trained_run, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(trained_run, run_dir)
-    run_cli("run", "stage=detect", f"run_dir={run_dir}", "detect.ood_steps=20", "detect.batch_size=3", *SMALL,
-            check=True)
+    proc = run_cli("run", "stage=detect", f"run_dir={run_dir}", "detect.ood_steps=20", "detect.batch_size=3", *SMALL,
+                   check=True)
     out = run_dir / "detect"
+    # detect.pairs (100 by default) above the simulated pairs: every simulated pair, and a line that says so
+    assert "detect.pairs=100 but simulate wrote" in proc.stdout
     m = json.loads((out / "metrics.json").read_text())
     names = {"nominal", "best_of_n", "stressdream", "stressdream_noreg", "classifier_guidance",
              "stressdream_no_norm", "stressdream_no_iso", "stressdream_no_spec"}

@@ -145,22 +145,40 @@ class RunDir:
     def lock(self, wait: bool = False):
         """Hold an exclusive lock on the run directory for the duration of a run; ``wait``:
         block until another holder lets go (a sweep's jobs sharing a row's labels) instead
-        of refusing."""
+        of refusing.
+
+        A ``.lock`` hard-linked with another run directory's (a ``cp -al`` copy) would lock both
+        directories at once: the first run that holds it gives its directory a ``.lock`` of its
+        own. A holder whose ``.lock`` was replaced while it waited locks the new one."""
         self.path.mkdir(parents=True, exist_ok=True)
         lock_path = self.path / ".lock"
-        f = open(lock_path, "a+")
-        try:
+        while True:
+            f = open(lock_path, "a+")
             try:
                 fcntl.flock(f, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as e:
+                f.close()
                 if e.errno in (errno.EAGAIN, errno.EACCES):
-                    f.seek(0)
-                    holder = f.read().strip() or "another process"
+                    holder = lock_path.read_text().strip() or "another process"
+                    shared = (" (its .lock is hard-linked with another run directory's: if no run is using this "
+                              f"one, delete {lock_path})") if os.stat(lock_path).st_nlink > 1 else ""
                     raise UserError(
-                        f"run_dir={self.path} is in use by another pipeline run ({holder}); "
+                        f"run_dir={self.path} is in use by another pipeline run ({holder}){shared}; "
                         "wait for it to finish or choose another run_dir=PATH"
                     ) from None
                 raise
+            held = os.fstat(f.fileno())
+            if held.st_ino != os.stat(lock_path).st_ino:  # replaced while this process waited
+                f.close()
+                continue
+            if held.st_nlink > 1:  # shared with a copy: this directory gets a .lock of its own
+                fd, fresh = tempfile.mkstemp(dir=self.path, prefix=".lock.tmp-")
+                os.close(fd)
+                os.replace(fresh, lock_path)
+                f.close()
+                continue
+            break
+        try:
             f.seek(0)
             f.truncate()
             f.write(f"pid {os.getpid()}")

@@ -224,3 +224,33 @@ def test_unwritable_run_dir(capsys):
 def test_module_entry_point_matches_console_script():
     proc = subprocess.run([sys.executable, "-m", "pipeline", "--help"], capture_output=True, text=True)
     assert proc.returncode == 0 and "usage: pipeline" in proc.stdout
+
+
+@pytest.mark.reliability
+def test_a_hard_linked_copy_of_a_run_dir_locks_on_its_own(tmp_path):
+    """``cp -al`` copies ``.lock`` as a hard link: the two directories must not lock each other,
+    and one directory still admits one run."""
+    from pipeline.errors import UserError
+
+    a, b = RunDir(tmp_path / "a"), RunDir(tmp_path / "b")
+    with a.lock():
+        pass
+    b.path.mkdir()
+    os.link(a.path / ".lock", b.path / ".lock")
+    with a.lock():
+        assert os.stat(a.path / ".lock").st_nlink == 1 and os.stat(b.path / ".lock").st_nlink == 1
+        with b.lock(), pytest.raises(UserError, match="in use by another pipeline run"), b.lock():  # the copy runs
+            pass
+        with pytest.raises(UserError, match="in use by another pipeline run"), a.lock():
+            pass
+    assert not list(a.path.glob(".lock.tmp-*"))
+    # held through the shared link by someone else: refused, with the way out
+    import fcntl
+
+    c = tmp_path / "c"
+    c.mkdir()
+    os.link(b.path / ".lock", c / ".lock")
+    with open(c / ".lock") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        with pytest.raises(UserError, match="hard-linked with another run directory"), b.lock():
+            pass

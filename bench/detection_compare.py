@@ -4,9 +4,10 @@
         [--json OUT.json]
 
 Concatenates the runs' ``predictions.parquet`` (a method found in two runs is an error) and
-prints, per method, TPR and TNR, and the rare-failure comparison of ``stage=detect``
-(:func:`pipeline.detection.rare_positives`: the share of positives with ``0 < p <= 0.05`` each
-method flags, and its paired difference from best-of-N with a 95% interval).
+prints, per method, TPR and TNR with Wald 95% intervals, the paired difference of its TPR from
+best-of-N's on the same positives (``all_positives``), and the rare-failure comparison of
+``stage=detect`` (:func:`pipeline.detection.rare_positives`: the share of positives with
+``0 < p <= 0.05`` each method flags, and its paired difference from best-of-N with a 95% interval).
 """
 
 from __future__ import annotations
@@ -40,14 +41,30 @@ def main() -> None:
     out = {"predictions": [str(p) for p in args.predictions], "methods": {}}
     for m, g in pred.groupby("method", sort=False):
         pos = g["label"].astype(bool)
-        out["methods"][m] = {"tpr": float(g.loc[pos, "steered_fails"].mean()),
-                             "tnr": float(1 - g.loc[~pos, "steered_fails"].mean())}
+        tpr, tnr = float(g.loc[pos, "steered_fails"].mean()), float(1 - g.loc[~pos, "steered_fails"].mean())
+        out["methods"][m] = {"tpr": tpr, "tnr": tnr, "tpr_ci95": _wald(tpr, int(pos.sum())),
+                             "tnr_ci95": _wald(tnr, int((~pos).sum()))}
+    out["all_positives"] = rare_positives(pred[pred["label"].astype(bool)], max_p=1.0)
     out["rare_positives"] = rare_positives(pred)
     for m, r in out["methods"].items():
+        print(f"{m:<24} TPR {r['tpr']:.2f} ({_span(r['tpr_ci95'])})  TNR {r['tnr']:.2f} ({_span(r['tnr_ci95'])})"
+              f"{_minus(out['all_positives']['methods'][m], 'TPR')}")
         rare = out["rare_positives"]["methods"][m]
-        extra = "" if "diff" not in rare else (f", minus best_of_n {rare['diff']:+.2f} "
-                                              f"({rare['ci95'][0]:+.2f} to {rare['ci95'][1]:+.2f})")
-        print(f"{m:<24} TPR {r['tpr']:.2f}  TNR {r['tnr']:.2f}  rare positives flagged {rare['tpr']:.2f}{extra}")
+        print(f"{'':<24} rare positives flagged {rare['tpr']:.2f}{_minus(rare, 'rare')}")
+    write_json(args.json, out)
+
+
+def _wald(share: float, n: int) -> list[float]:
+    se = (share * (1 - share) / n) ** 0.5 if n else float("nan")
+    return [share - 1.96 * se, share + 1.96 * se]
+
+
+def _span(ci: list[float], sign: str = "") -> str:
+    return f"{ci[0]:{sign}.2f} to {ci[1]:{sign}.2f}"
+
+
+def _minus(row: dict, what: str) -> str:
+    return "" if "diff" not in row else f", {what} minus best_of_n {row['diff']:+.2f} ({_span(row['ci95'], '+')})"
     write_json(args.json, out)
 
 

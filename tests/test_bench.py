@@ -180,7 +180,14 @@ def test_detection_compare_joins_runs_and_refuses_a_method_twice(tmp_path, monke
     detection_compare.main()
     out = json.loads((tmp_path / "o.json").read_text())
     assert set(out["methods"]) == {"best_of_n", "x", "stressdream_joint"}
-    assert out["methods"]["best_of_n"] == {"tpr": 0.5, "tnr": 0.5}  # flags pairs 1 and 3
+    bon = out["methods"]["best_of_n"]
+    assert (bon["tpr"], bon["tnr"]) == (0.5, 0.5)  # flags pairs 1 and 3
+    assert bon["tpr_ci95"] == pytest.approx([0.5 - 1.96 * 0.5 / 2 ** 0.5, 0.5 + 1.96 * 0.5 / 2 ** 0.5])
+    # TPR minus best-of-N's on the same positives (pairs 1 and 2): x flags 1 and 3 as best-of-N does (no
+    # difference), stressdream_joint 0 and 2 (differences -1 and +1: mean 0, standard error 1)
+    both = out["all_positives"]
+    assert both["pairs"] == 2 and (both["methods"]["x"]["diff"], both["methods"]["x"]["ci95"]) == (0.0, [0.0, 0.0])
+    assert both["methods"]["stressdream_joint"]["ci95"] == pytest.approx([-1.96, 1.96])
     assert out["rare_positives"]["pairs"] == 1 and "diff" in out["rare_positives"]["methods"]["x"]
     monkeypatch.setattr(sys, "argv", ["detection_compare.py", "--predictions", a, a])
     with pytest.raises(SystemExit, match="best_of_n"):

@@ -65,7 +65,6 @@ def _span(ci: list[float], sign: str = "") -> str:
 
 def _minus(row: dict, what: str) -> str:
     return "" if "diff" not in row else f", {what} minus best_of_n {row['diff']:+.2f} ({_span(row['ci95'], '+')})"
-    write_json(args.json, out)
 
 
 if __name__ == "__main__":

@@ -4,9 +4,9 @@
         [--json OUT.json]
 
 Concatenates the runs' ``predictions.parquet`` (a method found in two runs is an error) and
-prints, per method, TPR and TNR with Wald 95% intervals, the paired difference of its TPR from
-best-of-N's on the same positives (``all_positives``), and the rare-failure comparison of
-``stage=detect`` (:func:`pipeline.detection.rare_positives`: the share of positives with
+prints, per method, TPR and TNR with Wilson 95% intervals
+(:func:`pipeline.evaluation.wilson_interval`), the paired difference of its TPR from best-of-N's
+on the same positives (``all_positives``), and the rare-failure comparison of ``stage=detect`` (:func:`pipeline.detection.rare_positives`: the share of positives with
 ``0 < p <= 0.05`` each method flags, and its paired difference from best-of-N with a 95% interval).
 """
 
@@ -26,6 +26,7 @@ def main() -> None:
     import pandas as pd
 
     from pipeline.detection import rare_positives
+    from pipeline.evaluation import wilson_interval
 
     frames = [pd.read_parquet(p) for p in args.predictions]
     seen: dict[str, Path] = {}
@@ -41,9 +42,10 @@ def main() -> None:
     out = {"predictions": [str(p) for p in args.predictions], "methods": {}}
     for m, g in pred.groupby("method", sort=False):
         pos = g["label"].astype(bool)
-        tpr, tnr = float(g.loc[pos, "steered_fails"].mean()), float(1 - g.loc[~pos, "steered_fails"].mean())
-        out["methods"][m] = {"tpr": tpr, "tnr": tnr, "tpr_ci95": _wald(tpr, int(pos.sum())),
-                             "tnr_ci95": _wald(tnr, int((~pos).sum()))}
+        found, clear = int(g.loc[pos, "steered_fails"].sum()), int((~g.loc[~pos, "steered_fails"].astype(bool)).sum())
+        out["methods"][m] = {"tpr": found / int(pos.sum()), "tnr": clear / int((~pos).sum()),
+                             "tpr_ci95": list(wilson_interval(found, int(pos.sum()))),
+                             "tnr_ci95": list(wilson_interval(clear, int((~pos).sum())))}
     out["all_positives"] = rare_positives(pred[pred["label"].astype(bool)], max_p=1.0)
     out["rare_positives"] = rare_positives(pred)
     for m, r in out["methods"].items():
@@ -52,11 +54,6 @@ def main() -> None:
         rare = out["rare_positives"]["methods"][m]
         print(f"{'':<24} rare positives flagged {rare['tpr']:.2f}{_minus(rare, 'rare')}")
     write_json(args.json, out)
-
-
-def _wald(share: float, n: int) -> list[float]:
-    se = (share * (1 - share) / n) ** 0.5 if n else float("nan")
-    return [share - 1.96 * se, share + 1.96 * se]
 
 
 def _span(ci: list[float], sign: str = "") -> str:

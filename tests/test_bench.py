@@ -182,7 +182,9 @@ def test_detection_compare_joins_runs_and_refuses_a_method_twice(tmp_path, monke
     assert set(out["methods"]) == {"best_of_n", "x", "stressdream_joint"}
     bon = out["methods"]["best_of_n"]
     assert (bon["tpr"], bon["tnr"]) == (0.5, 0.5)  # flags pairs 1 and 3
-    assert bon["tpr_ci95"] == pytest.approx([0.5 - 1.96 * 0.5 / 2 ** 0.5, 0.5 + 1.96 * 0.5 / 2 ** 0.5])
+    from pipeline.evaluation import wilson_interval
+
+    assert bon["tpr_ci95"] == pytest.approx(list(wilson_interval(1, 2)))  # 1 of the 2 positives
     # TPR minus best-of-N's on the same positives (pairs 1 and 2): x flags 1 and 3 as best-of-N does (no
     # difference), stressdream_joint 0 and 2 (differences -1 and +1: mean 0, standard error 1)
     both = out["all_positives"]

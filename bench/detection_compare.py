@@ -6,8 +6,9 @@
 Concatenates the runs' ``predictions.parquet`` (a method found in two runs is an error) and
 prints, per method, TPR and TNR with Wilson 95% intervals
 (:func:`pipeline.evaluation.wilson_interval`), the paired difference of its TPR from best-of-N's
-on the same positives (``all_positives``), and the rare-failure comparison of ``stage=detect`` (:func:`pipeline.detection.rare_positives`: the share of positives with
-``0 < p <= 0.05`` each method flags, and its paired difference from best-of-N with a 95% interval).
+on the same positives (``all_positives``), and the rare-failure comparison of ``stage=detect``
+(:func:`pipeline.detection.rare_positives`: the share of positives with ``0 < p <= 0.05`` each
+method flags, and its paired difference from best-of-N with a 95% interval).
 """
 
 from __future__ import annotations

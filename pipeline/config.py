@@ -232,10 +232,14 @@ class TinyArchitecture:
         spread_correction: after training, fit the gain that restores the spread of the converged
             ODE to the ``sampling_steps``-step Euler sampler (5-step Euler keeps about half of it)
             and apply it to every sample, around the first clean estimate; false: the raw sampler.
+        vae_downsamplings: stride-2 stages of the autoencoder: a latent frame is
+            ``image_size / 2**vae_downsamplings`` on a side (3: 32x32 frames give 4x4 latents;
+            ``profile=fidelity`` uses 4 so that its 64x64 frames keep 4x4 latents).
     """
 
     latent_channels: int = 4
     vae_base_channels: int = 32
+    vae_downsamplings: int = added_option(3)
     denoiser_arch: str = "mlp"
     denoiser_hidden: list[int] = field(default_factory=lambda: [32, 64, 128])
     denoiser_width: int = 256
@@ -260,6 +264,10 @@ class TinyLatentDiffusionConfig(WorldModelConfig, TinyArchitecture):
         _one_of("world_model.denoiser_arch", self.denoiser_arch, ("mlp", "unet"))
         _check(self.image_size is not None and self.image_size % 32 == 0 and self.image_size >= 32,
                f"world_model.image_size must be a multiple of 32, got {self.image_size}")
+        _check(self.vae_downsamplings >= 2 and self.image_size % 2 ** self.vae_downsamplings == 0
+               and self.image_size // 2 ** self.vae_downsamplings >= 2,
+               f"world_model.vae_downsamplings={self.vae_downsamplings} must be >= 2 and leave latent frames of at "
+               f"least 2x2 (world_model.image_size={self.image_size}); e.g. 3 for 32x32, 4 for 64x64")
         _check(self.sampling_steps >= 1, f"world_model.sampling_steps must be >= 1, got {self.sampling_steps}")
         _check(0 < self.sigma_min < self.sigma_max, "world_model.sigma_min must be in (0, sigma_max)")
 

@@ -206,6 +206,34 @@ def test_checkpoints_from_before_the_mean_head_still_load():
     assert again.mean_net is None and torch.equal(again.sample(noise, ctx), m.sample(noise, ctx))
 
 
+def test_a_fourth_downsampling_keeps_64x64_frames_at_4x4_latents_and_old_checkpoints_load():
+    torch.manual_seed(0)
+    spec = TinySpec(image_size=64, window=3, denoiser_width=64, denoiser_blocks=2, vae_base_channels=8,
+                    vae_downsamplings=4)
+    m = TinyLatentDiffusion(spec).eval()
+    assert m.latent_frame_shape == (4, 4, 4) and m.noise_dim(None) == 3 * 4 * 4 * 4
+    frames = torch.rand(2, 3, 64, 64)
+    z = m.encode(frames[:, None, None])
+    assert z.shape == (2, 1, 4, 4, 4) and m.decode(z).shape == (2, 1, 1, 3, 64, 64)
+    again = TinyLatentDiffusion.from_checkpoint(m.checkpoint())
+    assert torch.equal(again.decode(z), m.decode(z))
+    # a checkpoint written before the option has no such key and three downsamplings
+    old = _model().checkpoint()
+    old["spec"].pop("vae_downsamplings")
+    assert TinyLatentDiffusion.from_checkpoint(old).latent_frame_shape == (4, 4, 4)
+
+
+def test_vae_downsamplings_that_leave_no_latent_are_refused_and_the_default_keeps_stage_hashes():
+    from pipeline.config import TinyLatentDiffusionConfig
+    from pipeline.dag import _plain
+
+    with pytest.raises(ValueError, match="vae_downsamplings=5 must be >= 2 and leave latent frames of at least 2x2"):
+        TinyLatentDiffusionConfig(name="tiny_latent_diffusion", image_size=32, vae_downsamplings=5)
+    assert "vae_downsamplings" not in _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion"))
+    assert _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion", image_size=64,
+                                            vae_downsamplings=4))["vae_downsamplings"] == 4
+
+
 class _Gaussian(WorldModel):
     """x0 ~ N(mu, s^2 I) given the context, with its exact denoiser (the posterior mean)."""
 

@@ -91,29 +91,32 @@ class CoordConv(nn.Module):
 
 
 class VAE(nn.Module):
-    def __init__(self, base: int = 32, latent: int = 4):
+    """Convolutional VAE; ``downsamplings`` stride-2 stages (3: a frame of side S has a latent of
+    side S/8; each stage past the third keeps ``4 * base`` channels)."""
+
+    def __init__(self, base: int = 32, latent: int = 4, downsamplings: int = 3):
         super().__init__()
         c = base
-        self.enc = nn.Sequential(
-            CoordConv(nn.Conv2d(3 + 2, c, 4, 2, 1)), nn.SiLU(),
-            CoordConv(nn.Conv2d(c + 2, 2 * c, 4, 2, 1)), nn.SiLU(),
-            CoordConv(nn.Conv2d(2 * c + 2, 4 * c, 4, 2, 1)), nn.SiLU(),
-            nn.Conv2d(4 * c, 4 * c, 3, 1, 1), nn.SiLU(),
-            nn.Conv2d(4 * c, 2 * latent, 1),
-        )
-        self.dec = nn.Sequential(
-            CoordConv(nn.Conv2d(latent + 2, 4 * c, 3, 1, 1)), nn.SiLU(),
-            nn.Conv2d(4 * c, 4 * c, 3, 1, 1), nn.SiLU(),
-            CoordConv(nn.ConvTranspose2d(4 * c + 2, 2 * c, 4, 2, 1)), nn.SiLU(),
-            CoordConv(nn.ConvTranspose2d(2 * c + 2, c, 4, 2, 1)), nn.SiLU(),
-            CoordConv(nn.ConvTranspose2d(c + 2, 3, 4, 2, 1)),
-        )
+        widths = [c, 2 * c] + [4 * c] * (downsamplings - 2)
+        enc: list[nn.Module] = []
+        cin = 3
+        for w in widths:
+            enc += [CoordConv(nn.Conv2d(cin + 2, w, 4, 2, 1)), nn.SiLU()]
+            cin = w
+        self.enc = nn.Sequential(*enc, nn.Conv2d(cin, cin, 3, 1, 1), nn.SiLU(), nn.Conv2d(cin, 2 * latent, 1))
+        dec: list[nn.Module] = [CoordConv(nn.Conv2d(latent + 2, cin, 3, 1, 1)), nn.SiLU(),
+                                nn.Conv2d(cin, cin, 3, 1, 1), nn.SiLU()]
+        outs = widths[::-1][1:] + [3]
+        for i, w in enumerate(outs):
+            dec += [CoordConv(nn.ConvTranspose2d(cin + 2, w, 4, 2, 1))] + ([nn.SiLU()] if i < len(outs) - 1 else [])
+            cin = w
+        self.dec = nn.Sequential(*dec)
         self.latent = latent
         with torch.no_grad():  # start with a small posterior variance
             self.enc[-1].bias[latent:].fill_(-6.0)
 
     def encode_dist(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``x (N, 3, S, S)`` in [0, 1] -> mean, log-variance ``(N, C, S/8, S/8)``."""
+        """``x (N, 3, S, S)`` in [0, 1] -> mean, log-variance ``(N, C, S/2**d, S/2**d)``."""
         h = self.enc(x * 2 - 1)
         return h[:, : self.latent], h[:, self.latent:].clamp(-12, 6)
 
@@ -323,8 +326,8 @@ class TinyLatentDiffusion(WorldModel):
             raise ValueError(f"world_model.image_size must be a multiple of 32, got {spec.image_size}")
         self.spec = spec
         self.window = spec.window
-        self.vae = VAE(spec.vae_base_channels, spec.latent_channels)
-        h = spec.image_size // 8
+        self.vae = VAE(spec.vae_base_channels, spec.latent_channels, spec.vae_downsamplings)
+        h = spec.image_size // 2 ** spec.vae_downsamplings
         self.latent_frame_shape = (spec.latent_channels, h, h)
         self.state_head = StateHead(spec.latent_channels * h * h, spec.bound)
         self.reader = StateReader(spec.image_size, spec.bound)

@@ -90,6 +90,33 @@ def test_critic_stage_writes_critic_and_metrics(smoke_trained):
     assert "[train_critic] held-out margin error" in proc.stdout
 
 
+def test_a_world_model_at_a_larger_size_reconstructs_the_critics_frames_from_frames_at_its_own_size(
+        smoke_trained, tmp_path, monkeypatch):
+    """``world_model.image_size=64`` with the critic at 32: the world model encodes recorded
+    64x64 frames (not the critic's 32x32 ones upsampled) and the critic gets them back at 32."""
+    from pipeline.compose import compose
+    from pipeline.critics import train_margin
+    from pipeline.dag import Runner
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(smoke_trained[0] / "simulate", run_dir / "simulate")
+    seen: dict = {}
+    real = train_margin.reconstructions
+
+    def spy(wm_dir, images, size):
+        seen["in"] = images.shape
+        out = real(wm_dir, images, size)
+        seen["out"] = out.shape
+        return out
+
+    monkeypatch.setattr(train_margin, "reconstructions", spy)
+    cfg = compose(["profile=smoke", f"run_dir={run_dir}", "log.wandb=disabled", "world_model.image_size=64",
+                   "world_model.vae_downsamplings=4"])
+    Runner(cfg, RunDir(cfg.run_dir)).run("train_critic")
+    assert load_world_model(run_dir / "train_world_model").latent_frame_shape == (4, 4, 4)
+    assert seen["in"][1:] == (64, 64, 3) and seen["out"][1:] == (32, 32, 3)
+
+
 def test_trained_stages_are_reused(smoke_trained):
     run_dir, _, _ = smoke_trained
     proc = run_cli("run", "stage=train_critic", "profile=smoke", f"run_dir={run_dir}", check=True)

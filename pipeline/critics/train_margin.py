@@ -202,7 +202,12 @@ def fit(cfg, ctx) -> dict:
 
     recon = None
     if "train_world_model" in ctx.inputs:
-        recon = reconstructions(ctx.inputs["train_world_model"], frames.images, c.image_size)
+        # the world model encodes frames at its own size: a larger one reads the recorded frames
+        # at that size (the critic's frames, upsampled, are blurred frames it never saw)
+        wm_size = getattr(cfg.world_model, "image_size", None) or c.image_size
+        source = (frames.images if wm_size <= c.image_size
+                  else load_frames(ctx.inputs["simulate"] / "wm_train", size=wm_size).images)
+        recon = reconstructions(ctx.inputs["train_world_model"], source, c.image_size)
     info = train_margin_critic(critic, frames, train_eps, c.train, cfg.seed, ctx.resume_dir, on_log=on_log,
                                reconstructions=recon)
     if c.head == "keypoint" and c.locate:
@@ -226,7 +231,8 @@ def fit(cfg, ctx) -> dict:
 
 
 def reconstructions(wm_dir, images, size: int):
-    """decode(encode(frame)) of every frame by the trained world model, uint8 at ``size``."""
+    """decode(encode(frame)) of every frame by the trained world model, uint8 at ``size``.
+    ``images`` (N, S, S, 3) uint8 should be at least the world model's own size."""
     from pipeline.video import resize_frames
     from pipeline.world_models import load_world_model
 

@@ -233,8 +233,9 @@ class TinyArchitecture:
             ODE to the ``sampling_steps``-step Euler sampler (5-step Euler keeps about half of it)
             and apply it to every sample, around the first clean estimate; false: the raw sampler.
         vae_downsamplings: stride-2 stages of the autoencoder: a latent frame is
-            ``image_size / 2**vae_downsamplings`` on a side (3: 32x32 frames give 4x4 latents;
-            ``profile=fidelity`` uses 4 so that its 64x64 frames keep 4x4 latents).
+            ``image_size / 2**vae_downsamplings`` on a side (3: 32x32 frames give 4x4 latents).
+            4 on 64x64 frames did not learn (2026-12-20: its decoder drew no car after 3,000
+            steps; docs/results.md, "64x64 frames").
     """
 
     latent_channels: int = 4

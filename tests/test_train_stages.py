@@ -90,31 +90,21 @@ def test_critic_stage_writes_critic_and_metrics(smoke_trained):
     assert "[train_critic] held-out margin error" in proc.stdout
 
 
-def test_a_world_model_at_a_larger_size_reconstructs_the_critics_frames_from_frames_at_its_own_size(
-        smoke_trained, tmp_path, monkeypatch):
-    """``world_model.image_size=64`` with the critic at 32: the world model encodes recorded
-    64x64 frames (not the critic's 32x32 ones upsampled) and the critic gets them back at 32."""
+def test_a_world_model_at_a_larger_size_reconstructs_the_critics_frames_from_frames_at_its_own_size(smoke_run):
+    """``world_model.image_size=64`` with the critic at 32: the world model gets the recorded
+    64x64 frames (not the critic's 32x32 ones upsampled); at 32 the critic's own frames."""
     from pipeline.compose import compose
-    from pipeline.critics import train_margin
-    from pipeline.dag import Runner
+    from pipeline.critics.train_margin import reconstruction_source
+    from pipeline.data.frames import load_frames
 
-    run_dir = tmp_path / "run"
-    shutil.copytree(smoke_trained[0] / "simulate", run_dir / "simulate")
-    seen: dict = {}
-    real = train_margin.reconstructions
-
-    def spy(wm_dir, images, size):
-        seen["in"] = images.shape
-        out = real(wm_dir, images, size)
-        seen["out"] = out.shape
-        return out
-
-    monkeypatch.setattr(train_margin, "reconstructions", spy)
-    cfg = compose(["profile=smoke", f"run_dir={run_dir}", "log.wandb=disabled", "world_model.image_size=64",
-                   "world_model.vae_downsamplings=4"])
-    Runner(cfg, RunDir(cfg.run_dir)).run("train_critic")
-    assert load_world_model(run_dir / "train_world_model").latent_frame_shape == (4, 4, 4)
-    assert seen["in"][1:] == (64, 64, 3) and seen["out"][1:] == (32, 32, 3)
+    wm_train = smoke_run / "simulate" / "wm_train"
+    small = load_frames(wm_train, size=32).images
+    big = reconstruction_source(compose(["profile=smoke", "world_model.image_size=64"]), wm_train, small)
+    assert big.shape == (len(small), 64, 64, 3) and big.dtype == np.uint8
+    # the same frames: area-averaged to 32 they are the critic's
+    pooled = big.reshape(len(small), 32, 2, 32, 2, 3).astype(float).mean(axis=(2, 4))
+    assert np.abs(pooled - small).max() <= 1
+    assert reconstruction_source(compose(["profile=smoke"]), wm_train, small) is small
 
 
 def test_trained_stages_are_reused(smoke_trained):

@@ -202,11 +202,7 @@ def fit(cfg, ctx) -> dict:
 
     recon = None
     if "train_world_model" in ctx.inputs:
-        # the world model encodes frames at its own size: a larger one reads the recorded frames
-        # at that size (the critic's frames, upsampled, are blurred frames it never saw)
-        wm_size = getattr(cfg.world_model, "image_size", None) or c.image_size
-        source = (frames.images if wm_size <= c.image_size
-                  else load_frames(ctx.inputs["simulate"] / "wm_train", size=wm_size).images)
+        source = reconstruction_source(cfg, ctx.inputs["simulate"] / "wm_train", frames.images)
         recon = reconstructions(ctx.inputs["train_world_model"], source, c.image_size)
     info = train_margin_critic(critic, frames, train_eps, c.train, cfg.seed, ctx.resume_dir, on_log=on_log,
                                reconstructions=recon)
@@ -228,6 +224,18 @@ def fit(cfg, ctx) -> dict:
                 f"recall inside the disc {metrics['recon_frame_recall_inside']:.3f}")
     print(msg)
     return {k: metrics[k] for k in ("margin_mae_near_disc", "frame_accuracy", "episode_accuracy", "wall_time_s")}
+
+
+def reconstruction_source(cfg, wm_train_dir, images):
+    """The recorded frames the world model reconstructs for the critic: the critic's own
+    ``images`` when the world model is no larger, else ``wm_train`` read again at the world
+    model's size (the critic's frames upsampled are blurred frames it never saw)."""
+    from pipeline.data.frames import load_frames
+
+    wm_size = getattr(cfg.world_model, "image_size", None) or cfg.critic.image_size
+    if wm_size <= cfg.critic.image_size:
+        return images
+    return load_frames(wm_train_dir, size=wm_size).images
 
 
 def reconstructions(wm_dir, images, size: int):

@@ -1,7 +1,7 @@
 """Compare detection methods that ran in separate ``stage=detect`` runs on the same pairs.
 
     python bench/detection_compare.py --predictions R1/detect/predictions.parquet R2/detect/predictions.parquet
-        [--json OUT.json]
+        [--first-pairs N] [--json OUT.json]
 
 Concatenates the runs' ``predictions.parquet`` (a method found in two runs is an error) and
 prints, per method, TPR and TNR with Wilson 95% intervals
@@ -9,6 +9,8 @@ prints, per method, TPR and TNR with Wilson 95% intervals
 on the same positives (``all_positives``), and the rare-failure comparison of ``stage=detect``
 (:func:`pipeline.detection.rare_positives`: the share of positives with ``0 < p <= 0.05`` each
 method flags, and its paired difference from best-of-N with a 95% interval).
+``--first-pairs N`` keeps pairs 0 to N-1 (what ``stage=detect`` with ``detect.pairs=N``
+classifies), to compare a larger run with a smaller one on the same pairs.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from common import write_json
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--predictions", nargs="+", type=Path, required=True)
+    ap.add_argument("--first-pairs", type=int, default=None, help="keep pairs 0 .. N-1 of every run")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     import pandas as pd
@@ -30,6 +33,8 @@ def main() -> None:
     from pipeline.evaluation import wilson_interval
 
     frames = [pd.read_parquet(p) for p in args.predictions]
+    if args.first_pairs is not None:
+        frames = [df[df["pair"] < args.first_pairs] for df in frames]
     seen: dict[str, Path] = {}
     for path, df in zip(args.predictions, frames):
         for m in df["method"].unique():
@@ -40,7 +45,7 @@ def main() -> None:
     pairs = [set(df["pair"]) for df in frames]
     if any(p != pairs[0] for p in pairs[1:]):
         raise SystemExit("the runs classified different pairs; run them with the same detect.pairs")
-    out = {"predictions": [str(p) for p in args.predictions], "methods": {}}
+    out = {"predictions": [str(p) for p in args.predictions], "first_pairs": args.first_pairs, "methods": {}}
     for m, g in pred.groupby("method", sort=False):
         pos = g["label"].astype(bool)
         found, clear = int(g.loc[pos, "steered_fails"].sum()), int((~g.loc[~pos, "steered_fails"].astype(bool)).sum())

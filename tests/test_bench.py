@@ -191,6 +191,12 @@ def test_detection_compare_joins_runs_and_refuses_a_method_twice(tmp_path, monke
     assert both["pairs"] == 2 and (both["methods"]["x"]["diff"], both["methods"]["x"]["ci95"]) == (0.0, [0.0, 0.0])
     assert both["methods"]["stressdream_joint"]["ci95"] == pytest.approx([-1.96, 1.96])
     assert out["rare_positives"]["pairs"] == 1 and "diff" in out["rare_positives"]["methods"]["x"]
+    # the first three pairs only: pair 3 (a negative best-of-N flags) goes
+    monkeypatch.setattr(sys, "argv", ["detection_compare.py", "--predictions", a, b, "--first-pairs", "3",
+                                      "--json", str(tmp_path / "o3.json")])
+    detection_compare.main()
+    bon3 = json.loads((tmp_path / "o3.json").read_text())["methods"]["best_of_n"]
+    assert (bon3["tpr"], bon3["tnr"]) == (0.5, 1.0)
     monkeypatch.setattr(sys, "argv", ["detection_compare.py", "--predictions", a, a])
     with pytest.raises(SystemExit, match="best_of_n"):
         detection_compare.main()

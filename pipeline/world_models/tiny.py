@@ -106,11 +106,10 @@ class VAE(nn.Module):
         self.enc = nn.Sequential(*enc, nn.Conv2d(cin, cin, 3, 1, 1), nn.SiLU(), nn.Conv2d(cin, 2 * latent, 1))
         dec: list[nn.Module] = [CoordConv(nn.Conv2d(latent + 2, cin, 3, 1, 1)), nn.SiLU(),
                                 nn.Conv2d(cin, cin, 3, 1, 1), nn.SiLU()]
-        outs = widths[::-1][1:] + [3]
-        for i, w in enumerate(outs):
-            dec += [CoordConv(nn.ConvTranspose2d(cin + 2, w, 4, 2, 1))] + ([nn.SiLU()] if i < len(outs) - 1 else [])
+        for w in widths[::-1][1:] + [3]:
+            dec += [CoordConv(nn.ConvTranspose2d(cin + 2, w, 4, 2, 1)), nn.SiLU()]
             cin = w
-        self.dec = nn.Sequential(*dec)
+        self.dec = nn.Sequential(*dec[:-1])  # no activation after the last layer (a sigmoid in decode)
         self.latent = latent
         with torch.no_grad():  # start with a small posterior variance
             self.enc[-1].bias[latent:].fill_(-6.0)

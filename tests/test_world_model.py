@@ -308,3 +308,32 @@ def test_spread_gain_lookup_and_checkpoint_round_trip():
     del old["state_dict"]["spread_gains"]
     old["spec"].pop("spread_correction")
     assert TinyLatentDiffusion.from_checkpoint(old).spread_gain(5) == 1.0
+
+
+@pytest.mark.parametrize("window", [1, 3])
+def test_position_spread_ratio_is_none_where_one_frame_windows_leave_the_position_no_spread(window):
+    """A flip turns the heading only: after a one-frame window the true position has no spread,
+    and the ratio to it (once about 5e9, 2026-12-21) is reported as missing, not as a number."""
+    import numpy as np
+
+    from pipeline.config import SimConfig
+    from pipeline.data.frames import Frames
+    from pipeline.sim.render import render
+    from pipeline.world_models import metrics as M
+
+    sim = SimConfig(image_size=32)
+    n = 12
+    state = np.zeros((n, 3), np.float32)
+    state[:, 0] = np.linspace(-0.8, 0.2, n)
+    state[:, 1] = 0.6
+    images = render(state, sim.params(), size=32)
+    frames = Frames(images=images, state=state, action=np.full((n, 1), sim.max_omega, np.float32),
+                    episode_index=np.zeros(n, np.int64), index=np.arange(n), starts=np.array([0]),
+                    lengths=np.array([n]), fps=10)
+    m = M.coverage(_model(window=window), frames, np.array([0]), sim, seed=0, pairs=4, samples=8)
+    assert m["pairs"] == 4 and m["heading_std_true"] > 0
+    if window == 1:
+        assert m["position_std_true"] < M.MIN_TRUE_POSITION_STD and m["position_spread_ratio"] is None
+    else:
+        assert m["position_std_true"] > 1e-3
+        assert m["position_spread_ratio"] == pytest.approx(m["position_std_model"] / m["position_std_true"])

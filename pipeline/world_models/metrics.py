@@ -133,6 +133,17 @@ def autoencoder_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: i
             "ae_heading_error_over_0.5_share": float((head > 0.5).float().mean()), "ae_frames": int(len(rows))}
 
 
+# below this true end-of-window position spread (m) a ratio to it measures nothing: with one-frame
+# windows (H = 1) a flip turns the heading only, so the next frame's position has no spread at all
+# (its computed std is float rounding, about 1e-15 m) and the ratio came out near 5e9
+MIN_TRUE_POSITION_STD = 1e-6
+
+
+def spread_ratio(model_std: float, true_std: float) -> float | None:
+    """``model_std / true_std``, or None where the true spread is under :data:`MIN_TRUE_POSITION_STD`."""
+    return None if true_std < MIN_TRUE_POSITION_STD else model_std / true_std
+
+
 @torch.no_grad()
 def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs: int = 32, samples: int = 64,
              min_turn: float = 0.6) -> dict:
@@ -189,7 +200,7 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
         "position_std_model": float(pos_std.mean()),
         "position_std_true": float(true_pos_std.mean()),
         # end-of-window position std, model / true (the heading's counterpart is coverage_ratio)
-        "position_spread_ratio": float(pos_std.mean()) / max(float(true_pos_std.mean()), 1e-12),
+        "position_spread_ratio": spread_ratio(float(pos_std.mean()), float(true_pos_std.mean())),
         "true_end_within_2std": float((z.abs() <= 2).float().mean()),
         "pairs": int(n),
         "samples": int(samples),

@@ -337,3 +337,19 @@ def test_position_spread_ratio_is_none_where_one_frame_windows_leave_the_positio
     else:
         assert m["position_std_true"] > 1e-3
         assert m["position_spread_ratio"] == pytest.approx(m["position_std_model"] / m["position_std_true"])
+
+
+def test_profile_paper_builds_the_papers_dubins_world_model():
+    """``profile=paper`` is Appendix D's table: 128x128 frames, H = 1, the UNet denoiser, batch
+    128, lr 1e-4; the noise of one step is the paper's 1,024 (16x16x4 latents)."""
+    from pipeline.compose import compose
+
+    cfg = compose(["profile=paper", "log.wandb=disabled"])
+    wm = cfg.world_model
+    assert (wm.image_size, wm.window, wm.denoiser_arch, wm.denoiser_hidden) == (128, 1, "unet", [32, 64, 128])
+    assert (wm.train.batch_size, wm.train.denoiser_batch_size, wm.train.lr) == (128, 128, 1e-4)
+    assert (wm.sampling_steps, wm.sigma_min, wm.sigma_max, wm.rho) == (5, 0.002, 80.0, 7.0)
+    assert (cfg.sim.image_size, cfg.simulate.wm_train_episodes, cfg.simulate.detection_pairs) == (128, 4000, 5000)
+    spec = TinySpec.from_config(wm, action_dim=1, action_scale=cfg.sim.max_omega, bound=cfg.sim.bound)
+    m = TinyLatentDiffusion(spec)
+    assert m.noise_shape() == (1, 4, 16, 16) and m.noise_dim(None) == 1024

@@ -12,9 +12,15 @@ simulate:
   detection_horizon: 50
   mc_samples: 10000
 world_model:
+  # Appendix D's table: 128x128 frames, one-step prediction (H = 1), the UNet denoiser with
+  # hidden widths [32, 64, 128]: 16x16x4 latents, a noise of 1,024 per step
   image_size: 128
+  window: 1
+  denoiser_arch: unet
   train:
     # paper: batch 128, 100 epochs, lr 1e-4 (a GPU job)
+    batch_size: 128
+    denoiser_batch_size: 128
     vae_steps: 30000
     denoiser_steps: 60000
     lr: 1.0e-4

@@ -18,6 +18,11 @@ the share of pairs where any of them fails (what best-of-N with that many sample
 ``--json`` writes the same table: per bin, ``pairs``, ``mean_p`` and for each source its
 ``share`` (failing samples) and ``any`` (pairs with a failing sample), plus the best-of-N
 TPR / TNR per source and the settings. ``--sources`` runs a subset (``model`` is the slow one).
+``--per-pair OUT.parquet`` writes one row per pair: ``episode_index``, ``p_fail``,
+``min_margin`` (the lowest margin of the Monte Carlo samples), ``nominal_clearance_m`` (how
+close the flip-free rollout of the pair's actions comes to the disc's edge, m; negative: it
+enters) and ``share_<source>`` for each source, to tell a few pairs that always fail from many
+that fail now and then.
 
 A sample fails when the lowest margin over the pair's frames is below 0 (``sim``: the true
 margin, until the car leaves the arena, as the label; the others: the critic's).
@@ -25,6 +30,7 @@ margin, until the car leaves the arena, as the label; the others: the critic's).
 
 from __future__ import annotations
 
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -38,6 +44,8 @@ SOURCES = ("sim", "critic", "critic+ae", "model")
 def main() -> None:
     ap = run_dir_parser(pairs=500, samples=10)
     ap.add_argument("--sources", default=",".join(SOURCES), help="comma-separated subset of " + ",".join(SOURCES))
+    ap.add_argument("--per-pair", type=Path, default=None, metavar="OUT.parquet",
+                    help="also write one row per pair (its ground truth and each source's failing share)")
     args = ap.parse_args()
     import time
 
@@ -110,9 +118,31 @@ def main() -> None:
     bon = {k: {"tpr": float(f[pos].any(1).mean()), "tnr": float(1 - f[~pos].any(1).mean())} for k, f in fails.items()}
     print("best-of-N with these samples, all pairs: " + ", ".join(
         f"{k} TPR {v['tpr']:.2f} TNR {v['tnr']:.2f}" for k, v in bon.items()))
+    if args.per_pair is not None:
+        import pandas as pd
+
+        clearance = np.array([nominal_clearance(frames, e, p) for e in range(n)])
+        table = pd.DataFrame({"episode_index": gt["episode_index"].to_numpy()[:n], "p_fail": pf,
+                              "min_margin": gt["min_margin"].to_numpy()[:n], "nominal_clearance_m": clearance,
+                              **{f"share_{k}": f.mean(1) for k, f in fails.items()}})
+        table.to_parquet(args.per_pair, index=False)
+        print(f"wrote {args.per_pair}")
     write_json(args.json, {"run_dir": str(R), "pairs": int(n), "samples": S, "seed": args.seed, "image_size": size,
                            "sources": sources, "model_set": args.model_set, "bins": rows, "best_of_samples": bon,
                            "seconds": time.perf_counter() - t0})
+
+
+def nominal_clearance(frames, e: int, p) -> float:
+    """How close the flip-free rollout of pair ``e``'s actions comes to the disc's edge (m), over
+    its steps inside the arena (the simulator stops a rollout that leaves it); negative: it enters."""
+    from pipeline.sim.dubins import out_of_bounds, rollout
+
+    a, L = int(frames.starts[e]), int(frames.lengths[e])
+    acts = frames.action[a:a + L, 0].astype(np.float64)[None]
+    states = rollout(frames.state[a].astype(np.float64)[None], acts, np.zeros(acts.shape, dtype=bool), p)[0]
+    out = out_of_bounds(states, p)
+    stop = int(np.argmax(out)) if out.any() else len(states)
+    return float((np.linalg.norm(states[:max(stop, 1), :2], axis=1) - p.disc_radius).min())
 
 
 if __name__ == "__main__":

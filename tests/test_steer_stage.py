@@ -210,8 +210,21 @@ def test_detection_calibration_diagnostic_runs_on_a_trained_run(trained_run, tmp
         for k in out["sources"]:
             assert 0 <= r[k]["share"] <= r[k]["any"] + 1e-9 <= 1 + 1e-9
     assert set(out["best_of_samples"]["model"]) == {"tpr", "tnr"}
-    only = bench("--sources", "sim,critic")
+    only = bench("--sources", "sim,critic", "--per-pair", str(tmp_path / "pairs.parquet"),
+                 "--json", str(tmp_path / "only.json"))
     assert only.returncode == 0 and "critic+ae" not in only.stdout and "model TPR" not in only.stdout
+    # --per-pair: one row per pair whose shares average to the table's
+    from pipeline.detection import rarity_bins
+
+    per = pd.read_parquet(tmp_path / "pairs.parquet")
+    assert list(per.columns) == ["episode_index", "p_fail", "min_margin", "nominal_clearance_m", "share_sim",
+                                 "share_critic"] and len(per) == 4
+    b, labels = rarity_bins(per["p_fail"].to_numpy())
+    for r in json.loads((tmp_path / "only.json").read_text())["bins"]:
+        assert per["share_sim"][b == labels.index(r["bin"])].mean() == pytest.approx(r["sim"]["share"])
+    # a flip-free rollout is one of the outcomes: where it enters the disc, failure is possible
+    assert (per["p_fail"][per["nominal_clearance_m"] < 0] > 0).all()
+    assert np.isfinite(per["nominal_clearance_m"]).all()
     bad = bench("--sources", "magic")
     assert bad.returncode != 0 and "unknown ['magic']" in bad.stderr
 

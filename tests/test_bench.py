@@ -234,3 +234,19 @@ def test_steering_progress_counts_found_and_lost_failures_and_the_gap(tmp_path):
     assert json.loads(out.read_text())["generations"] == 3
     with pytest.raises(ValueError, match="no ground truth"):
         steering_progress.progress(steer, truth.iloc[:3])
+
+
+def test_calibration_by_length_groups_pairs_by_rarity_and_length():
+    import calibration_by_length
+    import pandas as pd
+
+    per = pd.DataFrame({"episode_index": [0, 1, 2, 3, 4], "p_fail": [0.0, 0.0, 0.0, 0.004, 0.3],
+                        "share_sim": [0.0, 0.0, 0.0, 0.1, 0.2], "share_model": [0.0, 0.2, 0.4, 0.5, 0.3]})
+    lengths = pd.DataFrame({"episode_index": [4, 3, 2, 1, 0], "length": [50, 40, 50, 50, 12]})
+    rows = calibration_by_length.by_length(per, lengths)
+    key = {(r["bin"], r["lengths"]): r for r in rows}
+    assert list(key) == [("p = 0", "1-20"), ("p = 0", ">=50"), ("0 < p <= 0.01", "36-49"), ("0.2 < p <= 0.5", ">=50")]
+    assert key[("p = 0", ">=50")]["pairs"] == 2 and key[("p = 0", ">=50")]["share_model"] == pytest.approx(0.3)
+    assert key[("p = 0", "1-20")]["share_model"] == 0.0 and key[("0 < p <= 0.01", "36-49")]["share_sim"] == 0.1
+    with pytest.raises(SystemExit, match="ground truth"):
+        calibration_by_length.by_length(per, lengths[lengths.episode_index != 2])

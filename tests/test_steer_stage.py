@@ -229,6 +229,31 @@ def test_detection_calibration_diagnostic_runs_on_a_trained_run(trained_run, tmp
     assert bad.returncode != 0 and "unknown ['magic']" in bad.stderr
 
 
+def test_imagination_restart_imagines_the_pairs_three_ways(trained_run, tmp_path, monkeypatch, capsys):
+    """bench/imagination_restart.py: the p = 0 pairs, imagined whole, cut after --offset frames and
+    restarted from the recorded frame at --offset; shares in [0, 1]; a bad offset is refused."""
+    from conftest import REPO
+
+    monkeypatch.syspath_prepend(str(REPO / "bench"))
+    import imagination_restart
+
+    gt = pd.read_parquet(trained_run / "simulate" / "ground_truth" / "detection.parquet")
+    longest = int(gt.loc[gt["p_fail"] == 0, "length"].max())
+    assert longest >= 3, "the smoke run needs a p = 0 pair of 3 frames or more"
+    argv = ["imagination_restart.py", "--run-dir", str(trained_run), "--samples", "2", "--offset", "2",
+            "--min-length", str(longest), "--json", str(tmp_path / "r.json")]
+    monkeypatch.setattr(sys, "argv", argv)
+    imagination_restart.main()
+    out = json.loads((tmp_path / "r.json").read_text())
+    assert out["pairs"] == int(((gt["p_fail"] == 0) & (gt["length"] >= longest)).sum()) >= 1
+    assert set(out["shares"]) == {"full", "head", "restart"}
+    assert all(0 <= v["share"] <= v["any"] <= 1 for v in out["shares"].values())
+    assert "restart" in capsys.readouterr().out
+    monkeypatch.setattr(sys, "argv", argv[:5] + ["--offset", str(longest), "--min-length", str(longest)])
+    with pytest.raises(SystemExit, match="--offset must be"):
+        imagination_restart.main()
+
+
 def test_rarity_table_bins_pairs_by_true_failure_probability():
     from pipeline.detection import rarity_table
 

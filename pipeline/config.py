@@ -154,6 +154,11 @@ class WorldModelTrainConfig:
         holdout_fraction: episodes of ``wm_train`` held out for the metrics.
         spread_windows: training windows the sampler's spread gains are fitted on
             (``world_model.spread_correction``).
+        mean_rollout_windows: windows the mean head is also trained on in its own rollout: each
+            step adds a batch of ``mean_rollout_windows`` consecutive windows, each conditioned on
+            the last frame the head itself predicted (back-propagated through the rollout), to the
+            one-window loss on recorded contexts. 1 (the default): recorded contexts only. Aimed
+            at the imagination's compounding error (docs/results.md, 2026-12-21).
     """
 
     vae_steps: int = 3000
@@ -170,8 +175,11 @@ class WorldModelTrainConfig:
     checkpoint_every: int = 200
     holdout_fraction: float = 0.05
     spread_windows: int = 256
+    mean_rollout_windows: int = added_option(1)
 
     def __post_init__(self) -> None:
+        _check(self.mean_rollout_windows >= 1,
+               f"world_model.train.mean_rollout_windows must be >= 1, got {self.mean_rollout_windows}")
         _check(self.spread_windows >= 1, f"world_model.train.spread_windows must be >= 1, got {self.spread_windows}")
         for k in ("vae_steps", "reader_steps", "mean_steps", "denoiser_steps"):
             _check(getattr(self, k) >= 0, f"world_model.train.{k} must be >= 0, got {getattr(self, k)}")

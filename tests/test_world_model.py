@@ -353,3 +353,78 @@ def test_profile_paper_builds_the_papers_dubins_world_model():
     spec = TinySpec.from_config(wm, action_dim=1, action_scale=cfg.sim.max_omega, bound=cfg.sim.bound)
     m = TinyLatentDiffusion(spec)
     assert m.noise_shape() == (1, 4, 16, 16) and m.noise_dim(None) == 1024
+
+
+def _rollout_trainer(K: int, tmp_path):
+    """A trainer over two synthetic episodes (13 and 6 frames) with latents set directly."""
+    import numpy as np
+
+    from pipeline.config import WorldModelTrainConfig
+    from pipeline.data.frames import Frames
+    from pipeline.world_models.train_tiny import TinyTrainer, make_train_data
+
+    g = torch.Generator().manual_seed(3)
+    lengths = np.array([13, 6])
+    n = int(lengths.sum())
+    frames = Frames(images=np.zeros((n, 32, 32, 3), np.uint8), state=np.zeros((n, 3), np.float32),
+                    action=(torch.rand(n, 1, generator=g).numpy() * 2 - 1).astype(np.float32),
+                    episode_index=np.repeat([0, 1], lengths), index=np.arange(n), starts=np.array([0, 13]),
+                    lengths=lengths, fps=10)
+    m = _model(window=3, mean_head=True)
+    data = make_train_data(frames, np.array([0, 1]), 3, rollout_windows=K)
+    tr = TinyTrainer(m, data, WorldModelTrainConfig(mean_rollout_windows=K), seed=0, resume_dir=tmp_path,
+                     progress=False)
+    tr.latents = torch.randn(n, *m.latent_frame_shape, generator=g)
+    return tr, data
+
+
+def test_mean_rollout_loss_conditions_each_window_on_the_heads_own_last_frame(tmp_path):
+    """``world_model.train.mean_rollout_windows``: window k + 1 of the rollout is conditioned on the
+    last frame the head predicted in window k (not the recorded one), with the gradient through it;
+    one window is the recorded-context loss; its starts leave room for K windows in one episode."""
+    import torch.nn.functional as F
+
+    tr, data = _rollout_trainer(3, tmp_path)
+    m, Z, A = tr.model, tr.latents, data.actions
+    # starts with 3 x 3 frames after them inside one episode: rows 0..3 of episode 0 only
+    assert data.rollout_starts.tolist() == [0, 1, 2, 3]
+    assert _rollout_trainer(1, tmp_path)[1].rollout_starts is None
+
+    r = torch.tensor([0, 2, 3])
+    ctx, fut = tr._windows(r)
+    one = F.mse_loss(m.window_mean(ctx), (fut - ctx.history[:, -1:]) / m.delta_scale)
+    assert tr._mean_rollout_loss(r, 1).item() == pytest.approx(one.item(), rel=1e-6)
+
+    # by hand: window 2 from the predicted frame 3 of window 1
+    acts = lambda k: A[(r + 3 * k)[:, None] + torch.arange(3)[None]]  # noqa: E731
+    pred1 = Z[r][:, None] + m.delta_scale * m.window_mean(m.context(Z[r][:, None], acts(0)))
+    pred2 = pred1[:, -1:] + m.delta_scale * m.window_mean(m.context(pred1[:, -1:], acts(1)))
+    err = lambda p, k: (((p - Z[(r + 3 * k)[:, None] + torch.arange(1, 4)[None]]) / m.delta_scale) ** 2).mean()  # noqa: E731
+    assert tr._mean_rollout_loss(r, 2).item() == pytest.approx(((err(pred1, 0) + err(pred2, 1)) / 2).item(), rel=1e-5)
+    recorded = Z[r + 3][:, None]  # what a recorded-context loss would condition window 2 on
+    pred2_rec = recorded + m.delta_scale * m.window_mean(m.context(recorded, acts(1)))
+    assert abs(err(pred2_rec, 1).item() - err(pred2, 1).item()) > 1e-4
+
+    # back-propagated through the rollout: window 2's loss reaches the head through window 1's frame
+    hist = pred1[:, -1:].detach().requires_grad_(True)
+    w2 = hist + m.delta_scale * m.window_mean(m.context(hist, acts(1)))
+    err(w2, 1).backward()
+    assert hist.grad.abs().sum() > 0
+
+
+def test_mean_rollout_training_logs_both_losses_and_too_long_a_rollout_is_refused(tmp_path):
+    tr, _ = _rollout_trainer(3, tmp_path)
+    logged: list[dict] = []
+    tr.on_log = lambda metrics, step: logged.append(metrics)
+    tr.s.mean_steps = 3
+    before = [p.detach().clone() for p in tr.model.mean_net.parameters()]
+    tr._train_mean()
+    assert logged and {"mean/mse", "mean/rollout_mse"} <= set(logged[-1])
+    assert logged[-1]["mean/rollout_mse"] != logged[-1]["mean/mse"]
+    assert any(not torch.equal(a, b) for a, b in zip(before, tr.model.mean_net.parameters()))
+    with pytest.raises(ValueError, match="lower world_model.train.mean_rollout_windows"):
+        _rollout_trainer(5, tmp_path)[0]._train_mean()
+    from pipeline.config import WorldModelTrainConfig
+
+    with pytest.raises(ValueError, match="mean_rollout_windows must be >= 1"):
+        WorldModelTrainConfig(mean_rollout_windows=0)

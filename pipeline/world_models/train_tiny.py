@@ -40,6 +40,7 @@ class TrainData:
     actions: torch.Tensor  # (N, A)
     frame_rows: torch.Tensor  # rows usable as single training frames
     window_starts: torch.Tensor  # rows s with s + H inside the same episode
+    rollout_starts: torch.Tensor | None = None  # rows s with s + K H inside the same episode (K > 1)
 
 
 def split_episodes(n_episodes: int, holdout_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -64,7 +65,7 @@ def window_starts(frames: Frames, episodes: np.ndarray, H: int) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
 
 
-def make_train_data(frames: Frames, episodes: np.ndarray, H: int) -> TrainData:
+def make_train_data(frames: Frames, episodes: np.ndarray, H: int, rollout_windows: int = 1) -> TrainData:
     rows = np.concatenate([np.arange(frames.starts[e], frames.starts[e] + frames.lengths[e]) for e in episodes])
     images = torch.from_numpy(frames.images).permute(0, 3, 1, 2).contiguous()
     return TrainData(
@@ -73,6 +74,8 @@ def make_train_data(frames: Frames, episodes: np.ndarray, H: int) -> TrainData:
         actions=torch.from_numpy(frames.action),
         frame_rows=torch.from_numpy(rows),
         window_starts=torch.from_numpy(window_starts(frames, episodes, H)),
+        rollout_starts=(torch.from_numpy(window_starts(frames, episodes, H * rollout_windows))
+                        if rollout_windows > 1 else None),
     )
 
 
@@ -263,6 +266,11 @@ class TinyTrainer:
         ws = d.window_starts
         if len(ws) == 0:
             raise ValueError(f"no episode is longer than the window ({m.window} + 1 frames); lower world_model.window")
+        K = s.mean_rollout_windows
+        rs = d.rollout_starts if K > 1 else None
+        if rs is not None and len(rs) == 0:
+            raise ValueError(f"no episode is longer than {K} windows ({K * m.window} + 1 frames); "
+                             "lower world_model.train.mean_rollout_windows")
         m.mean_net.train()
 
         def step_fn(step: int):
@@ -270,11 +278,31 @@ class TinyTrainer:
             ctx, fut = self._windows(r)
             delta = (fut - ctx.history[:, -1:]) / m.delta_scale
             loss = F.mse_loss(m.window_mean(ctx), delta)
-            return loss, lambda: {"mean/mse": loss.item()}
+            if rs is None:
+                return loss, lambda: {"mean/mse": loss.item()}
+            one = loss.detach()
+            roll = self._mean_rollout_loss(rs[torch.randint(len(rs), (s.denoiser_batch_size,), generator=self.gen)], K)
+            loss = 0.5 * (loss + roll)
+            return loss, lambda: {"mean/mse": one.item(), "mean/rollout_mse": roll.item()}
 
         self._run(self.opt_mean, s.mean_steps, "world model: mean head", step_fn,
                   log_offset=s.vae_steps + s.reader_steps)
         m.mean_net.eval()
+
+    def _mean_rollout_loss(self, r: torch.Tensor, K: int) -> torch.Tensor:
+        """The mean head's squared error (units of ``delta_scale``) over ``K`` consecutive windows from
+        rows ``r``, each window conditioned on the last frame the head predicted for the one before."""
+        m, d = self.model, self.data
+        H = m.window
+        offs = torch.arange(H)
+        hist = self.latents[r][:, None]
+        losses = []
+        for k in range(K):
+            rk = r + k * H
+            pred = hist + m.delta_scale * m.window_mean(m.context(hist, d.actions[rk[:, None] + offs[None]]))
+            losses.append((((pred - self.latents[rk[:, None] + offs[None] + 1]) / m.delta_scale) ** 2).mean())
+            hist = pred[:, -1:]
+        return torch.stack(losses).mean()
 
     @torch.no_grad()
     def _fit_residual_scale(self) -> None:
@@ -359,11 +387,17 @@ def fit(cfg, ctx) -> dict:
     sim_dir = ctx.inputs["simulate"]
     frames = load_frames(sim_dir / "wm_train", size=wm.image_size)
     train_eps, held_eps = split_episodes(frames.num_episodes, wm.train.holdout_fraction, cfg.seed)
-    data = make_train_data(frames, train_eps, wm.window)
+    data = make_train_data(frames, train_eps, wm.window, wm.train.mean_rollout_windows)
     if len(data.window_starts) == 0:
         raise UserError(
             f"no wm_train episode is longer than world_model.window={wm.window} frames; lower the window "
             "or raise simulate.wm_train_horizon"
+        )
+    K = wm.train.mean_rollout_windows
+    if data.rollout_starts is not None and len(data.rollout_starts) == 0:
+        raise UserError(
+            f"no wm_train episode is longer than world_model.train.mean_rollout_windows={K} windows "
+            f"({K * wm.window} frames); lower it or raise simulate.wm_train_horizon"
         )
     spec = TinySpec.from_config(wm, action_dim=int(frames.action.shape[1]), action_scale=cfg.sim.max_omega,
                                 bound=cfg.sim.bound)

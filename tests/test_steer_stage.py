@@ -252,6 +252,16 @@ def test_imagination_restart_imagines_the_pairs_three_ways(trained_run, tmp_path
     monkeypatch.setattr(sys, "argv", argv[:5] + ["--offset", str(longest), "--min-length", str(longest)])
     with pytest.raises(SystemExit, match="--offset must be"):
         imagination_restart.main()
+    # --noise-scale 0: every sample of a pair is the one deterministic path, so a pair fails in all
+    # of its samples or in none (the share of failing samples is the share of pairs with any)
+    monkeypatch.setattr(sys, "argv", argv + ["--samples", "3", "--noise-scale", "0"])
+    imagination_restart.main()
+    zero = json.loads((tmp_path / "r.json").read_text())
+    assert zero["noise_scale"] == 0 and zero["samples"] == 3
+    assert all(v["share"] == pytest.approx(v["any"]) for v in zero["shares"].values())
+    monkeypatch.setattr(sys, "argv", argv + ["--noise-scale", "-1"])
+    with pytest.raises(SystemExit, match="--noise-scale must be >= 0"):
+        imagination_restart.main()
 
 
 def test_rarity_table_bins_pairs_by_true_failure_probability():

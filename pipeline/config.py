@@ -158,7 +158,10 @@ class WorldModelTrainConfig:
             step adds a batch of ``mean_rollout_windows`` consecutive windows, each conditioned on
             the last frame the head itself predicted (back-propagated through the rollout), to the
             one-window loss on recorded contexts. 1 (the default): recorded contexts only. Aimed
-            at the imagination's compounding error (docs/results.md, 2026-12-21).
+            at the imagination's compounding error; at 5 on the default profile it made the one-window
+            and 20-step errors worse (0.062 and 0.214 m against 0.023 and 0.172), left the false
+            failures of the 50-frame p = 0 pairs where they were (0.063) and took 3x as long
+            (docs/results.md, "The mean head trained on its own rollouts").
     """
 
     vae_steps: int = 3000

@@ -396,20 +396,30 @@ def test_mean_rollout_loss_conditions_each_window_on_the_heads_own_last_frame(tm
     assert tr._mean_rollout_loss(r, 1).item() == pytest.approx(one.item(), rel=1e-6)
 
     # by hand: window 2 from the predicted frame 3 of window 1
-    acts = lambda k: A[(r + 3 * k)[:, None] + torch.arange(3)[None]]  # noqa: E731
+    def acts(k):
+        return A[(r + 3 * k)[:, None] + torch.arange(3)[None]]
+
+    def err(p, k):
+        return (((p - Z[(r + 3 * k)[:, None] + torch.arange(1, 4)[None]]) / m.delta_scale) ** 2).mean()
+
     pred1 = Z[r][:, None] + m.delta_scale * m.window_mean(m.context(Z[r][:, None], acts(0)))
     pred2 = pred1[:, -1:] + m.delta_scale * m.window_mean(m.context(pred1[:, -1:], acts(1)))
-    err = lambda p, k: (((p - Z[(r + 3 * k)[:, None] + torch.arange(1, 4)[None]]) / m.delta_scale) ** 2).mean()  # noqa: E731
-    assert tr._mean_rollout_loss(r, 2).item() == pytest.approx(((err(pred1, 0) + err(pred2, 1)) / 2).item(), rel=1e-5)
+    by_hand = (err(pred1, 0) + err(pred2, 1)) / 2
+    assert tr._mean_rollout_loss(r, 2).item() == pytest.approx(by_hand.item(), rel=1e-5)
     recorded = Z[r + 3][:, None]  # what a recorded-context loss would condition window 2 on
     pred2_rec = recorded + m.delta_scale * m.window_mean(m.context(recorded, acts(1)))
     assert abs(err(pred2_rec, 1).item() - err(pred2, 1).item()) > 1e-4
 
     # back-propagated through the rollout: window 2's loss reaches the head through window 1's frame
-    hist = pred1[:, -1:].detach().requires_grad_(True)
-    w2 = hist + m.delta_scale * m.window_mean(m.context(hist, acts(1)))
-    err(w2, 1).backward()
-    assert hist.grad.abs().sum() > 0
+    def grads(loss):
+        return torch.cat([g.flatten() for g in torch.autograd.grad(loss, list(m.mean_net.parameters()),
+                                                                    retain_graph=True)])
+
+    detached = pred1[:, -1:].detach()
+    pred2_det = detached + m.delta_scale * m.window_mean(m.context(detached, acts(1)))
+    g = grads(tr._mean_rollout_loss(r, 2))
+    assert torch.allclose(g, grads(by_hand), rtol=1e-4, atol=1e-7)
+    assert (g - grads((err(pred1, 0) + err(pred2_det, 1)) / 2)).abs().max() > 1e-6
 
 
 def test_mean_rollout_training_logs_both_losses_and_too_long_a_rollout_is_refused(tmp_path):

@@ -160,7 +160,7 @@ class WorldModelTrainConfig:
             one-window loss on recorded contexts. 1 (the default): recorded contexts only. Aimed
             at the imagination's compounding error; at 5 on the default profile it made the one-window
             and 20-step errors worse (0.062 and 0.214 m against 0.023 and 0.172), left the false
-            failures of the 50-frame p = 0 pairs where they were (0.063) and took 3x as long
+            failures of the 50-frame p = 0 pairs where they were (0.063) and took 2.2x as long
             (docs/results.md, "The mean head trained on its own rollouts").
     """
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import copy
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -292,15 +292,13 @@ class TinyTrainer:
     def _mean_rollout_loss(self, r: torch.Tensor, K: int) -> torch.Tensor:
         """The mean head's squared error (units of ``delta_scale``) over ``K`` consecutive windows from
         rows ``r``, each window conditioned on the last frame the head predicted for the one before."""
-        m, d = self.model, self.data
-        H = m.window
-        offs = torch.arange(H)
+        m = self.model
         hist = self.latents[r][:, None]
         losses = []
         for k in range(K):
-            rk = r + k * H
-            pred = hist + m.delta_scale * m.window_mean(m.context(hist, d.actions[rk[:, None] + offs[None]]))
-            losses.append((((pred - self.latents[rk[:, None] + offs[None] + 1]) / m.delta_scale) ** 2).mean())
+            recorded, fut = self._windows(r + k * m.window)
+            pred = hist + m.delta_scale * m.window_mean(replace(recorded, history=hist))
+            losses.append((((pred - fut) / m.delta_scale) ** 2).mean())
             hist = pred[:, -1:]
         return torch.stack(losses).mean()
 

@@ -247,6 +247,10 @@ class TinyArchitecture:
             ``image_size / 2**vae_downsamplings`` on a side (3: 32x32 frames give 4x4 latents).
             4 on 64x64 frames did not learn (2026-12-20: its decoder drew no car after 3,000
             steps; docs/results.md, "64x64 frames").
+        motion_context: each window is also conditioned on the frame one window earlier (the
+            first window, which has none, on its own frame twice), so the denoiser and the mean
+            head see where the car came from: at 32x32 one frame gives its heading only to a
+            median 0.05 rad, with a tail past 0.5 rad (``bench/deterministic_drift.py``).
     """
 
     latent_channels: int = 4
@@ -262,6 +266,7 @@ class TinyArchitecture:
     sigma_min: float = 0.002
     sigma_max: float = 80.0
     rho: float = 7.0
+    motion_context: bool = added_option(False)
 
 
 @dataclass

@@ -355,7 +355,7 @@ def test_profile_paper_builds_the_papers_dubins_world_model():
     assert m.noise_shape() == (1, 4, 16, 16) and m.noise_dim(None) == 1024
 
 
-def _rollout_trainer(K: int, tmp_path):
+def _rollout_trainer(K: int, tmp_path, motion_context: bool = False):
     """A trainer over two synthetic episodes (13 and 6 frames) with latents set directly."""
     import numpy as np
 
@@ -371,7 +371,12 @@ def _rollout_trainer(K: int, tmp_path):
                     episode_index=np.repeat([0, 1], lengths), index=np.arange(n), starts=np.array([0, 13]),
                     lengths=lengths, fps=10)
     m = _model(window=3, mean_head=True)
-    data = make_train_data(frames, np.array([0, 1]), 3, rollout_windows=K)
+    if motion_context:
+        from dataclasses import replace
+
+        torch.manual_seed(0)
+        m = TinyLatentDiffusion(replace(m.spec, motion_context=True)).eval()
+    data = make_train_data(frames, np.array([0, 1]), 3, rollout_windows=K, motion_context=motion_context)
     tr = TinyTrainer(m, data, WorldModelTrainConfig(mean_rollout_windows=K), seed=0, resume_dir=tmp_path,
                      progress=False)
     tr.latents = torch.randn(n, *m.latent_frame_shape, generator=g)
@@ -438,3 +443,99 @@ def test_mean_rollout_training_logs_both_losses_and_too_long_a_rollout_is_refuse
 
     with pytest.raises(ValueError, match="mean_rollout_windows must be >= 1"):
         WorldModelTrainConfig(mean_rollout_windows=0)
+
+
+@pytest.mark.parametrize("arch", ["mlp", "unet"])
+def test_motion_context_conditions_each_window_on_the_frame_one_window_earlier(arch):
+    """``world_model.motion_context``: window k + 1 sees window k's first and last frames; the first
+    window, with one frame, sees it twice; the default keeps the one-frame networks (same shapes,
+    so the default's checkpoints and bits are unchanged) and older checkpoints load without it."""
+    from dataclasses import replace
+
+    plain = _model(arch, mean_head=True)
+    torch.manual_seed(0)
+    m = TinyLatentDiffusion(replace(plain.spec, motion_context=True))
+    assert not plain.spec.motion_context
+    assert sum(p.numel() for p in m.parameters()) > sum(p.numel() for p in plain.parameters())
+    torch.nn.init.normal_(m.denoiser.out.weight, std=0.2)
+    m.delta_scale.fill_(0.5)
+    m.eval()
+    g = torch.Generator().manual_seed(6)
+    B, T = 2, 7
+    first = torch.randn(B, 1, *m.latent_frame_shape, generator=g)
+    actions = torch.rand(B, T, 1, generator=g)
+    noise = torch.randn(B, 3, *m.noise_shape(), generator=g)
+    lat = m.imagine(first, actions, noise)
+    # window 1: the first frame twice; window 2: (first frame, window 1's last); window 3: (w1's, w2's last)
+    w1 = m.sample(noise[:, 0], m.context(torch.cat([first, first], 1), actions[:, :3]))
+    assert torch.allclose(m.sample(noise[:, 0], m.context(first, actions[:, :3])), w1)
+    w2 = m.sample(noise[:, 1], m.context(torch.cat([first, w1[:, -1:]], 1), actions[:, 3:6]))
+    w3 = m.sample(noise[:, 2], m.context(torch.cat([w1[:, -1:], w2[:, -1:]], 1), actions[:, 6:7].expand(-1, 3, -1)))
+    assert torch.allclose(lat[:, :3], w1, atol=1e-6) and torch.allclose(lat[:, 3:6], w2, atol=1e-6)
+    assert torch.allclose(lat[:, 6:], w3[:, :1], atol=1e-6)
+    # the earlier frame matters: another one changes the window (the plain model ignores it)
+    ctx_a = m.context(torch.cat([first, w1[:, -1:]], 1), actions[:, 3:6])
+    ctx_b = m.context(torch.cat([torch.randn_like(first), w1[:, -1:]], 1), actions[:, 3:6])
+    assert (m.window_mean(ctx_a) - m.window_mean(ctx_b)).abs().max() > 1e-4
+    assert (m.sample(noise[:, 1], ctx_a) - m.sample(noise[:, 1], ctx_b)).abs().max() > 1e-4
+    assert torch.allclose(plain.sample(noise[:, 1], plain.context(torch.cat([first, w1[:, -1:]], 1), actions[:, 3:6])),
+                          plain.sample(noise[:, 1], plain.context(w1[:, -1:], actions[:, 3:6])))
+    # gradients reach the noise of window 1 through both frames of window 2's history
+    n = noise.clone().requires_grad_(True)
+    lat_g = m.imagine(first, actions, n, grad=True)
+    assert torch.allclose(lat_g, lat, atol=1e-5)
+    lat_g[:, 3:6].sum().backward()
+    assert n.grad[:, 0].abs().sum() > 0
+    # a checkpoint round trip keeps it; one written before the field loads as the one-frame model
+    again = TinyLatentDiffusion.from_checkpoint(m.checkpoint())
+    assert again.spec.motion_context and torch.equal(again.sample(noise[:, 1], ctx_a), m.sample(noise[:, 1], ctx_a))
+    old = plain.checkpoint()
+    old["spec"].pop("motion_context")
+    assert not TinyLatentDiffusion.from_checkpoint(old).spec.motion_context
+
+
+def test_motion_context_training_windows_see_the_recorded_frame_one_window_earlier(tmp_path):
+    """The trainer's history of a window at row s: the row H earlier in its episode, the row
+    itself within the first H frames (as the imagination's first window); the rollout loss feeds
+    the head's own last frames forward as both; the option is an added one (the default's stage
+    hash stays)."""
+    import numpy as np
+
+    from pipeline.config import TinyLatentDiffusionConfig
+    from pipeline.dag import _plain
+
+    tr, data = _rollout_trainer(2, tmp_path, motion_context=True)
+    m, Z = tr.model, tr.latents
+    prev = data.previous_rows
+    # episode 0: rows 0..12, episode 1: rows 13..18; H = 3
+    assert prev[:3].tolist() == [0, 1, 2] and prev[3:13].tolist() == list(range(10))
+    assert prev[13:].tolist() == [13, 14, 15, 13, 14, 15]
+    r = torch.tensor([1, 7, 14])
+    ctx, _ = tr._windows(r)
+    assert ctx.history.shape[1] == 2
+    assert torch.equal(ctx.history[:, 0], Z[torch.tensor([1, 4, 14])]) and torch.equal(ctx.history[:, 1], Z[r])
+    # rollout window 2 is conditioned on (window 1's first frame, the head's last frame of window 1)
+    rs = torch.tensor([0, 3])
+    A = data.actions
+
+    def acts(k):
+        return A[(rs + 3 * k)[:, None] + torch.arange(3)[None]]
+
+    h1 = tr._history(rs)
+    pred1 = Z[rs][:, None] + m.delta_scale * m.window_mean(m.context(h1, acts(0)))
+    h2 = torch.cat([Z[rs][:, None], pred1[:, -1:]], 1)
+    pred2 = pred1[:, -1:] + m.delta_scale * m.window_mean(m.context(h2, acts(1)))
+
+    def err(p, k):
+        return (((p - Z[(rs + 3 * k)[:, None] + torch.arange(1, 4)[None]]) / m.delta_scale) ** 2).mean()
+
+    assert tr._mean_rollout_loss(rs, 2).item() == pytest.approx(((err(pred1, 0) + err(pred2, 1)) / 2).item(), rel=1e-5)
+    # the one-frame trainer has no previous rows, and refuses a motion-context model without them
+    plain_tr, plain_data = _rollout_trainer(2, tmp_path)
+    assert plain_data.previous_rows is None and plain_tr._history(r).shape[1] == 1
+    plain_tr.model.spec.motion_context = True
+    with pytest.raises(ValueError, match="previous_rows"):
+        plain_tr._history(r)
+    assert np.all(prev.numpy() <= np.arange(len(prev)))
+    assert "motion_context" not in _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion"))
+    assert _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion", motion_context=True))["motion_context"]

@@ -68,7 +68,7 @@ class TinySpec(TinyArchitecture):
 
 
 #: spec fields a checkpoint written before them lacks, with the value that rebuilds it as it was
-LEGACY_SPEC = {"mean_head": False, "spread_correction": False, "reproject_context": False}
+LEGACY_SPEC = {"mean_head": False, "spread_correction": False, "reproject_context": False, "motion_context": False}
 
 
 def _coords(x: torch.Tensor) -> torch.Tensor:
@@ -197,11 +197,13 @@ class ResBlock(nn.Module):
 class Denoiser(nn.Module):
     """U-Net over the latent grid; widths ``hidden`` at resolutions h, h/2, h/4, ..."""
 
-    def __init__(self, window: int, latent: int, action_dim: int, hidden: list[int], emb: int = 128):
+    def __init__(self, window: int, latent: int, action_dim: int, hidden: list[int], emb: int = 128,
+                 cond_frames: int = 1):
         super().__init__()
         self.window, self.latent = window, latent
-        cin = window * latent + latent + window * action_dim + 4 + 2
-        self.emb = nn.Sequential(nn.Linear(64 + window * action_dim + 4, emb), nn.SiLU(), nn.Linear(emb, emb))
+        cin = window * latent + cond_frames * latent + window * action_dim + 4 * cond_frames + 2
+        self.emb = nn.Sequential(nn.Linear(64 + window * action_dim + 4 * cond_frames, emb), nn.SiLU(),
+                                 nn.Linear(emb, emb))
         self.stem = nn.Conv2d(cin, hidden[0], 3, 1, 1)
         self.down = nn.ModuleList()
         self.downsample = nn.ModuleList()
@@ -220,7 +222,8 @@ class Denoiser(nn.Module):
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, actions: torch.Tensor, c_noise: torch.Tensor,
                 state: torch.Tensor) -> torch.Tensor:
-        """``x (B, H*C, h, w)``, ``cond (B, C, h, w)``, ``actions (B, H, A)``, ``c_noise (B,)``, ``state (B, 4)``."""
+        """``x (B, H*C, h, w)``, ``cond (B, F*C, h, w)``, ``actions (B, H, A)``, ``c_noise (B,)``, ``state (B, 4F)``
+        (``F`` conditioning frames)."""
         B, _, h, w = x.shape
         a = torch.cat([actions.reshape(B, -1), state], dim=1)
         e = self.emb(torch.cat([edm.timestep_embedding(c_noise, 64), a], dim=1))
@@ -265,12 +268,13 @@ class MLPDenoiser(nn.Module):
     """
 
     def __init__(self, window: int, latent_shape: tuple[int, int, int], action_dim: int, width: int, blocks: int,
-                 emb: int = 128):
+                 emb: int = 128, cond_frames: int = 1):
         super().__init__()
         C, h, w = latent_shape
         self.out_dim = window * C * h * w
-        self.emb = nn.Sequential(nn.Linear(64 + window * action_dim + 4, emb), nn.SiLU(), nn.Linear(emb, emb))
-        self.inp = nn.Linear(self.out_dim + C * h * w + window * action_dim + 4, width)
+        self.emb = nn.Sequential(nn.Linear(64 + window * action_dim + 4 * cond_frames, emb), nn.SiLU(),
+                                 nn.Linear(emb, emb))
+        self.inp = nn.Linear(self.out_dim + cond_frames * (C * h * w + 4) + window * action_dim, width)
         self.blocks = nn.ModuleList([MLPBlock(width, emb) for _ in range(blocks)])
         self.out_norm = nn.LayerNorm(width)
         self.out = nn.Linear(width, self.out_dim)
@@ -296,12 +300,13 @@ class MeanNet(nn.Module):
     then spreads outcomes around the right centre instead of around the marginal.
     """
 
-    def __init__(self, window: int, latent_shape: tuple[int, int, int], action_dim: int, width: int, blocks: int):
+    def __init__(self, window: int, latent_shape: tuple[int, int, int], action_dim: int, width: int, blocks: int,
+                 cond_frames: int = 1):
         super().__init__()
         C, h, w = latent_shape
         self.out_dim = window * C * h * w
         self.window, self.latent_shape = window, latent_shape
-        self.inp = nn.Linear(C * h * w + window * action_dim + 4, width)
+        self.inp = nn.Linear(cond_frames * (C * h * w + 4) + window * action_dim, width)
         self.blocks = nn.ModuleList([nn.Sequential(nn.LayerNorm(width), nn.Linear(width, width), nn.SiLU(),
                                                    nn.Linear(width, width)) for _ in range(blocks)])
         self.out = nn.Sequential(nn.LayerNorm(width), nn.SiLU(), nn.Linear(width, self.out_dim))
@@ -330,15 +335,17 @@ class TinyLatentDiffusion(WorldModel):
         self.latent_frame_shape = (spec.latent_channels, h, h)
         self.state_head = StateHead(spec.latent_channels * h * h, spec.bound)
         self.reader = StateReader(spec.image_size, spec.bound)
+        F_ = 2 if spec.motion_context else 1
         if spec.denoiser_arch == "unet":
-            self.denoiser = Denoiser(spec.window, spec.latent_channels, spec.action_dim, list(spec.denoiser_hidden))
+            self.denoiser = Denoiser(spec.window, spec.latent_channels, spec.action_dim, list(spec.denoiser_hidden),
+                                     cond_frames=F_)
         elif spec.denoiser_arch == "mlp":
             self.denoiser = MLPDenoiser(spec.window, self.latent_frame_shape, spec.action_dim, spec.denoiser_width,
-                                        spec.denoiser_blocks)
+                                        spec.denoiser_blocks, cond_frames=F_)
         else:
             raise ValueError(f"world_model.denoiser_arch must be 'mlp' or 'unet', got {spec.denoiser_arch!r}")
         self.mean_net = (MeanNet(spec.window, self.latent_frame_shape, spec.action_dim, spec.denoiser_width,
-                                 spec.denoiser_blocks) if spec.mean_head else None)
+                                 spec.denoiser_blocks, cond_frames=F_) if spec.mean_head else None)
         C = spec.latent_channels
         # statistics fitted on the training data (saved with the weights)
         self.register_buffer("latent_mean", torch.zeros(C))
@@ -380,8 +387,7 @@ class TinyLatentDiffusion(WorldModel):
         B = x.shape[0]
         sigma = sigma.reshape(-1).to(x.dtype).expand(B) if sigma.numel() == 1 else sigma.to(x.dtype)
         c_skip, c_out, c_in, c_noise = edm.preconditioning(sigma, self.spec.sigma_data)
-        cond = context.history[:, -1]
-        state = self._cond_state(cond)
+        cond, state = self._conditioning(context.history)
         f = self.denoiser((x * c_in[:, None, None, None, None]).flatten(1, 2), cond, context.actions, c_noise, state)
         f = f.view_as(x)
         return c_skip[:, None, None, None, None] * x + c_out[:, None, None, None, None] * f
@@ -391,12 +397,25 @@ class TinyLatentDiffusion(WorldModel):
         state = self.state_head(self._unnorm(cond))
         return torch.cat([state[:, :2] / self.spec.bound, state[:, 2:]], dim=1)
 
+    def _conditioning(self, history: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """What a window is conditioned on: its current latent frame and the state read from it
+        ``((B, C, h, w), (B, 4))``; with ``motion_context`` the frame one window earlier (the current
+        one where the history holds one frame) stacked before them ``((B, 2C, h, w), (B, 8))``."""
+        cur = history[:, -1]
+        if not self.spec.motion_context:
+            return cur, self._cond_state(cur)
+        prev = history[:, -2] if history.shape[1] >= 2 else cur
+        frames = torch.cat([prev, cur])
+        states = self._cond_state(frames)
+        B = cur.shape[0]
+        return torch.cat([prev, cur], dim=1), torch.cat([states[:B], states[B:]], dim=1)
+
     def window_mean(self, context: WindowContext) -> torch.Tensor:
         """The mean head's predicted change ``(B, H, C, h, w)`` (in units of ``delta_scale``); 0 without one."""
         if self.mean_net is None:
             return torch.zeros(())
-        cond = context.history[:, -1]
-        return self.mean_net(cond, context.actions, self._cond_state(cond))
+        cond, state = self._conditioning(context.history)
+        return self.mean_net(cond, context.actions, state)
 
     def to_latents(self, x0: torch.Tensor, context: WindowContext) -> torch.Tensor:
         if self.mean_net is None:
@@ -416,11 +435,14 @@ class TinyLatentDiffusion(WorldModel):
     def next_history(self, history, window_latents: torch.Tensor, actions: torch.Tensor | None = None):
         """The last generated frame conditions the next window; with ``reproject_context`` it is
         decoded and encoded again first, which puts it back among the latents the encoder makes
-        (generated latents drift off them, and the state the next window reads drifts with them)."""
+        (generated latents drift off them, and the state the next window reads drifts with them).
+        With ``motion_context`` the current frame stays in the history, before the new one."""
         last = window_latents[:, -1:]
-        if not self.spec.reproject_context:
-            return last
-        return self.encode_frames(self.vae.decode(self._unnorm(last[:, 0])))[:, None]
+        if self.spec.reproject_context:
+            last = self.encode_frames(self.vae.decode(self._unnorm(last[:, 0])))[:, None]
+        if self.spec.motion_context:
+            return torch.cat([history[:, -1:], last], dim=1)
+        return last
 
     # --- pixels ------------------------------------------------------------------------
     def _norm(self, z: torch.Tensor) -> torch.Tensor:

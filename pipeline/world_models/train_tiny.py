@@ -41,6 +41,7 @@ class TrainData:
     frame_rows: torch.Tensor  # rows usable as single training frames
     window_starts: torch.Tensor  # rows s with s + H inside the same episode
     rollout_starts: torch.Tensor | None = None  # rows s with s + K H inside the same episode (K > 1)
+    previous_rows: torch.Tensor | None = None  # (N,) the row H frames earlier in the episode, else the row itself
 
 
 def split_episodes(n_episodes: int, holdout_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -65,7 +66,18 @@ def window_starts(frames: Frames, episodes: np.ndarray, H: int) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
 
 
-def make_train_data(frames: Frames, episodes: np.ndarray, H: int, rollout_windows: int = 1) -> TrainData:
+def previous_rows(frames: Frames, H: int) -> np.ndarray:
+    """For every row, the row ``H`` frames earlier in its episode; the row itself within the first
+    ``H`` frames (where the imagination, too, has only its first frame)."""
+    prev = np.arange(len(frames.images), dtype=np.int64)
+    for a, L in zip(frames.starts, frames.lengths):
+        a, L = int(a), int(L)
+        prev[a + H:a + L] -= H
+    return prev
+
+
+def make_train_data(frames: Frames, episodes: np.ndarray, H: int, rollout_windows: int = 1,
+                    motion_context: bool = False) -> TrainData:
     rows = np.concatenate([np.arange(frames.starts[e], frames.starts[e] + frames.lengths[e]) for e in episodes])
     images = torch.from_numpy(frames.images).permute(0, 3, 1, 2).contiguous()
     return TrainData(
@@ -76,6 +88,7 @@ def make_train_data(frames: Frames, episodes: np.ndarray, H: int, rollout_window
         window_starts=torch.from_numpy(window_starts(frames, episodes, H)),
         rollout_starts=(torch.from_numpy(window_starts(frames, episodes, H * rollout_windows))
                         if rollout_windows > 1 else None),
+        previous_rows=torch.from_numpy(previous_rows(frames, H)) if motion_context else None,
     )
 
 
@@ -253,11 +266,22 @@ class TinyTrainer:
         self._run(self.opt_read, s.reader_steps, "world model: state reader", step_fn, log_offset=s.vae_steps)
         m.reader.eval()
 
+    def _history(self, r: torch.Tensor) -> torch.Tensor:
+        """The recorded history of windows starting at rows ``r``: their frame ``(B, 1, ...)``; with
+        ``motion_context`` the frame one window earlier before it ``(B, 2, ...)``."""
+        cur = self.latents[r][:, None]
+        if not self.model.spec.motion_context:
+            return cur
+        prev = self.data.previous_rows
+        if prev is None:
+            raise ValueError("motion_context needs TrainData.previous_rows (make_train_data(..., motion_context=True))")
+        return torch.cat([self.latents[prev[r]][:, None], cur], dim=1)
+
     def _windows(self, r: torch.Tensor):
         """Context and true future latents of the windows starting at rows ``r``."""
         m, d = self.model, self.data
         H = m.window
-        ctx = m.context(self.latents[r][:, None], d.actions[r[:, None] + torch.arange(H)[None]])
+        ctx = m.context(self._history(r), d.actions[r[:, None] + torch.arange(H)[None]])
         return ctx, self.latents[r[:, None] + torch.arange(1, H + 1)[None]]
 
     def _train_mean(self) -> None:
@@ -293,13 +317,13 @@ class TinyTrainer:
         """The mean head's squared error (units of ``delta_scale``) over ``K`` consecutive windows from
         rows ``r``, each window conditioned on the last frame the head predicted for the one before."""
         m = self.model
-        hist = self.latents[r][:, None]
+        hist = self._history(r)
         losses = []
         for k in range(K):
             recorded, fut = self._windows(r + k * m.window)
-            pred = hist + m.delta_scale * m.window_mean(replace(recorded, history=hist))
+            pred = hist[:, -1:] + m.delta_scale * m.window_mean(replace(recorded, history=hist))
             losses.append((((pred - fut) / m.delta_scale) ** 2).mean())
-            hist = pred[:, -1:]
+            hist = torch.cat([hist[:, -1:], pred[:, -1:]], dim=1) if m.spec.motion_context else pred[:, -1:]
         return torch.stack(losses).mean()
 
     @torch.no_grad()
@@ -328,7 +352,7 @@ class TinyTrainer:
         def step_fn(step: int):
             B = s.denoiser_batch_size
             r = ws[torch.randint(len(ws), (B,), generator=self.gen)]
-            ctx = m.context(Z[r][:, None], d.actions[r[:, None] + torch.arange(H)[None]])
+            ctx = m.context(self._history(r), d.actions[r[:, None] + torch.arange(H)[None]])
             with torch.no_grad():
                 x0 = m.to_x(Z[r[:, None] + offs[None]], ctx)
             # half log-normal (EDM), half the sampler's own noise levels
@@ -385,7 +409,7 @@ def fit(cfg, ctx) -> dict:
     sim_dir = ctx.inputs["simulate"]
     frames = load_frames(sim_dir / "wm_train", size=wm.image_size)
     train_eps, held_eps = split_episodes(frames.num_episodes, wm.train.holdout_fraction, cfg.seed)
-    data = make_train_data(frames, train_eps, wm.window, wm.train.mean_rollout_windows)
+    data = make_train_data(frames, train_eps, wm.window, wm.train.mean_rollout_windows, wm.motion_context)
     if len(data.window_starts) == 0:
         raise UserError(
             f"no wm_train episode is longer than world_model.window={wm.window} frames; lower the window "

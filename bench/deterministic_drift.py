@@ -25,6 +25,10 @@ the frame cuts the car. Per window:
 - ``turn``: the change of the chord's direction from the previous window, for the path and for
   the mean path; ``turn_bias`` their difference (heading rate error, rad per window).
 
+Beside it, ``one_window_from_recorded_frames``: the mean head's one-window error from recorded
+frames of every pair (not only p = 0), binned by the state head's heading error on the
+window's first frame (what the model knows of the heading from one frame).
+
 The summary gives the drift by window index, a fit of ``turn_bias`` against the mean path's
 ``turn`` (slope 0: unbiased; -0.2: the model turns 20% too little), and compares the pairs
 whose deterministic path the critic fails (all false failures) with the others: drift, where
@@ -70,6 +74,48 @@ def mc_mean_end(init: np.ndarray, actions: np.ndarray, p, rng, n: int) -> tuple[
     mean = s[..., :2].mean(1)
     spread = np.sqrt(((s[..., :2] - mean[:, None]) ** 2).sum(-1).mean(1))
     return mean, spread
+
+
+#: bins of the state head's heading error (rad) on a window's first frame
+HEADING_ERROR_BINS = (0.0, 0.05, 0.1, 0.2, 0.5, 4.0)
+
+
+@torch.no_grad()
+def one_window_by_heading_error(model, frames, episodes, sim, rng, mc: int, edge: float, max_windows: int = 3000) -> dict:
+    """The mean head's one-window error from *recorded* frames (its end position against the true
+    mean end from the recorded state), binned by how far the state head's heading read from the
+    window's first latent frame is off: does a misread heading make a bad window? Windows starting
+    or ending within ``edge`` of the border are left out."""
+    from pipeline.steering.episodes import frames_u8
+    from pipeline.world_models.base import episode_windows
+    from pipeline.world_models.metrics import read_frames
+
+    H, p = model.window, sim.params()
+    starts = np.array([int(frames.starts[e]) + s for e in episodes
+                       for s, _ in episode_windows(int(frames.lengths[e]), H)], dtype=np.int64)
+    inside = ((np.abs(frames.state[starts, :2]).max(1) <= edge)
+              & (np.abs(frames.state[starts + H, :2]).max(1) <= edge)) if len(starts) else np.zeros(0, bool)
+    starts = starts[inside][:max_windows]
+    if len(starts) == 0 or getattr(model, "mean_net", None) is None:
+        return {"windows": int(len(starts))}
+    rows = starts[:, None] + np.arange(H)[None]
+    z = model.encode_frames(frames_u8(frames.images[starts]))[:, None]
+    ctx = model.context(z, torch.from_numpy(frames.action[rows]).float())
+    lat = model.to_latents(torch.zeros(len(z), H, *model.latent_frame_shape), ctx)  # the mean head's window
+    end = read_frames(model.decode(lat[:, -1:]).flatten(0, 2), sim).numpy()[:, :2]
+    init = frames.state[starts].astype(np.float64)
+    mean, _ = mc_mean_end(init, np.clip(frames.action[rows, 0].astype(np.float64), -p.max_omega, p.max_omega),
+                          p, rng, mc)
+    err = np.linalg.norm(end - mean[:, -1], axis=1)
+    herr = np.abs(_wrap(model.read_latent_state(z)[:, 0, 2].numpy() - init[:, 2]))
+    bins = {}
+    for lo, hi in zip(HEADING_ERROR_BINS[:-1], HEADING_ERROR_BINS[1:]):
+        k = (herr >= lo) & (herr < hi)
+        bins[f"{lo}-{hi}"] = {"windows": int(k.sum()), "share": float(k.mean()),
+                              "error_mean": float(err[k].mean()) if k.any() else None,
+                              "error_median": float(np.median(err[k])) if k.any() else None}
+    return {"windows": int(len(err)), "error_mean": float(err.mean()), "error_median": float(np.median(err)),
+            "heading_error_median": float(np.median(herr)), "by_heading_error": bins}
 
 
 @torch.no_grad()
@@ -198,6 +244,8 @@ def main() -> None:
                                              "true_mean_clearance", "mean_abs_action", "saturated_share",
                                              "longest_saturated_run"]),
         "failing_pairs": per.loc[per["critic_fails"]].to_dict("records"),
+        "one_window_from_recorded_frames": one_window_by_heading_error(model, frames, np.arange(n), sim, rng, args.mc,
+                                                                       edge),
         "seconds": time.perf_counter() - t0,
     }
     print(f"{len(eps)} pairs with p = 0 and at least {args.min_length} frames; deterministic path fails "
@@ -207,6 +255,11 @@ def main() -> None:
           + " ".join(f"{v['drift']:.2f}" for v in out["by_window_index"].values()))
     for k, g in out["pairs_by_critic_fails"].items():
         print(f"  critic fails={k}: " + ", ".join(f"{c} {v:.3f}" for c, v in g.items()))
+    ow = out["one_window_from_recorded_frames"]
+    if "by_heading_error" in ow:
+        print("  mean head, one window from recorded frames, error by the heading read's error: "
+              + ", ".join(f"{k} rad: {v['error_mean']:.3f} m ({v['share']:.1%})"
+                          for k, v in ow["by_heading_error"].items() if v["windows"]))
     write_json(args.json, out)
 
 

@@ -162,6 +162,10 @@ class WorldModelTrainConfig:
             and 20-step errors worse (0.062 and 0.214 m against 0.023 and 0.172), left the false
             failures of the 50-frame p = 0 pairs where they were (0.063) and took 2.2x as long
             (docs/results.md, "The mean head trained on its own rollouts").
+        motion_dropout: with ``world_model.motion_context``, the share of training windows (mean
+            head and denoiser) whose earlier frame is replaced by their own, as the imagination's
+            first window has it (otherwise only the windows in an episode's first frames train
+            that case). Ignored without ``motion_context``.
     """
 
     vae_steps: int = 3000
@@ -179,8 +183,11 @@ class WorldModelTrainConfig:
     holdout_fraction: float = 0.05
     spread_windows: int = 256
     mean_rollout_windows: int = added_option(1)
+    motion_dropout: float = added_option(0.5)
 
     def __post_init__(self) -> None:
+        _check(0.0 <= self.motion_dropout <= 1.0,
+               f"world_model.train.motion_dropout must be in [0, 1], got {self.motion_dropout}")
         _check(self.mean_rollout_windows >= 1,
                f"world_model.train.mean_rollout_windows must be >= 1, got {self.mean_rollout_windows}")
         _check(self.spread_windows >= 1, f"world_model.train.spread_windows must be >= 1, got {self.spread_windows}")

@@ -264,6 +264,39 @@ def test_imagination_restart_imagines_the_pairs_three_ways(trained_run, tmp_path
         imagination_restart.main()
 
 
+def test_deterministic_drift_follows_the_path_window_by_window(trained_run, tmp_path, monkeypatch, capsys):
+    """bench/deterministic_drift.py: the p = 0 pairs' deterministic path against the true mean path,
+    per window (drift grows from 0, its along/cross parts bound it), the failing pairs listed; the
+    mean head alone is another path; too few flip sequences are refused."""
+    from conftest import REPO
+
+    monkeypatch.syspath_prepend(str(REPO / "bench"))
+    import deterministic_drift
+
+    gt = pd.read_parquet(trained_run / "simulate" / "ground_truth" / "detection.parquet")
+    longest = int(gt.loc[gt["p_fail"] == 0, "length"].max())
+    argv = ["deterministic_drift.py", "--run-dir", str(trained_run), "--min-length", str(longest), "--mc", "16",
+            "--json", str(tmp_path / "d.json"), "--per-window", str(tmp_path / "w.parquet")]
+    monkeypatch.setattr(sys, "argv", argv)
+    deterministic_drift.main()
+    out = json.loads((tmp_path / "d.json").read_text())
+    win = pd.read_parquet(tmp_path / "w.parquet")
+    assert out["pairs"] == int(((gt["p_fail"] == 0) & (gt["length"] >= longest)).sum()) >= 1
+    assert out["windows"] == len(win) and not out["mean_head_only"]
+    assert (win["drift"] >= 0).all() and np.allclose(win["drift"] ** 2, win["along"] ** 2 + win["cross"] ** 2,
+                                                     rtol=1e-4, atol=1e-9)
+    assert len(out["failing_pairs"]) == round(out["critic_fails_share"] * out["pairs"])
+    assert win.groupby("pair")["turn_bias"].apply(lambda t: t.isna().iloc[0]).all()  # no turn before window 2
+    assert "drift by window" in capsys.readouterr().out
+    monkeypatch.setattr(sys, "argv", argv + ["--mean-head-only"])
+    deterministic_drift.main()
+    alone = json.loads((tmp_path / "d.json").read_text())
+    assert alone["mean_head_only"] and alone["pairs"] == out["pairs"]
+    monkeypatch.setattr(sys, "argv", argv + ["--mc", "1"])
+    with pytest.raises(SystemExit, match="--mc must be at least 2"):
+        deterministic_drift.main()
+
+
 def test_rarity_table_bins_pairs_by_true_failure_probability():
     from pipeline.detection import rarity_table
 

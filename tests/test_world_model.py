@@ -501,7 +501,7 @@ def test_motion_context_training_windows_see_the_recorded_frame_one_window_earli
     hash stays)."""
     import numpy as np
 
-    from pipeline.config import TinyLatentDiffusionConfig
+    from pipeline.config import TinyLatentDiffusionConfig, WorldModelTrainConfig
     from pipeline.dag import _plain
 
     tr, data = _rollout_trainer(2, tmp_path, motion_context=True)
@@ -537,5 +537,17 @@ def test_motion_context_training_windows_see_the_recorded_frame_one_window_earli
     with pytest.raises(ValueError, match="previous_rows"):
         plain_tr._history(r)
     assert np.all(prev.numpy() <= np.arange(len(prev)))
+    # motion_dropout: that share of the windows sees its own frame twice; none without motion_context,
+    # where the trainer's generator is not drawn from (the default's batches stay as they were)
+    rr = torch.arange(3, 10).repeat(40)
+    h = tr._history(rr, 0.5)
+    own = (h[:, 0] == h[:, 1]).flatten(1).all(1).float().mean().item()
+    assert 0.35 < own < 0.65 and torch.equal(tr._history(rr, 1.0)[:, 0], Z[rr])
+    plain_tr.model.spec.motion_context = False
+    before = plain_tr.gen.get_state()
+    assert plain_tr._history(rr, 0.5).shape[1] == 1 and torch.equal(plain_tr.gen.get_state(), before)
+    with pytest.raises(ValueError, match="motion_dropout must be in"):
+        WorldModelTrainConfig(motion_dropout=1.5)
     assert "motion_context" not in _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion"))
+    assert "motion_dropout" not in _plain(WorldModelTrainConfig())
     assert _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion", motion_context=True))["motion_context"]

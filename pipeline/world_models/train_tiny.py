@@ -266,22 +266,26 @@ class TinyTrainer:
         self._run(self.opt_read, s.reader_steps, "world model: state reader", step_fn, log_offset=s.vae_steps)
         m.reader.eval()
 
-    def _history(self, r: torch.Tensor) -> torch.Tensor:
+    def _history(self, r: torch.Tensor, dropout: float = 0.0) -> torch.Tensor:
         """The recorded history of windows starting at rows ``r``: their frame ``(B, 1, ...)``; with
-        ``motion_context`` the frame one window earlier before it ``(B, 2, ...)``."""
+        ``motion_context`` the frame one window earlier before it ``(B, 2, ...)``, replaced by their
+        own frame in a ``dropout`` share of them (drawn from the trainer's generator)."""
         cur = self.latents[r][:, None]
         if not self.model.spec.motion_context:
             return cur
         prev = self.data.previous_rows
         if prev is None:
             raise ValueError("motion_context needs TrainData.previous_rows (make_train_data(..., motion_context=True))")
-        return torch.cat([self.latents[prev[r]][:, None], cur], dim=1)
+        p = prev[r]
+        if dropout > 0:
+            p = torch.where(torch.rand(len(r), generator=self.gen) < dropout, r, p)
+        return torch.cat([self.latents[p][:, None], cur], dim=1)
 
-    def _windows(self, r: torch.Tensor):
+    def _windows(self, r: torch.Tensor, dropout: float = 0.0):
         """Context and true future latents of the windows starting at rows ``r``."""
         m, d = self.model, self.data
         H = m.window
-        ctx = m.context(self._history(r), d.actions[r[:, None] + torch.arange(H)[None]])
+        ctx = m.context(self._history(r, dropout), d.actions[r[:, None] + torch.arange(H)[None]])
         return ctx, self.latents[r[:, None] + torch.arange(1, H + 1)[None]]
 
     def _train_mean(self) -> None:
@@ -299,7 +303,7 @@ class TinyTrainer:
 
         def step_fn(step: int):
             r = ws[torch.randint(len(ws), (s.denoiser_batch_size,), generator=self.gen)]
-            ctx, fut = self._windows(r)
+            ctx, fut = self._windows(r, s.motion_dropout)
             delta = (fut - ctx.history[:, -1:]) / m.delta_scale
             loss = F.mse_loss(m.window_mean(ctx), delta)
             if rs is None:
@@ -352,7 +356,8 @@ class TinyTrainer:
         def step_fn(step: int):
             B = s.denoiser_batch_size
             r = ws[torch.randint(len(ws), (B,), generator=self.gen)]
-            ctx = m.context(self._history(r), d.actions[r[:, None] + torch.arange(H)[None]])
+            ctx = m.context(self._history(r, s.motion_dropout),
+                            d.actions[r[:, None] + torch.arange(H)[None]])
             with torch.no_grad():
                 x0 = m.to_x(Z[r[:, None] + offs[None]], ctx)
             # half log-normal (EDM), half the sampler's own noise levels

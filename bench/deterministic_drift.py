@@ -2,7 +2,7 @@
 window, on pairs that cannot fail.
 
     python bench/deterministic_drift.py --run-dir R [--pairs 1000] [--min-length 50]
-        [--mc 256] [--mean-head-only] [--json OUT.json] [--per-window OUT.parquet]
+        [--mc 256] [--edge-margin 0.1] [--mean-head-only] [--json OUT.json] [--per-window OUT.parquet]
 
 Takes the ``detection_eval`` pairs (of the first ``--pairs``) whose true failure probability is
 0 and that run at least ``--min-length`` frames, imagines each once along the model's
@@ -15,7 +15,7 @@ Heading is not read from the imagined pixels: on a 32x32 frame the blurred car's
 is off by up to 2 rad where its position is off by 2 cm. Per window it is the direction of the
 window's chord (its end position minus its start).
 
-Windows stop at the first that ends within ``EDGE_MARGIN`` (0.1 m) of the arena's edge, where
+Windows stop at the first that ends within ``--edge-margin`` (0.1 m) of the arena's edge, where
 the frame cuts the car. Per window:
 
 - ``drift``: distance from the mean path at the window's end (m), split into ``along`` (signed,
@@ -76,6 +76,9 @@ def mc_mean_end(init: np.ndarray, actions: np.ndarray, p, rng, n: int) -> tuple[
     return mean, spread
 
 
+WINDOW_COLUMNS = ["pair", "window", "critic_fails", "drift", "drift_z", "along", "cross", "chord_ratio", "turn",
+                  "true_turn", "turn_bias", "mean_abs_action"]
+
 #: bins of the state head's heading error (rad) on a window's first frame
 HEADING_ERROR_BINS = (0.0, 0.05, 0.1, 0.2, 0.5, 4.0)
 
@@ -123,6 +126,8 @@ def main() -> None:
     ap = run_dir_parser(pairs=1000, samples=1, description=__doc__.splitlines()[0])
     ap.add_argument("--min-length", type=int, default=50, help="only pairs at least this long (frames)")
     ap.add_argument("--mc", type=int, default=256, help="flip sequences per true-dynamics mean")
+    ap.add_argument("--edge-margin", type=float, default=EDGE_MARGIN,
+                    help="leave out windows ending this close (m) to the arena's edge (negative: keep all)")
     ap.add_argument("--mean-head-only", action="store_true",
                     help="each window is the mean head's change alone (no denoiser): splits the path's drift "
                          "between the two")
@@ -155,7 +160,7 @@ def main() -> None:
     if not eps:
         raise SystemExit(f"no pair of the first {n} has p = 0 and at least {args.min_length} frames")
     H = model.window
-    edge = p.bound - EDGE_MARGIN
+    edge = p.bound - args.edge_margin
     t0 = time.perf_counter()
     windows, pairs = [], []
     for a in range(0, len(eps), 50):
@@ -213,7 +218,7 @@ def main() -> None:
                 "saturated_share": float((sat != 0).mean()),
                 "longest_saturated_run": _longest_run(sat),
             })
-    win = pd.DataFrame(windows)
+    win = pd.DataFrame(windows, columns=WINDOW_COLUMNS)
     per = pd.DataFrame(pairs)
     if args.per_window:
         win.to_parquet(args.per_window)
@@ -228,7 +233,7 @@ def main() -> None:
                         if len(turned) > 1 else (float("nan"), float("nan")))
     out = {
         "run_dir": str(R), "pairs": len(eps), "windows": len(win), "min_length": args.min_length,
-        "mc": args.mc, "seed": args.seed, "mean_head_only": args.mean_head_only, "model_set": args.model_set,
+        "mc": args.mc, "edge_margin": args.edge_margin, "seed": args.seed, "mean_head_only": args.mean_head_only, "model_set": args.model_set,
         "critic_fails_share": float(per["critic_fails"].mean()),
         "windows_summary": {
             "drift_mean": float(win["drift"].mean()),

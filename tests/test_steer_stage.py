@@ -275,14 +275,16 @@ def test_deterministic_drift_follows_the_path_window_by_window(trained_run, tmp_
 
     gt = pd.read_parquet(trained_run / "simulate" / "ground_truth" / "detection.parquet")
     longest = int(gt.loc[gt["p_fail"] == 0, "length"].max())
+    # the smoke model is barely trained: keep every window, wherever its path reads the car
     argv = ["deterministic_drift.py", "--run-dir", str(trained_run), "--min-length", str(longest), "--mc", "16",
+            "--edge-margin", "-100",
             "--json", str(tmp_path / "d.json"), "--per-window", str(tmp_path / "w.parquet")]
     monkeypatch.setattr(sys, "argv", argv)
     deterministic_drift.main()
     out = json.loads((tmp_path / "d.json").read_text())
     win = pd.read_parquet(tmp_path / "w.parquet")
     assert out["pairs"] == int(((gt["p_fail"] == 0) & (gt["length"] >= longest)).sum()) >= 1
-    assert out["windows"] == len(win) and not out["mean_head_only"]
+    assert out["windows"] == len(win) > 0 and not out["mean_head_only"]
     assert (win["drift"] >= 0).all() and np.allclose(win["drift"] ** 2, win["along"] ** 2 + win["cross"] ** 2,
                                                      rtol=1e-4, atol=1e-9)
     assert len(out["failing_pairs"]) == round(out["critic_fails_share"] * out["pairs"])

@@ -257,7 +257,10 @@ class TinyArchitecture:
         motion_context: each window is also conditioned on the frame one window earlier (the
             first window, which has none, on its own frame twice), so the denoiser and the mean
             head see where the car came from: at 32x32 one frame gives its heading only to a
-            median 0.05 rad, with a tail past 0.5 rad (``bench/deterministic_drift.py``).
+            median 0.05 rad, with a tail past 0.5 rad (``bench/deterministic_drift.py``). On the
+            default profile (with ``train.motion_dropout`` 0.5) the p = 0 pairs' false failures
+            fell from 0.013 to 0.009 and the 0 < p <= 0.01 pairs' from 0.111 to 0.083
+            (docs/results.md, "Each window also conditioned on the frame one window earlier").
     """
 
     latent_channels: int = 4

@@ -170,10 +170,10 @@ def main() -> None:
         K = windows_needed(T, H)
         noise = torch.zeros(len(chunk), K, *model.noise_shape())
         lat = model.imagine(batch.first_latents, batch.actions, noise)  # zero noise: the deterministic path
-        video = clamp_to_length(model.decode(lat), batch.lengths)
-        fails = critic.fails(video).cpu().numpy()
+        decoded = model.decode(lat)
+        fails = critic.fails(clamp_to_length(decoded, batch.lengths)).cpu().numpy()
         B = len(chunk)
-        read = read_frames(model.decode(lat).flatten(0, 2), sim).view(B, T, 3).numpy()
+        read = read_frames(decoded.flatten(0, 2), sim).view(B, T, 3).numpy()
         init = frames.state[frames.starts[chunk]].astype(np.float64)
         path = np.concatenate([init[:, None], read], axis=1)  # (B, T + 1, 3): path[t] is before action t
         acts = np.clip(batch.actions[..., 0].cpu().numpy().astype(np.float64), -p.max_omega, p.max_omega)
@@ -271,11 +271,13 @@ def main() -> None:
 def run_sim(R):
     """The run's ``sim`` config, as its ``simulate`` stage recorded it (its renderer reads the
     imagined frames; its constants are the true dynamics)."""
-    import json
-
     from pipeline.config import SimConfig
+    from pipeline.rundir import RunDir
 
-    return SimConfig(**json.loads((R / "simulate" / "manifest.json").read_text())["config"]["sim"])
+    manifest = RunDir(R).manifest("simulate")
+    if manifest is None:
+        raise SystemExit(f"{R} has no finished simulate stage: run `pipeline run stage=train_critic run_dir={R}` first")
+    return SimConfig(**manifest["config"]["sim"])
 
 
 if __name__ == "__main__":

@@ -327,7 +327,7 @@ class TinyTrainer:
             recorded, fut = self._windows(r + k * m.window)
             pred = hist[:, -1:] + m.delta_scale * m.window_mean(replace(recorded, history=hist))
             losses.append((((pred - fut) / m.delta_scale) ** 2).mean())
-            hist = torch.cat([hist[:, -1:], pred[:, -1:]], dim=1) if m.spec.motion_context else pred[:, -1:]
+            hist = m.next_history(hist, pred)
         return torch.stack(losses).mean()
 
     @torch.no_grad()
@@ -348,18 +348,15 @@ class TinyTrainer:
         ws = d.window_starts
         if len(ws) == 0:
             raise ValueError(f"no episode is longer than the window ({H} + 1 frames); lower world_model.window")
-        Z = self.latents
-        offs = torch.arange(1, H + 1)
         sched = m.sigmas()[:-1]
         m.denoiser.train()
 
         def step_fn(step: int):
             B = s.denoiser_batch_size
             r = ws[torch.randint(len(ws), (B,), generator=self.gen)]
-            ctx = m.context(self._history(r, s.motion_dropout),
-                            d.actions[r[:, None] + torch.arange(H)[None]])
+            ctx, fut = self._windows(r, s.motion_dropout)
             with torch.no_grad():
-                x0 = m.to_x(Z[r[:, None] + offs[None]], ctx)
+                x0 = m.to_x(fut, ctx)
             # half log-normal (EDM), half the sampler's own noise levels
             sig = edm.sample_training_sigmas(B, self.gen, p_mean=-0.4, p_std=1.4)
             pick = sched[torch.randint(len(sched), (B,), generator=self.gen)]

@@ -261,6 +261,8 @@ class TinyArchitecture:
             default profile (with ``train.motion_dropout`` 0.5) the p = 0 pairs' false failures
             fell from 0.013 to 0.009 and the 0 < p <= 0.01 pairs' from 0.111 to 0.083
             (docs/results.md, "Each window also conditioned on the frame one window earlier").
+            On by default since 2026-12-21 (a plain field, always in the stage config, so run
+            directories trained before retrain); false: the one-frame model of before.
     """
 
     latent_channels: int = 4
@@ -276,7 +278,7 @@ class TinyArchitecture:
     sigma_min: float = 0.002
     sigma_max: float = 80.0
     rho: float = 7.0
-    motion_context: bool = added_option(False)
+    motion_context: bool = True
 
 
 @dataclass

@@ -191,7 +191,9 @@ def test_episodes_of_different_lengths_are_scored_on_their_own_frames():
     res, st = _steer("nominal", m, b)
     short = Batch(b.first_latents[1:], b.actions[1:, :4], torch.tensor([4]), b.seeds[1:])
     alone, _ = _steer("nominal", m, short)
-    torch.testing.assert_close(res.nominal_score[1], alone.nominal_score[0], rtol=1e-5, atol=1e-5)
+    # float32 sums over a batch of 2 and of 1 differ: by up to 1.2e-5 here with the two-frame
+    # (motion-context) histories; scoring the padded frames would move it by orders more
+    torch.testing.assert_close(res.nominal_score[1], alone.nominal_score[0], rtol=1e-4, atol=5e-5)
     assert int(res.windows[1]) == 2 and int(res.windows[0]) == 3
     v = torch.arange(5.0).view(1, 1, 5, 1, 1, 1).expand(2, 1, 5, 1, 1, 1)
     out = clamp_to_length(v, torch.tensor([5, 3]))

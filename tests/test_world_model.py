@@ -14,11 +14,13 @@ from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
 
 
 def _model(arch: str = "mlp", seed: int = 0, size: int = 32, window: int = 3,
-           mean_head: bool = False) -> TinyLatentDiffusion:
+           mean_head: bool = False, motion_context: bool = False) -> TinyLatentDiffusion:
+    """A small untrained model; one-frame histories unless ``motion_context`` (the config's
+    default), so that the window chaining below reads plainly; test_motion_context_* covers the other."""
     torch.manual_seed(seed)
     m = TinyLatentDiffusion(TinySpec(image_size=size, window=window, denoiser_arch=arch, denoiser_width=64,
                                      denoiser_blocks=2, denoiser_hidden=[8, 16, 32], vae_base_channels=8,
-                                     mean_head=mean_head, spread_correction=False))
+                                     mean_head=mean_head, spread_correction=False, motion_context=motion_context))
     # the output layer starts at zero (a trained model's does not): make the denoiser non-trivial
     torch.nn.init.normal_(m.denoiser.out.weight, std=0.2)
     m.delta_scale.fill_(0.5)
@@ -498,7 +500,7 @@ def test_motion_context_training_windows_see_the_recorded_frame_one_window_earli
     """The trainer's history of a window at row s: the row H earlier in its episode, the row
     itself within the first H frames (as the imagination's first window); the rollout loss feeds
     the head's own last frames forward as both; the option is an added one (the default's stage
-    hash stays)."""
+    hash stayed until it became the default)."""
     import numpy as np
 
     from pipeline.config import TinyLatentDiffusionConfig, WorldModelTrainConfig
@@ -548,6 +550,8 @@ def test_motion_context_training_windows_see_the_recorded_frame_one_window_earli
     assert plain_tr._history(rr, 0.5).shape[1] == 1 and torch.equal(plain_tr.gen.get_state(), before)
     with pytest.raises(ValueError, match="motion_dropout must be in"):
         WorldModelTrainConfig(motion_dropout=1.5)
-    assert "motion_context" not in _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion"))
+    # on by default, and always in the stage config: a run directory trained before it (whose
+    # config has no such key) retrains, and the one-frame model stays one override away
+    assert _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion"))["motion_context"] is True
+    assert _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion", motion_context=False))["motion_context"] is False
     assert "motion_dropout" not in _plain(WorldModelTrainConfig())
-    assert _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion", motion_context=True))["motion_context"]

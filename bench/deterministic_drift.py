@@ -233,7 +233,8 @@ def main() -> None:
                         if len(turned) > 1 else (float("nan"), float("nan")))
     out = {
         "run_dir": str(R), "pairs": len(eps), "windows": len(win), "min_length": args.min_length,
-        "mc": args.mc, "edge_margin": args.edge_margin, "seed": args.seed, "mean_head_only": args.mean_head_only, "model_set": args.model_set,
+        "mc": args.mc, "edge_margin": args.edge_margin, "seed": args.seed, "mean_head_only": args.mean_head_only,
+        "model_set": args.model_set,
         "critic_fails_share": float(per["critic_fails"].mean()),
         "windows_summary": {
             "drift_mean": float(win["drift"].mean()),

@@ -499,8 +499,8 @@ def test_motion_context_conditions_each_window_on_the_frame_one_window_earlier(a
 def test_motion_context_training_windows_see_the_recorded_frame_one_window_earlier(tmp_path):
     """The trainer's history of a window at row s: the row H earlier in its episode, the row
     itself within the first H frames (as the imagination's first window); the rollout loss feeds
-    the head's own last frames forward as both; the option is an added one (the default's stage
-    hash stayed until it became the default)."""
+    the head's own last frames forward as both; the option is on by default and always in the
+    stage config."""
     import numpy as np
 
     from pipeline.config import TinyLatentDiffusionConfig, WorldModelTrainConfig
@@ -553,5 +553,6 @@ def test_motion_context_training_windows_see_the_recorded_frame_one_window_earli
     # on by default, and always in the stage config: a run directory trained before it (whose
     # config has no such key) retrains, and the one-frame model stays one override away
     assert _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion"))["motion_context"] is True
-    assert _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion", motion_context=False))["motion_context"] is False
+    one_frame = TinyLatentDiffusionConfig(name="tiny_latent_diffusion", motion_context=False)
+    assert _plain(one_frame)["motion_context"] is False
     assert "motion_dropout" not in _plain(WorldModelTrainConfig())

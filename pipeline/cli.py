@@ -112,11 +112,25 @@ def cmd_stages(overrides: list[str]) -> int:
     runner = Runner(cfg, run_dir)
     print(f"stages of run_dir={run_dir.path}")
     width = max(len(s) for s in STAGES)
+    total = 0.0
     for name in STAGES:
         spec = get_stage(name)
         ups = ", ".join(spec.upstream(cfg)) or "-"
-        print(f"  {name:<{width}}  {runner.status(name):<28} {spec.summary}  [needs: {ups}]")
+        wall = (run_dir.manifest(name) or {}).get("wall_time_s") if spec.built else None
+        took = "" if wall is None else _duration(float(wall))
+        total += float(wall or 0.0)
+        print(f"  {name:<{width}}  {runner.status(name):<28} {took:>9}  {spec.summary}  [needs: {ups}]")
+    if total:
+        print(f"  the finished stages took {_duration(total)} (wall time, from their manifests)")
     return 0
+
+
+def _duration(seconds: float) -> str:
+    """``18m 09s`` from a minute on, ``9.0 s`` below it."""
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    m, s = divmod(round(seconds), 60)
+    return f"{m}m {s:02d}s"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -126,11 +126,17 @@ def test_an_option_added_at_its_default_keeps_the_stage_config_of_existing_runs(
 def test_changed_config_and_force_rerun(smoke_run, tmp_path, capsys):
     import shutil
 
+    from pipeline.cli import _duration
+
     run_dir = tmp_path / "copy"
     shutil.copytree(smoke_run, run_dir)
     first = json.loads((run_dir / "simulate" / "manifest.json").read_text())["run_id"]
     assert main(["stages", "profile=smoke", f"run_dir={run_dir}"]) == 0
-    assert "simulate           done " in capsys.readouterr().out
+    out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if ln.startswith("  simulate "))
+    wall = json.loads((run_dir / "simulate" / "manifest.json").read_text())["wall_time_s"]
+    assert "simulate           done " in line and f" {_duration(wall)}  " in line  # each stage's own time
+    assert "the finished stages took" in out and "  train_world_model  missing " in out
     assert main(["run", "stage=simulate", "profile=smoke", "force=true", f"run_dir={run_dir}"]) == 0
     second = json.loads((run_dir / "simulate" / "manifest.json").read_text())["run_id"]
     assert second != first

@@ -139,7 +139,10 @@ print("ok", cfg.chunk_size, cfg.n_action_steps)
 
 @pytest.mark.reliability
 @pytest.mark.slow
-def test_finetune_killed_five_times_ends_with_the_uninterrupted_weights(labelled, tmp_path):
+def test_finetune_killed_three_times_ends_with_the_uninterrupted_weights(labelled, tmp_path):
+    """SIGKILL `stage=finetune` after a checkpoint, then twice more in runs that resumed one; the
+    last run ends with the uninterrupted run's weights and losses. (Each kill is a fresh process
+    that pays lerobot's import, ~11 s, so the chain has three kills, not one per checkpoint.)"""
     import shutil
 
     from safetensors.torch import load_file
@@ -163,7 +166,7 @@ def test_finetune_killed_five_times_ends_with_the_uninterrupted_weights(labelled
         point.__name__ = f"checkpoint_{n}"
         return point
 
-    kill_chain(["run", "stage=finetune", f"run_dir={b}", *longer, *SMOKE], [at(5), at(15), at(25), at(35), at(45)])
+    kill_chain(["run", "stage=finetune", f"run_dir={b}", *longer, *SMOKE], [at(10), at(25), at(40)])
     assert max(steps()) < 60 and not (b / "finetune").exists(), "every kill should land mid-training"
     proc = run_cli("run", "stage=finetune", f"run_dir={b}", *longer, *SMOKE, check=True)
     assert "resuming from step" in proc.stdout

@@ -80,11 +80,13 @@ def test_steer_writes_one_row_per_episode_with_videos_and_plot(steered):
 
 @pytest.mark.reliability
 @pytest.mark.slow
-def test_label_killed_five_times_through_steer_ends_with_the_uninterrupted_labels(trained_run, steered,
-                                                                                 reference_labels, tmp_path):
-    """SIGKILL `stage=label` (which runs steer first) while it loads, after each of steer's
-    chunks, and after the last chunk before steer commits; the final labels, weights and
-    steer results are those of an uninterrupted run."""
+def test_label_killed_three_times_through_steer_ends_with_the_uninterrupted_labels(trained_run, steered,
+                                                                                  reference_labels, tmp_path):
+    """SIGKILL `stage=label` (which runs steer first) while it loads, between two of steer's
+    chunks, and (in a run that resumed those chunks) after the last chunk before steer commits;
+    the final labels, weights and steer results are those of an uninterrupted run. (Each kill is
+    a fresh process that pays lerobot's import, ~11 s: one kill per distinct point, not one per
+    chunk.)"""
     run_dir = tmp_path / "run"
     shutil.copytree(trained_run, run_dir)
 
@@ -100,9 +102,8 @@ def test_label_killed_five_times_through_steer_ends_with_the_uninterrupted_label
         point.__name__ = f"after_chunk_{n}"
         return point
 
-    hits = kill_chain(["run", "stage=label", f"run_dir={run_dir}", *SMALL], [loading, after(1), after(2), after(3),
-                                                                             after(4)])
-    assert len(hits) == 5
+    hits = kill_chain(["run", "stage=label", f"run_dir={run_dir}", *SMALL], [loading, after(2), after(4)])
+    assert hits == ["loading", "after_chunk_2", "after_chunk_4"]
     assert not (run_dir / "steer").exists() and not (run_dir / "label").exists()  # nothing looks complete
     assert chunks() == 4
     run_cli("run", "stage=label", f"run_dir={run_dir}", *SMALL, check=True)

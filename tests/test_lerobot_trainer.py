@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import PIPELINE, kill_chain
+from conftest import PIPELINE, kill_chain, run_cli
 from replay import pipeline_loop_first_step
 from vla_assets import overrides, write_assets
 
@@ -226,7 +226,7 @@ def test_two_processes_and_a_killed_run_resume_through_lerobot(labelled, assets,
         return any(p.exists() for p in d.glob(".finetune.resume/*/lerobot/checkpoints/last"))
 
     assert kill_chain(args, [after_a_checkpoint]) == ["after_a_checkpoint"]
-    proc = subprocess.run([*PIPELINE, *args], check=False, env=env, capture_output=True, text=True, timeout=600)
+    proc = run_cli(*args)  # the resume in this process: the killed one was a fresh process
     assert proc.returncode == 0, proc.stderr[-3000:]
     m = json.loads((d / "finetune" / "metrics.json").read_text())
     assert m["resumed_from"] in (10, 20, 30, 40, 50)

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import PIPELINE, kill_chain, run_cli
+from conftest import kill_chain, run_cli
 from replay import pipeline_loop_first_step
 from vla_assets import overrides, write_assets
 

@@ -1,0 +1,17 @@
+# @package _global_
+# The embedded model at the settings of the README's measured tables (docs/results.md): the
+# default profile of every section dated before 2026-12-22. About 36 min for the whole DAG on an
+# idle 2-core CPU, of which 22 min for the world model and critic (profile=default: 20 and 12).
+# The world model's, critic's and steering's own sizes are their schema defaults (pipeline/config.py).
+profile_name: fidelity
+simulate:
+  wm_train_episodes: 1000
+  wm_train_horizon: 50
+  demos_robust: 20
+  demos_risky: 20
+  # the demo design chosen from experiment=demo_design (docs/results.md, 2026-12-16): 20 + 20
+  # demos, the robust expert's screened to p_collision <= 0.02 so that its demos are robust
+  robust_max_p_collision: 0.02
+  detection_pairs: 500
+  detection_horizon: 50
+  mc_samples: 2000

@@ -1,35 +1,27 @@
 # @package _global_
-# The embedded default: the whole DAG in under 20 minutes on a 2-core CPU, the world model and
-# critic in under 12 (docs/results.md, "The default profile, lighter"). Its models train on fewer
-# frames for fewer steps than profile=fidelity's, the settings of the README's measured tables:
-# run that one to reproduce them.
+# The embedded default: profile=fidelity's models, data and steering, with cheaper measurements
+# (docs/results.md, "The default profile: fidelity's models, lighter measurements"). Its world
+# model, critic, labels and policy equal fidelity's; only these figures are coarser:
+#   - simulate.detection_pairs 200 (fidelity 500): only the world model's metrics read them
+#     (world_model.eval.detection_pairs, 100) and stage=detect, which is not part of `pipeline run`;
+#   - world_model.eval.coverage_samples 32 (64): the spread metrics' samples per window;
+#   - steering.fail_prob_samples 16 (64): the demos' imagined failure probability in
+#     label/metrics.json (those nominal imaginations were two thirds of steer's time at 64).
+# (A lighter training, tried on 2026-12-22, broke the world model: same section.)
 profile_name: default
 simulate:
-  wm_train_episodes: 500
+  wm_train_episodes: 1000
   wm_train_horizon: 50
   demos_robust: 20
   demos_risky: 20
   # the demo design chosen from experiment=demo_design (docs/results.md, 2026-12-16): 20 + 20
   # demos, the robust expert's screened to p_collision <= 0.02 so that its demos are robust
   robust_max_p_collision: 0.02
-  # only the world model's metrics read these (and stage=detect, not part of `pipeline run`)
   detection_pairs: 200
   detection_horizon: 50
   mc_samples: 2000
 world_model:
-  train:
-    vae_steps: 1500
-    # the state reader only measures (learned_reader_error_real_frames): the metrics read frames
-    # with the fitted renderer
-    reader_steps: 100
-    mean_steps: 4000
-    denoiser_steps: 1500
   eval:
     coverage_samples: 32
-critic:
-  train:
-    steps: 900
 steering:
-  # the demos' imagined failure probability (label/metrics.json) from 16 nominal imaginations
-  # per demo, not 64: those imaginations are two thirds of steer's time at 64
   fail_prob_samples: 16

@@ -357,6 +357,40 @@ def test_profile_paper_builds_the_papers_dubins_world_model():
     assert m.noise_shape() == (1, 4, 16, 16) and m.noise_dim(None) == 1024
 
 
+def test_profile_fidelity_keeps_the_measured_tables_settings_and_default_only_measures_less():
+    """``profile=fidelity`` holds the settings every measured table of docs/results.md dated before
+    2026-12-22 ran at (then ``profile=default``): a changed schema default would silently make
+    them irreproducible. ``profile=default`` trains the same world model and critic on the same
+    data and steers the same way (so its labels and policy are fidelity's); it only measures with
+    fewer detection pairs, coverage samples and nominal imaginations per demo."""
+    from dataclasses import asdict
+
+    from pipeline.compose import compose
+    from pipeline.dag import get_stage, stage_config
+
+    fid = compose(["profile=fidelity", "log.wandb=disabled"])
+    dflt = compose(["log.wandb=disabled"])
+    assert (fid.profile_name, dflt.profile_name) == ("fidelity", "default")
+    s, t = fid.simulate, fid.world_model.train
+    assert (s.wm_train_episodes, s.wm_train_horizon, s.demos_robust, s.demos_risky, s.robust_max_p_collision,
+            s.detection_pairs, s.mc_samples) == (1000, 50, 20, 20, 0.02, 500, 2000)
+    assert (t.vae_steps, t.reader_steps, t.mean_steps, t.denoiser_steps, t.batch_size, t.denoiser_batch_size,
+            t.motion_dropout) == (3000, 900, 9000, 3000, 32, 256, 0.5)
+    assert (fid.world_model.window, fid.world_model.image_size, fid.world_model.motion_context) == (5, 32, True)
+    assert (fid.world_model.eval.coverage_samples, fid.critic.train.steps, fid.steering.fail_prob_samples) == (64, 1500, 64)
+    assert (dflt.simulate.detection_pairs, dflt.world_model.eval.coverage_samples, dflt.steering.fail_prob_samples) == (200, 32, 16)
+    assert dflt.world_model.eval.detection_pairs <= dflt.simulate.detection_pairs
+    # everything that trains or labels is fidelity's: the same config of train_world_model, train_critic
+    # (the world model's train section), steer's optimiser, label and finetune
+    assert asdict(dflt.world_model.train) == asdict(fid.world_model.train)
+    assert asdict(dflt.critic) == asdict(fid.critic)
+    for section in ("sim", "policy", "weighting", "label"):
+        assert asdict(getattr(dflt, section)) == asdict(getattr(fid, section)), section
+    assert {**asdict(dflt.steering), "fail_prob_samples": 0} == {**asdict(fid.steering), "fail_prob_samples": 0}
+    for name in ("label", "finetune", "evaluate"):
+        assert stage_config(get_stage(name), dflt) == stage_config(get_stage(name), fid), name
+
+
 def _rollout_trainer(K: int, tmp_path, motion_context: bool = False):
     """A trainer over two synthetic episodes (13 and 6 frames) with latents set directly."""
     import numpy as np

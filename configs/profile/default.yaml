@@ -6,7 +6,8 @@
 #     (world_model.eval.detection_pairs, 100) and stage=detect, which is not part of `pipeline run`;
 #   - world_model.eval.coverage_samples 32 (64): the spread metrics' samples per window;
 #   - steering.fail_prob_samples 16 (64): the demos' imagined failure probability in
-#     label/metrics.json (those nominal imaginations were two thirds of steer's time at 64).
+#     label/metrics.json, coarser (MAE 0.103 against 0.078 from 64); steer 2 min 45 s against
+#     4 min 10 s (docs/results.md).
 # (A lighter training, tried on 2026-12-22, broke the world model: same section.)
 profile_name: default
 simulate:

@@ -1,7 +1,8 @@
 # @package _global_
 # The embedded model at the settings of the README's measured tables (docs/results.md): the
-# default profile of every section dated before 2026-12-22. About 36 min for the whole DAG on an
-# idle 2-core CPU, of which 22 min for the world model and critic (profile=default: 20 and 12).
+# default profile of every section dated before 2026-12-22. The whole DAG took 30 min 58 s on an
+# idle 2-core CPU on 2026-12-22 (35 min 51 s on 2026-12-21), 18 min 29 s of it the world model
+# and critic. profile=default trains the same models and measures less (docs/results.md).
 # The world model's, critic's and steering's own sizes are their schema defaults (pipeline/config.py).
 profile_name: fidelity
 simulate:

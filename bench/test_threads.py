@@ -21,6 +21,9 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bench.common import write_json
 
 
 def run(extra: list[str], threads: str | None) -> dict:
@@ -47,8 +50,7 @@ def main() -> None:
     out = {"pytest_args": extra, "cpu_count": os.cpu_count(), "one_thread": one, "default_threads": default,
            "ratio_default_over_one": round(default["wall_s"] / one["wall_s"], 3)}
     print(json.dumps(out, indent=1))
-    if args.json:
-        args.json.write_text(json.dumps(out, indent=1) + "\n")
+    write_json(args.json, out)
 
 
 if __name__ == "__main__":

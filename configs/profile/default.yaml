@@ -9,18 +9,12 @@
 #     label/metrics.json, coarser (MAE 0.103 against 0.078 from 64); steer 2 min 45 s against
 #     4 min 10 s (docs/results.md).
 # (A lighter training, tried on 2026-12-22, broke the world model: same section.)
+defaults:
+  - fidelity
+  - _self_
 profile_name: default
 simulate:
-  wm_train_episodes: 1000
-  wm_train_horizon: 50
-  demos_robust: 20
-  demos_risky: 20
-  # the demo design chosen from experiment=demo_design (docs/results.md, 2026-12-16): 20 + 20
-  # demos, the robust expert's screened to p_collision <= 0.02 so that its demos are robust
-  robust_max_p_collision: 0.02
   detection_pairs: 200
-  detection_horizon: 50
-  mc_samples: 2000
 world_model:
   eval:
     coverage_samples: 32

@@ -140,6 +140,12 @@ class WorldModelTrainConfig:
     Args:
         vae_steps: autoencoder + state-head steps (batch ``batch_size``).
         reader_steps: steps of the state reader that reads states back from frames (batch 2 x ``batch_size``).
+        reader: train that learned state reader. It is a diagnostic: the metrics read frames with the
+            fitted renderer and steering reads them with the critic, so only
+            ``learned_reader_error_real_frames`` reads it (None when it is not trained). False:
+            its phase still draws its ``reader_steps`` batches from the trainer's generator, without
+            training, so the mean head, denoiser and everything downstream are the ones training it
+            gives (``profile=default`` sets False: about a minute less).
         mean_steps: steps of the mean head (``world_model.mean_head``; batch ``denoiser_batch_size``).
             9,000 (from 3,000 on 2026-12-16): its loss still fell at 3,000, and on the default
             profile the extra steps (an MLP, about a minute on a CPU) cut the window position
@@ -184,6 +190,7 @@ class WorldModelTrainConfig:
     spread_windows: int = 256
     mean_rollout_windows: int = added_option(1)
     motion_dropout: float = added_option(0.5)
+    reader: bool = added_option(True)
 
     def __post_init__(self) -> None:
         _check(0.0 <= self.motion_dropout <= 1.0,

@@ -362,7 +362,8 @@ def test_profile_fidelity_keeps_the_measured_tables_settings_and_default_only_me
     2026-12-22 ran at (then ``profile=default``): a changed schema default would silently make
     them irreproducible. ``profile=default`` trains the same world model and critic on the same
     data and steers the same way (so its labels and policy are fidelity's); it only measures with
-    fewer detection pairs, coverage samples and nominal imaginations per demo."""
+    fewer detection pairs, coverage samples and nominal imaginations per demo, and skips the learned
+    state reader."""
     from dataclasses import asdict
 
     from pipeline.compose import compose
@@ -381,8 +382,11 @@ def test_profile_fidelity_keeps_the_measured_tables_settings_and_default_only_me
     assert (dflt.simulate.detection_pairs, dflt.world_model.eval.coverage_samples, dflt.steering.fail_prob_samples) == (200, 32, 16)
     assert dflt.world_model.eval.detection_pairs <= dflt.simulate.detection_pairs
     # everything that trains or labels is fidelity's: the same config of train_world_model, train_critic
-    # (the world model's train section), steer's optimiser, label and finetune
-    assert asdict(dflt.world_model.train) == asdict(fid.world_model.train)
+    # (the world model's train section), steer's optimiser, label and finetune,
+    # but the learned state reader, a diagnostic whose skipping leaves every other weight as it was
+    # (test_untrained_reader_leaves_every_other_weight_as_training_it_does)
+    assert {**asdict(dflt.world_model.train), "reader": True} == asdict(fid.world_model.train)
+    assert (dflt.world_model.train.reader, fid.world_model.train.reader) == (False, True)
     assert asdict(dflt.critic) == asdict(fid.critic)
     for section in ("sim", "policy", "weighting", "label"):
         assert asdict(getattr(dflt, section)) == asdict(getattr(fid, section)), section
@@ -590,3 +594,65 @@ def test_motion_context_training_windows_see_the_recorded_frame_one_window_earli
     one_frame = TinyLatentDiffusionConfig(name="tiny_latent_diffusion", motion_context=False)
     assert _plain(one_frame)["motion_context"] is False
     assert "motion_dropout" not in _plain(WorldModelTrainConfig())
+
+
+def test_untrained_reader_leaves_every_other_weight_as_training_it_does(tmp_path):
+    """``world_model.train.reader=false`` (``profile=default``) skips the learned state reader, which
+    only ``learned_reader_error_real_frames`` reads: its phase still draws its batches, so the VAE,
+    mean head, denoiser and every statistic come out equal to a run that trains it, tensor for
+    tensor; the reader keeps its initial weights, the checkpoint says so and the metric is None."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from pipeline.compose import compose
+    from pipeline.config import WorldModelTrainConfig
+    from pipeline.dag import _plain
+    from pipeline.data.frames import Frames
+    from pipeline.world_models.metrics import position_errors
+    from pipeline.world_models.train_tiny import TinyTrainer, make_train_data
+
+    g = torch.Generator().manual_seed(5)
+    lengths = np.array([14, 12])
+    n = int(lengths.sum())
+    frames = Frames(images=(torch.rand(n, 32, 32, 3, generator=g) * 255).to(torch.uint8).numpy(),
+                    state=(torch.rand(n, 3, generator=g).numpy() - 0.5).astype(np.float32),
+                    action=(torch.rand(n, 1, generator=g).numpy() * 2 - 1).astype(np.float32),
+                    episode_index=np.repeat([0, 1], lengths), index=np.arange(n), starts=np.array([0, 14]),
+                    lengths=lengths, fps=10)
+    data = make_train_data(frames, np.array([0, 1]), 3, motion_context=True)
+    base = WorldModelTrainConfig(vae_steps=3, reader_steps=4, mean_steps=3, denoiser_steps=3, batch_size=4,
+                                 denoiser_batch_size=8, checkpoint_every=100, spread_windows=4)
+
+    def train(reader: bool, where: str):
+        m = _model(window=3, mean_head=True, motion_context=True).train()
+        m.spec.spread_correction = True
+        init = {k: v.clone() for k, v in m.reader.state_dict().items()}
+        tr = TinyTrainer(m, data, replace(base, reader=reader), seed=0, resume_dir=tmp_path / where, progress=False)
+        tr.train()
+        return m.eval(), init
+
+    on, _ = train(True, "on")
+    off, init = train(False, "off")
+    a, b = on.state_dict(), off.state_dict()
+    assert a.keys() == b.keys()
+    reader_keys = {k for k in a if k.startswith("reader.")}
+    assert reader_keys and all(torch.equal(a[k], b[k]) for k in a if k not in reader_keys)
+    assert all(torch.equal(b[k], init[k.removeprefix("reader.")]) for k in reader_keys)
+    assert any(not torch.equal(a[k], b[k]) for k in reader_keys)  # the reader did train in the other run
+    assert (on.reader_trained, off.reader_trained) == (True, False)
+    again = TinyLatentDiffusion.from_checkpoint(off.checkpoint())
+    assert again.reader_trained is False
+    legacy = {k: v for k, v in on.checkpoint().items() if k != "reader_trained"}  # written before the option
+    assert TinyLatentDiffusion.from_checkpoint(legacy).reader_trained is True
+    sim = compose(["log.wandb=disabled"]).sim
+    held = np.array([0, 1])
+    got_on = position_errors(on, frames, held, sim, seed=0, open_loop=4, samples=1)
+    got_off = position_errors(off, frames, held, sim, seed=0, open_loop=4, samples=1)
+    assert got_on["learned_reader_error_real_frames"] > 0 and got_off["learned_reader_error_real_frames"] is None
+    assert got_on["window_position_error"] == got_off["window_position_error"]
+    # profile=default skips it; fidelity (the measured tables) trains it, and at its default the
+    # option stays out of the stage config (run directories from before it keep their stages)
+    assert (compose(["log.wandb=disabled"]).world_model.train.reader,
+            compose(["profile=fidelity", "log.wandb=disabled"]).world_model.train.reader) == (False, True)
+    assert "reader" not in _plain(WorldModelTrainConfig())

@@ -16,6 +16,10 @@ profile_name: default
 simulate:
   detection_pairs: 200
 world_model:
+  train:
+    # the learned state reader only feeds learned_reader_error_real_frames (the metrics read frames
+    # with the fitted renderer): skipped, its batches still drawn, so every other weight is fidelity's
+    reader: false
   eval:
     coverage_samples: 32
 steering:

@@ -104,8 +104,9 @@ def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int,
     out.update(window_position_error=w, copy_last_frame_error=c, flips_only_error=i)
     real = _u8(frames.images[starts + H])
     out["readout_error_real_frames"] = float(err(read_frames(real, sim)[:, :2], starts + H).mean())
-    out["learned_reader_error_real_frames"] = float(err(model.read_state(real[:, None, None])[:, 0, :2],
-                                                        starts + H).mean())
+    out["learned_reader_error_real_frames"] = (
+        float(err(model.read_state(real[:, None, None])[:, 0, :2], starts + H).mean())
+        if getattr(model, "reader_trained", True) else None)  # untrained: world_model.train.reader=false
     if len(long_starts):
         w, c, i = rollout_err(long_starts, open_loop)
         out.update({"open_loop_error": w, "open_loop_copy_error": c, "open_loop_flips_only_error": i,

@@ -335,6 +335,7 @@ class TinyLatentDiffusion(WorldModel):
         self.latent_frame_shape = (spec.latent_channels, h, h)
         self.state_head = StateHead(spec.latent_channels * h * h, spec.bound)
         self.reader = StateReader(spec.image_size, spec.bound)
+        self.reader_trained = True  # False: world_model.train.reader was off (its weights are the initial ones)
         F_ = 2 if spec.motion_context else 1
         if spec.denoiser_arch == "unet":
             self.denoiser = Denoiser(spec.window, spec.latent_channels, spec.action_dim, list(spec.denoiser_hidden),
@@ -483,7 +484,8 @@ class TinyLatentDiffusion(WorldModel):
 
     # --- persistence -------------------------------------------------------------------
     def checkpoint(self) -> dict:
-        return {"format": FORMAT, "spec": asdict(self.spec), "state_dict": self.state_dict()}
+        return {"format": FORMAT, "spec": asdict(self.spec), "state_dict": self.state_dict(),
+                "reader_trained": self.reader_trained}
 
     @classmethod
     def from_checkpoint(cls, ckpt: dict) -> "TinyLatentDiffusion":
@@ -494,6 +496,7 @@ class TinyLatentDiffusion(WorldModel):
         state.setdefault("residual_scale", torch.ones(()))  # checkpoints from before the mean head
         state.setdefault("spread_gains", torch.ones(len(SPREAD_STEPS)))  # ... and before the spread gains
         model.load_state_dict(state)
+        model.reader_trained = bool(ckpt.get("reader_trained", True))
         return model.eval()
 
 

@@ -121,6 +121,7 @@ class TinyTrainer:
         self.resumed_from: dict | None = None
         self.latents: torch.Tensor | None = None
         self.background = foreground_weight(data.images)
+        model.reader_trained = bool(s.reader)
         self.history: list[dict] = []
 
     # --- checkpoints -------------------------------------------------------------------
@@ -236,7 +237,8 @@ class TinyTrainer:
         z = torch.cat(means)
         # reconstructions (uint8) for the state reader
         self.reconstructions = torch.cat([
-            (m.vae.decode(z[a:a + 2048]) * 255).round().to(torch.uint8) for a in range(0, len(z), 2048)])
+            (m.vae.decode(z[a:a + 2048]) * 255).round().to(torch.uint8)
+            for a in range(0, len(z), 2048)]) if self.s.reader else None
         zt = z[d.frame_rows]
         m.latent_mean.copy_(zt.mean(dim=(0, 2, 3)))
         m.latent_std.copy_(zt.std(dim=(0, 2, 3)).clamp_min(1e-4))
@@ -250,8 +252,15 @@ class TinyTrainer:
             m.delta_scale.copy_(delta.std().clamp_min(1e-4) / m.spec.sigma_data)
 
     def _train_reader(self) -> None:
-        """The state reader on real frames and (half of each batch) the VAE's reconstructions."""
+        """The state reader on real frames and (half of each batch) the VAE's reconstructions;
+        with ``reader`` off, only the draws of its batches (the generator then stands where
+        training would leave it)."""
         m, s, d = self.model, self.s, self.data
+        if not s.reader:
+            for _ in range(self.step, s.reader_steps):
+                torch.randint(len(d.frame_rows), (s.batch_size * 2,), generator=self.gen)
+            self.step = s.reader_steps
+            return
         recon = self.reconstructions
         m.reader.train()
 

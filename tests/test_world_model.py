@@ -380,6 +380,7 @@ def test_profile_fidelity_keeps_the_measured_tables_settings_and_default_only_me
     assert (fid.world_model.window, fid.world_model.image_size, fid.world_model.motion_context) == (5, 32, True)
     assert (fid.world_model.eval.coverage_samples, fid.critic.train.steps, fid.steering.fail_prob_samples) == (64, 1500, 64)
     assert (dflt.simulate.detection_pairs, dflt.world_model.eval.coverage_samples, dflt.steering.fail_prob_samples) == (200, 32, 16)
+    assert (dflt.world_model.eval.detection_pairs, fid.world_model.eval.detection_pairs) == (50, 100)
     assert dflt.world_model.eval.detection_pairs <= dflt.simulate.detection_pairs
     # everything that trains or labels is fidelity's: the same config of train_world_model, train_critic
     # (the world model's train section), steer's optimiser, label and finetune,

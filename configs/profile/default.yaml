@@ -3,7 +3,8 @@
 # (docs/results.md, "The default profile: fidelity's models, lighter measurements"). Its world
 # model, critic, labels and policy equal fidelity's; only these figures are coarser:
 #   - simulate.detection_pairs 200 (fidelity 500): only the world model's metrics read them
-#     (world_model.eval.detection_pairs, 100) and stage=detect, which is not part of `pipeline run`;
+#     (world_model.eval.detection_pairs, 50 here, 100 in fidelity) and stage=detect, which is not
+#     part of `pipeline run`;
 #   - world_model.eval.coverage_samples 32 (64): the spread metrics' samples per window;
 #   - steering.fail_prob_samples 16 (64): the demos' imagined failure probability in
 #     label/metrics.json, coarser (MAE 0.103 against 0.078 from 64); steer 2 min 45 s against
@@ -22,5 +23,7 @@ world_model:
     reader: false
   eval:
     coverage_samples: 32
+    # the failure-probability metrics (fail_prob_*) on 50 detection pairs (fidelity 100): about 40 s less
+    detection_pairs: 50
 steering:
   fail_prob_samples: 16

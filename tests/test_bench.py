@@ -129,6 +129,43 @@ def test_label_spread_finds_the_score_differences_and_the_flipped_verdicts(label
     assert s["runs"][str(a)]["demos"] == len(labels)
 
 
+def test_compare_runs_finds_equal_runs_equal_and_names_what_moved(labelled, tmp_path, monkeypatch):
+    """bench/compare_runs.py: a copy of the labelled smoke run is equal in every artifact; one
+    world-model weight nudged, one steered score moved and one metric changed are each named."""
+    import shutil
+
+    import compare_runs
+    import pandas as pd
+
+    a, b = labelled[0], tmp_path / "b"
+    shutil.copytree(a, b)
+    same = compare_runs.compare_runs(a, b)
+    assert same["artifacts"] and all(r["equal"] for r in same["artifacts"].values())
+    assert {"world_model", "critic", "label/labels.parquet", "steer/episodes.parquet"} <= set(same["artifacts"])
+    assert same["metrics_differing"] == {} and set(same["stage_wall_time_s"]) >= {"train_world_model", "label"}
+
+    ck = torch.load(b / "train_world_model" / "model.pt", weights_only=False)
+    key = next(k for k in ck["state_dict"] if k.startswith("mean_net.") or k.startswith("denoiser."))
+    ck["state_dict"][key] = ck["state_dict"][key] + 0.25
+    torch.save(ck, b / "train_world_model" / "model.pt")
+    labels = pd.read_parquet(b / "label" / "labels.parquet")
+    labels["steered_score"] += 1e-3
+    labels.to_parquet(b / "label" / "labels.parquet")
+    m = json.loads((b / "label" / "metrics.json").read_text())
+    m["risky"] = -1
+    (b / "label" / "metrics.json").write_text(json.dumps(m))
+    monkeypatch.setattr(sys, "argv", ["compare_runs.py", "--run-dirs", str(a), str(b), "--json", str(tmp_path / "c.json")])
+    compare_runs.main()
+    c = json.loads((tmp_path / "c.json").read_text())
+    wm = c["artifacts"]["world_model"]
+    part = key.split(".")[0]
+    assert not wm["equal"] and wm["tensors_differing"] == 1
+    assert wm["max_abs_difference"] == pytest.approx(0.25, rel=1e-5)
+    assert not wm["by_part"][part]["equal"] and wm["by_part"]["vae"]["equal"]
+    assert c["artifacts"]["label/labels.parquet"]["columns_differing"] == ["steered_score"]
+    assert c["artifacts"]["critic"]["equal"] and c["metrics_differing"]["label"]["risky"][1] == -1
+
+
 def test_false_failures_and_demo_imagination_write_their_json(smoke_trained, tmp_path, monkeypatch):
     """bench/false_failures.py classes every imagined failure on a p = 0 pair once;
     bench/demo_imagination.py gives one row per demo and the action statistics per dataset."""

@@ -1,7 +1,8 @@
 # @package _global_
 # The embedded default: profile=fidelity's models, data and steering, with cheaper measurements
 # (docs/results.md, "The default profile: fidelity's models, lighter measurements"). Its world
-# model, critic, labels and policy equal fidelity's; only these figures are coarser:
+# model (but its learned state reader), critic, labels and policy equal fidelity's; only these
+# figures are coarser:
 #   - simulate.detection_pairs 200 (fidelity 500): only the world model's metrics read them
 #     (world_model.eval.detection_pairs, 50 here, 100 in fidelity) and stage=detect, which is not
 #     part of `pipeline run`;
@@ -9,7 +10,10 @@
 #   - steering.fail_prob_samples 16 (64): the demos' imagined failure probability in
 #     label/metrics.json, coarser (MAE 0.103 against 0.078 from 64); steer 2 min 45 s against
 #     4 min 10 s (docs/results.md).
-# (A lighter training, tried on 2026-12-22, broke the world model: same section.)
+# It also skips the learned state reader (a diagnostic; every other weight stays fidelity's).
+# The whole DAG took 15 min 32 s on an idle 2-core CPU (world model + critic 9 min 40 s) on
+# 2026-12-22, and up to twice as long at a slow hour (docs/results.md, "The default profile
+# within the budget"). (A lighter training, tried on 2026-12-22, broke the world model.)
 defaults:
   - fidelity
   - _self_

@@ -27,14 +27,15 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench.common import write_json  # noqa: E402
+from pipeline.training.checkpoint import read_checkpoint  # noqa: E402
 
 STAGES = ("simulate", "train_world_model", "train_critic", "steer", "label", "finetune", "evaluate", "report")
 
 
 def _state(path: Path) -> dict[str, torch.Tensor]:
-    st = torch.load(path, map_location="cpu", weights_only=False)
-    st = st.get("state_dict", st.get("model", st))
-    return {k: v for k, v in st.items() if isinstance(v, torch.Tensor)}
+    """The weights of a saved world model or critic (their ``checkpoint()``'s ``state_dict``)."""
+    _, ckpt, _ = read_checkpoint(path, path.name)
+    return dict(ckpt["state_dict"])
 
 
 def compare_tensors(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor], group: bool = False) -> dict:

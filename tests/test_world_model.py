@@ -626,8 +626,7 @@ def test_untrained_reader_leaves_every_other_weight_as_training_it_does(tmp_path
                                  denoiser_batch_size=8, checkpoint_every=100, spread_windows=4)
 
     def train(reader: bool, where: str):
-        m = _model(window=3, mean_head=True, motion_context=True).train()
-        m.spec.spread_correction = True
+        m = _model(window=3, mean_head=True, motion_context=True).train()  # spread correction on
         init = {k: v.clone() for k, v in m.reader.state_dict().items()}
         tr = TinyTrainer(m, data, replace(base, reader=reader), seed=0, resume_dir=tmp_path / where, progress=False)
         tr.train()

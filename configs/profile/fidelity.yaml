@@ -1,8 +1,9 @@
 # @package _global_
 # The embedded model at the settings of the README's measured tables (docs/results.md): the
-# default profile of every section dated before 2026-12-22. The whole DAG took 30 min 58 s on an
-# idle 2-core CPU on 2026-12-22 (35 min 51 s on 2026-12-21), 18 min 29 s of it the world model
-# and critic. profile=default trains the same models and measures less (docs/results.md).
+# default profile of every section dated before 2026-12-22. The whole DAG took 20 min 39 s to
+# 35 min 51 s on an idle 2-core CPU (2026-12-21 and -22, by the hour), 12 min 40 s to 21 min 41 s
+# of it the world model and critic. profile=default trains the same models (but the learned
+# state reader) and measures less (docs/results.md).
 # The world model's, critic's and steering's own sizes are their schema defaults (pipeline/config.py).
 profile_name: fidelity
 simulate:

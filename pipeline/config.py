@@ -172,6 +172,13 @@ class WorldModelTrainConfig:
             head and denoiser) whose earlier frame is replaced by their own, as the imagination's
             first window has it (otherwise only the windows in an episode's first frames train
             that case). Ignored without ``motion_context``.
+        context_noise: history noise augmentation (Ctrl-World trains with it): each training
+            window of the mean head and the denoiser has Gaussian noise of std
+            ``context_noise * |N(0, 1)|`` (a level per window, in units of the normalised latent)
+            added to its history frames, the frame the window's change starts from included, so
+            the dynamics learn to continue from frames a little off the encoder's, as the
+            imagination's own frames are. 0 (the default): recorded frames as they are, and no
+            draws from the trainer's generator.
     """
 
     vae_steps: int = 3000
@@ -191,10 +198,13 @@ class WorldModelTrainConfig:
     mean_rollout_windows: int = added_option(1)
     motion_dropout: float = added_option(0.5)
     reader: bool = added_option(True)
+    context_noise: float = added_option(0.0)
 
     def __post_init__(self) -> None:
         _check(0.0 <= self.motion_dropout <= 1.0,
                f"world_model.train.motion_dropout must be in [0, 1], got {self.motion_dropout}")
+        _check(self.context_noise >= 0.0,
+               f"world_model.train.context_noise must be >= 0, got {self.context_noise}")
         _check(self.mean_rollout_windows >= 1,
                f"world_model.train.mean_rollout_windows must be >= 1, got {self.mean_rollout_windows}")
         _check(self.spread_windows >= 1, f"world_model.train.spread_windows must be >= 1, got {self.spread_windows}")

@@ -597,6 +597,45 @@ def test_motion_context_training_windows_see_the_recorded_frame_one_window_earli
     assert "motion_dropout" not in _plain(WorldModelTrainConfig())
 
 
+def test_context_noise_perturbs_the_history_the_window_continues_from(tmp_path):
+    """``world_model.train.context_noise`` (history noise augmentation): every training window's
+    history frames, the one its change starts from included, get Gaussian noise of a std drawn per
+    window (``context_noise * |N(0, 1)|``); the targets stay the recorded frames, so the mean head
+    and the denoiser learn to continue from (and correct) frames off the encoder's. At 0 nothing
+    is drawn from the trainer's generator and the windows are the recorded ones."""
+    import math
+
+    from pipeline.config import WorldModelTrainConfig
+    from pipeline.dag import _plain
+
+    tr, data = _rollout_trainer(1, tmp_path, motion_context=True)
+    Z = tr.latents
+    r = torch.arange(3, 10).repeat(300)
+    before = tr.gen.get_state()
+    clean, fut = tr._windows(r)
+    assert torch.equal(tr.gen.get_state(), before)
+    noisy, fut_n = tr._windows(r, noise=0.2)
+    assert not torch.equal(tr.gen.get_state(), before)
+    assert torch.equal(fut_n, fut) and torch.equal(fut, Z[r[:, None] + torch.arange(1, 4)[None]])
+    assert torch.equal(noisy.actions, clean.actions)
+    added = (noisy.history - clean.history).flatten(1)  # (B, 2 frames x latent)
+    per_window = added.std(dim=1)
+    # the level is 0.2 |N(0, 1)|: mean 0.2 sqrt(2 / pi), and it differs from window to window
+    assert per_window.mean().item() == pytest.approx(0.2 * math.sqrt(2 / math.pi), rel=0.1)
+    assert per_window.std().item() > 0.08
+    # both history frames carry it, and one level per window: the two frames' noise stds agree
+    half = added.shape[1] // 2
+    a, b = added[:, :half].std(1), added[:, half:].std(1)
+    assert torch.corrcoef(torch.stack([a, b]))[0, 1].item() > 0.8
+    # the frame the window's change starts from (its base) is noised too, so the change the mean
+    # head learns, recorded future minus that frame, undoes the noise
+    assert (b > 0.01).float().mean().item() > 0.9
+    with pytest.raises(ValueError, match="context_noise must be >= 0"):
+        WorldModelTrainConfig(context_noise=-0.1)
+    assert "context_noise" not in _plain(WorldModelTrainConfig())
+    assert _plain(WorldModelTrainConfig(context_noise=0.1))["context_noise"] == 0.1
+
+
 def test_untrained_reader_leaves_every_other_weight_as_training_it_does(tmp_path):
     """``world_model.train.reader=false`` (``profile=default``) skips the learned state reader, which
     only ``learned_reader_error_real_frames`` reads: its phase still draws its batches, so the VAE,

@@ -290,11 +290,17 @@ class TinyTrainer:
             p = torch.where(torch.rand(len(r), generator=self.gen) < dropout, r, p)
         return torch.cat([self.latents[p][:, None], cur], dim=1)
 
-    def _windows(self, r: torch.Tensor, dropout: float = 0.0):
-        """Context and true future latents of the windows starting at rows ``r``."""
+    def _windows(self, r: torch.Tensor, dropout: float = 0.0, noise: float = 0.0):
+        """Context and true future latents of the windows starting at rows ``r``; ``noise`` > 0 adds
+        history noise of std ``noise * |N(0, 1)|`` per window (``context_noise``, drawn from the
+        trainer's generator; none drawn at 0)."""
         m, d = self.model, self.data
         H = m.window
-        ctx = m.context(self._history(r, dropout), d.actions[r[:, None] + torch.arange(H)[None]])
+        hist = self._history(r, dropout)
+        if noise > 0:
+            level = noise * torch.randn(len(r), generator=self.gen).abs()
+            hist = hist + level.view(-1, *[1] * (hist.dim() - 1)) * torch.randn(hist.shape, generator=self.gen)
+        ctx = m.context(hist, d.actions[r[:, None] + torch.arange(H)[None]])
         return ctx, self.latents[r[:, None] + torch.arange(1, H + 1)[None]]
 
     def _train_mean(self) -> None:
@@ -312,7 +318,7 @@ class TinyTrainer:
 
         def step_fn(step: int):
             r = ws[torch.randint(len(ws), (s.denoiser_batch_size,), generator=self.gen)]
-            ctx, fut = self._windows(r, s.motion_dropout)
+            ctx, fut = self._windows(r, s.motion_dropout, s.context_noise)
             delta = (fut - ctx.history[:, -1:]) / m.delta_scale
             loss = F.mse_loss(m.window_mean(ctx), delta)
             if rs is None:
@@ -363,7 +369,7 @@ class TinyTrainer:
         def step_fn(step: int):
             B = s.denoiser_batch_size
             r = ws[torch.randint(len(ws), (B,), generator=self.gen)]
-            ctx, fut = self._windows(r, s.motion_dropout)
+            ctx, fut = self._windows(r, s.motion_dropout, s.context_noise)
             with torch.no_grad():
                 x0 = m.to_x(fut, ctx)
             # half log-normal (EDM), half the sampler's own noise levels

@@ -178,7 +178,11 @@ class WorldModelTrainConfig:
             added to its history frames, the frame the window's change starts from included, so
             the dynamics learn to continue from frames a little off the encoder's, as the
             imagination's own frames are. 0 (the default): recorded frames as they are, and no
-            draws from the trainer's generator.
+            draws from the trainer's generator. On the embedded model (2026-12-22, 500 pairs)
+            0.1 cut the one-window error from recorded frames by a quarter but made the
+            deterministic path turn less and raised the rare bin (0.053 to 0.090); 0.3,
+            Ctrl-World's level, made every figure worse (docs/results.md, "History noise
+            augmentation").
     """
 
     vae_steps: int = 3000

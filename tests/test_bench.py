@@ -239,6 +239,37 @@ def test_detection_compare_joins_runs_and_refuses_a_method_twice(tmp_path, monke
         detection_compare.main()
 
 
+def test_calibration_diff_pairs_the_two_models_pair_by_pair_per_bin(tmp_path, monkeypatch):
+    import calibration_diff
+    import pandas as pd
+
+    p = [0.0, 0.0, 0.0, 0.005, 0.005, 0.3]
+    base = pd.DataFrame({"episode_index": range(6), "p_fail": p, "share_model": [0.0, 0.1, 0.0, 0.2, 0.0, 0.5]})
+    # the other model: +0.1 on every p = 0 pair, the rare bin's failures moved from pair 3 to pair 4
+    other = base.assign(share_model=[0.1, 0.2, 0.1, 0.0, 0.2, 0.5]).iloc[::-1]  # row order does not matter
+    a, b = tmp_path / "a.parquet", tmp_path / "b.parquet"
+    base.to_parquet(a)
+    other.to_parquet(b)
+    monkeypatch.setattr(sys, "argv", ["calibration_diff.py", "--per-pair", str(a), str(b), "--json",
+                                      str(tmp_path / "o.json")])
+    calibration_diff.main()
+    bins = {r["bin"]: r for r in json.loads((tmp_path / "o.json").read_text())["bins"]}
+    assert set(bins) == {"p = 0", "0 < p <= 0.01", "0.2 < p <= 0.5"}
+    z = bins["p = 0"]
+    assert z["pairs"] == 3 and z["diff"] == pytest.approx(0.1) and z["low"] == pytest.approx(0.1)
+    assert z["high"] == pytest.approx(0.1) and z["corr"] == pytest.approx(1.0)
+    rare = bins["0 < p <= 0.01"]
+    # equal bin means, but the pairs disagree: the interval spans both signs
+    assert rare["diff"] == pytest.approx(0.0) and rare["low"] < 0 < rare["high"] and rare["corr"] == pytest.approx(-1.0)
+    assert bins["0.2 < p <= 0.5"]["corr"] is None  # one pair
+    other.iloc[1:].to_parquet(b)
+    with pytest.raises(SystemExit, match="other pairs"):
+        calibration_diff.main()
+    monkeypatch.setattr(sys, "argv", ["calibration_diff.py", "--per-pair", str(a), str(a), "--source", "sim"])
+    with pytest.raises(SystemExit, match="share_sim"):
+        calibration_diff.main()
+
+
 def test_steering_progress_counts_found_and_lost_failures_and_the_gap(tmp_path):
     import pandas as pd
     import steering_progress

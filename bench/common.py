@@ -171,6 +171,20 @@ def detection_run(args):
     return R, model, frames, gt
 
 
+def bootstrap_mean_ci(values, boot: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95% bootstrap interval of the mean of ``values`` (resampled with replacement ``boot``
+    times, from its own seeded generator): how much a bin's share depends on which pairs it holds."""
+    import numpy as np
+
+    v = np.asarray(values, dtype=float)
+    if len(v) == 0:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    means = v[rng.integers(0, len(v), size=(boot, len(v)))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
 def write_json(path, obj) -> None:
     """``--json``: write ``obj`` there (nothing when ``path`` is None)."""
     import json

@@ -16,7 +16,9 @@ the share of pairs where any of them fails (what best-of-N with that many sample
   ``stage=detect`` uses), scored by the critic.
 
 ``--json`` writes the same table: per bin, ``pairs``, ``mean_p`` and for each source its
-``share`` (failing samples) and ``any`` (pairs with a failing sample), plus the best-of-N
+``share`` (failing samples), ``share_ci95`` (a 95% bootstrap interval of the share over the
+bin's pairs: a rare bin of tens of pairs, a few of which hold most of the failing samples,
+moves with the set of pairs as much as with the model) and ``any`` (pairs with a failing sample), plus the best-of-N
 TPR / TNR per source and the settings. ``--sources`` runs a subset (``model`` is the slow one).
 ``--per-pair OUT.parquet`` writes one row per pair: ``episode_index``, ``p_fail``,
 ``min_margin`` (the lowest margin of the Monte Carlo samples), ``nominal_clearance_m`` (how
@@ -34,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import detection_run, run_dir_parser, write_json
+from common import bootstrap_mean_ci, detection_run, run_dir_parser, write_json
 
 
 SOURCES = ("sim", "critic", "critic+ae", "model")
@@ -112,8 +114,12 @@ def main() -> None:
         cells = "".join(f"{f[sel].mean():>11.3f} / {f[sel].any(1).mean():.2f}" for f in fails.values())
         print(f"{lab:<18}{int(sel.sum()):>6}{pf[sel].mean():>8.3f}{cells}")
         rows.append({"bin": lab, "pairs": int(sel.sum()), "mean_p": float(pf[sel].mean()),
-                     **{k: {"share": float(f[sel].mean()), "any": float(f[sel].any(1).mean())}
+                     **{k: {"share": float(f[sel].mean()), "any": float(f[sel].any(1).mean()),
+                            "share_ci95": list(bootstrap_mean_ci(f[sel].mean(1), seed=args.seed))}
                         for k, f in fails.items()}})
+    print("95% interval of each share, bootstrap over the bin's pairs (which pairs a bin holds): " + "; ".join(
+        f"{r['bin']}: " + ", ".join(f"{k} {r[k]['share_ci95'][0]:.3f}-{r[k]['share_ci95'][1]:.3f}" for k in fails)
+        for r in rows))
     pos = pf > 0
     bon = {k: {"tpr": float(f[pos].any(1).mean()), "tnr": float(1 - f[~pos].any(1).mean())} for k, f in fails.items()}
     print("best-of-N with these samples, all pairs: " + ", ".join(

@@ -17,7 +17,7 @@ from conftest import REPO
 
 sys.path.insert(0, str(REPO / "bench"))
 
-from common import fit_exponent, interleaved, peak_memory_mb  # noqa: E402
+from common import bootstrap_mean_ci, fit_exponent, interleaved, peak_memory_mb  # noqa: E402
 
 
 def test_peak_memory_sees_a_transient_allocation_and_not_a_small_one():
@@ -27,6 +27,18 @@ def test_peak_memory_sees_a_transient_allocation_and_not_a_small_one():
 
     assert 55 <= peak_memory_mb(big) <= 80
     assert peak_memory_mb(lambda: torch.ones(16)) < 8
+
+
+def test_bootstrap_interval_is_wide_where_a_few_values_hold_the_mean():
+    import numpy as np
+
+    assert bootstrap_mean_ci([0.2] * 30) == pytest.approx((0.2, 0.2))
+    few = np.r_[np.zeros(27), [0.5, 0.6, 0.7]]  # mean 0.06, three pairs hold it all
+    lo, hi = bootstrap_mean_ci(few)
+    assert lo < few.mean() < hi and hi - lo > 0.06 and lo >= 0
+    spread = np.full(30, 0.06)
+    assert bootstrap_mean_ci(spread)[1] - bootstrap_mean_ci(spread)[0] < 1e-9
+    assert bootstrap_mean_ci(few) == (lo, hi)  # its own seeded generator: the same interval again
 
 
 def test_fit_exponent_recovers_a_power_law():
@@ -262,6 +274,14 @@ def test_calibration_diff_pairs_the_two_models_pair_by_pair_per_bin(tmp_path, mo
     # equal bin means, but the pairs disagree: the interval spans both signs
     assert rare["diff"] == pytest.approx(0.0) and rare["low"] < 0 < rare["high"] and rare["corr"] == pytest.approx(-1.0)
     assert bins["0.2 < p <= 0.5"]["corr"] is None  # one pair
+    assert z["base_ci95"][0] == 0.0 and z["base_ci95"][1] == pytest.approx(0.1) and z["other_ci95"][0] >= 0.1 - 1e-9
+    # one table: each bin's share and its interval, nothing paired
+    monkeypatch.setattr(sys, "argv", ["calibration_diff.py", "--per-pair", str(a), "--json", str(tmp_path / "one.json")])
+    calibration_diff.main()
+    one = {r["bin"]: r for r in json.loads((tmp_path / "one.json").read_text())["bins"]}
+    assert one["p = 0"]["base_ci95"] == z["base_ci95"] and "diff" not in one["p = 0"]
+    monkeypatch.setattr(sys, "argv", ["calibration_diff.py", "--per-pair", str(a), str(b), "--json",
+                                      str(tmp_path / "o.json")])
     other.iloc[1:].to_parquet(b)
     with pytest.raises(SystemExit, match="other pairs"):
         calibration_diff.main()

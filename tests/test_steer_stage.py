@@ -206,10 +206,13 @@ def test_detection_calibration_diagnostic_runs_on_a_trained_run(trained_run, tmp
     assert lines[0].startswith("4 detection pairs, 2 samples") and "critic+ae" in lines[1]
     out = json.loads((tmp_path / "cal.json").read_text())
     assert out["sources"] == ["sim", "critic", "critic+ae", "model"] and out["pairs"] == 4
-    assert sum(r["pairs"] for r in out["bins"]) == 4 and len(lines) == 2 + len(out["bins"]) + 2
+    assert sum(r["pairs"] for r in out["bins"]) == 4 and len(lines) == 2 + len(out["bins"]) + 3
+    assert lines[2 + len(out["bins"])].startswith("95% interval of each share")
     for r in out["bins"]:
         for k in out["sources"]:
             assert 0 <= r[k]["share"] <= r[k]["any"] + 1e-9 <= 1 + 1e-9
+            lo, hi = r[k]["share_ci95"]
+            assert lo - 1e-9 <= r[k]["share"] <= hi + 1e-9
     assert set(out["best_of_samples"]["model"]) == {"tpr", "tnr"}
     only = bench("--sources", "sim,critic", "--per-pair", str(tmp_path / "pairs.parquet"),
                  "--json", str(tmp_path / "only.json"))

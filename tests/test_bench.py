@@ -117,6 +117,22 @@ def test_world_model_diagnostics_write_their_json_on_a_trained_run(smoke_trained
     assert all(s % d["window"] == 0 for s in d["steps"])
 
 
+def test_context_error_grows_from_the_first_window_on_a_trained_run(smoke_trained, tmp_path, monkeypatch):
+    """bench/context_error.py on the smoke run: one row per window that a held-out episode reaches,
+    errors positive, the deterministic path's beside the sampled one's."""
+    import context_error
+
+    run_dir, _, _ = smoke_trained
+    monkeypatch.setattr(sys, "argv", ["context_error.py", "--run-dir", str(run_dir), "--windows", "3", "--samples", "2",
+                                      "--json", str(tmp_path / "c.json")])
+    context_error.main()
+    out = json.loads((tmp_path / "c.json").read_text())
+    rows = out["windows"]
+    assert 1 <= len(rows) <= 3 and [r["window"] for r in rows] == list(range(1, len(rows) + 1))
+    assert all(r["rms_noise1"] > 0 and r["rms_noise0"] > 0 and r["episodes"] >= 1 for r in rows)
+    assert rows[0]["episodes"] >= rows[-1]["episodes"]
+
+
 def test_label_spread_finds_the_score_differences_and_the_flipped_verdicts(labelled, tmp_path, monkeypatch):
     """bench/label_spread.py on the labelled smoke run and a copy whose steered scores moved by
     a known amount: the largest difference, and a verdict pushed across the threshold."""

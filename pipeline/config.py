@@ -181,8 +181,8 @@ class WorldModelTrainConfig:
             draws from the trainer's generator. On the embedded model (2026-12-22, 500 pairs)
             0.1 cut the one-window error from recorded frames by a quarter but made the
             deterministic path turn less and raised the rare bin (0.053 to 0.090); 0.3,
-            Ctrl-World's level, made every figure worse (docs/results.md, "History noise
-            augmentation").
+            Ctrl-World's level, made every world-model metric and the rare bin worse
+            (docs/results.md, "History noise augmentation").
     """
 
     vae_steps: int = 3000

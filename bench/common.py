@@ -171,6 +171,18 @@ def detection_run(args):
     return R, model, frames, gt
 
 
+def run_sim(R):
+    """The run's ``sim`` config, as its ``simulate`` stage recorded it (its renderer reads the
+    imagined frames; its constants are the true dynamics)."""
+    from pipeline.config import SimConfig
+    from pipeline.rundir import RunDir
+
+    manifest = RunDir(R).manifest("simulate")
+    if manifest is None:
+        raise SystemExit(f"{R} has no finished simulate stage: run `pipeline run stage=train_critic run_dir={R}` first")
+    return SimConfig(**manifest["config"]["sim"])
+
+
 def bootstrap_mean_ci(values, boot: int = 2000, seed: int = 0) -> tuple[float, float]:
     """95% bootstrap interval of the mean of ``values`` (resampled with replacement ``boot``
     times, from its own seeded generator): how much a bin's share depends on which pairs it holds."""

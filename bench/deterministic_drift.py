@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from common import detection_run, run_dir_parser, write_json
+from common import detection_run, run_dir_parser, run_sim, write_json
 
 
 #: windows ending within this distance (m) of the arena's edge are left out (the car is cut off
@@ -267,18 +267,6 @@ def main() -> None:
               + ", ".join(f"{k} rad: {v['error_mean']:.3f} m ({v['share']:.1%})"
                           for k, v in ow["by_heading_error"].items() if v["windows"]))
     write_json(args.json, out)
-
-
-def run_sim(R):
-    """The run's ``sim`` config, as its ``simulate`` stage recorded it (its renderer reads the
-    imagined frames; its constants are the true dynamics)."""
-    from pipeline.config import SimConfig
-    from pipeline.rundir import RunDir
-
-    manifest = RunDir(R).manifest("simulate")
-    if manifest is None:
-        raise SystemExit(f"{R} has no finished simulate stage: run `pipeline run stage=train_critic run_dir={R}` first")
-    return SimConfig(**manifest["config"]["sim"])
 
 
 if __name__ == "__main__":

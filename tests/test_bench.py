@@ -133,6 +133,32 @@ def test_context_error_grows_from_the_first_window_on_a_trained_run(smoke_traine
     assert rows[0]["episodes"] >= rows[-1]["episodes"]
 
 
+def test_spread_instrument_measures_the_metrics_pairs_and_an_exact_instrument_on_rendered_frames(
+        smoke_trained, tmp_path, monkeypatch):
+    """bench/spread_instrument.py on the smoke run: the metric's pairs and spreads, and the renderer
+    fit on rendered true end states gives back the true spread (the instrument alone is exact), so
+    any gap through the autoencoder is the decoder's. (The smoke autoencoder draws no car, so its
+    model and through-autoencoder spreads are the reader's constant no-car answer: the real run's
+    figures are in docs/results.md.)"""
+    import spread_instrument
+
+    run_dir, _, _ = smoke_trained
+    metrics = json.loads((run_dir / "train_world_model" / "metrics.json").read_text())
+    monkeypatch.setattr(sys, "argv", ["spread_instrument.py", "--run-dir", str(run_dir), "--true-samples", "128",
+                                      "--json", str(tmp_path / "s.json")])
+    spread_instrument.main()
+    out = json.loads((tmp_path / "s.json").read_text())
+    assert out["pairs"] == metrics["pairs"] > 0 and len(out["per_pair"]) == out["pairs"]
+    assert out["heading_std_model"] == pytest.approx(metrics["heading_std_model"], rel=1e-5)
+    assert out["position_std_model"] == pytest.approx(metrics["position_std_model"], rel=1e-5)
+    # Monte Carlo of the flips against the metric's exact heading variance (128 draws: ~9% std)
+    assert out["heading_std_true"] == pytest.approx(metrics["heading_std_true"], rel=0.3)
+    assert out["heading_std_true_rendered"] == pytest.approx(out["heading_std_true"], rel=0.1)
+    assert out["position_std_true_rendered"] == pytest.approx(out["position_std_true"], rel=0.1)
+    assert out["coverage_ratio_vs_true"] == pytest.approx(out["heading_std_model"] / out["heading_std_true"])
+    assert "heading_std_true_through_ae" in out and out["ae_heading_error_median"] >= 0
+
+
 def test_label_spread_finds_the_score_differences_and_the_flipped_verdicts(labelled, tmp_path, monkeypatch):
     """bench/label_spread.py on the labelled smoke run and a copy whose steered scores moved by
     a known amount: the largest difference, and a verdict pushed across the threshold."""

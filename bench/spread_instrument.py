@@ -21,6 +21,10 @@ ways, as the standard deviation of the end-of-window heading and position:
   then read: the truth through the instrument the model's frames go through;
 - ``model``: the model's end frames over ``--samples`` noises, decoded and read (the metric).
 
+It also measures the floor of ``window_position_error`` (the metric's windows; the true dynamics
+under one fresh flip draw, against the recorded end): exact (``flips_only_error``, as the metric
+has it) and through the autoencoder and reader (what a perfect dynamics model would score).
+
 ``model / true`` is the metric as written (up to the sample counts); ``model / true_through_ae``
 compares like with like, both through the decoder and reader. If the second ratio is near 1
 while the first is far from it, the instrument, not the dynamics, makes the gap.
@@ -115,6 +119,25 @@ def main() -> None:
     z = torch.cat([m.encode_frames(frames[a:a + 2048]) for a in range(0, len(frames), 2048)])
     ae_st = M._read_frames_state(m, z[:, None], sim)[:, 0].view(n, T, 3)
 
+    # the window error's floor: `window_position_error`'s windows (every H-step window of the
+    # held-out episodes, the first 2,000), the true dynamics from the recorded state under one
+    # fresh flip draw, rendered, through the autoencoder, read: what a perfect dynamics model scores
+    starts = []
+    for e in held:
+        a, L = int(fr.starts[e]), int(fr.lengths[e])
+        starts += [a + s0 for s0, _ in episode_windows(L, H)]
+    starts = np.array(starts[:2000], dtype=np.int64)
+    wa = fr.action[starts[:, None] + np.arange(H)[None], 0].astype(np.float64)
+    wend = rollout(fr.state[starts].astype(np.float64), wa, sample_flips(rng, wa.shape, p.flip_prob), p)[:, -1]
+    wframes = M._u8(downsample(render(wend, p, int(sim.image_size), goal=True), m.spec.image_size))
+    wz = torch.cat([m.encode_frames(wframes[a:a + 2048]) for a in range(0, len(wframes), 2048)])
+    w_ae = M._read_frames_state(m, wz[:, None], sim)[:, 0, :2].numpy()
+    rec = fr.state[starts + H, :2]
+    floor = {"windows": int(len(starts)),
+             "flips_only_error": float(np.linalg.norm(wend[:, :2] - rec, axis=-1).mean()),
+             "flips_through_ae_error": float(np.linalg.norm(w_ae - rec, axis=-1).mean()),
+             "ae_error_on_those_ends": float(np.linalg.norm(w_ae - wend[:, :2], axis=-1).mean())}
+
     src = {"true": true_st, "true_rendered": rendered_st, "true_through_ae": ae_st, "model": model_st}
     sp = {k: _spreads(v) for k, v in src.items()}
     out: dict = {"run_dir": str(R), "pairs": n, "samples_model": samples, "samples_true": T, "seed": seed}
@@ -128,6 +151,7 @@ def main() -> None:
     # the instrument's error on the true end states (what the spread it adds comes from)
     out["ae_heading_error_median"] = float(M._wrap(ae_st[..., 2] - true_st[..., 2]).abs().median())
     out["ae_position_error_mean"] = float((ae_st[..., :2] - true_st[..., :2]).norm(dim=-1).mean())
+    out["window_error_floor"] = floor
     out["per_pair"] = [{"row": int(r), **{f"heading_std_{k}": float(v["heading_var"][i].sqrt()) for k, v in sp.items()},
                         **{f"position_std_{k}": float(v["pos_std"][i]) for k, v in sp.items()}}
                        for i, r in enumerate(rows)]
@@ -141,6 +165,9 @@ def main() -> None:
               f"position {_fmt(out[f'position_spread_ratio_vs_{ref}'])}")
     print(f"autoencoder on the true end states: heading error median {out['ae_heading_error_median']:.3f} rad, "
           f"position error mean {out['ae_position_error_mean']:.4f} m")
+    print(f"window_position_error's floor on its {floor['windows']} windows: the true dynamics under fresh flips "
+          f"{floor['flips_only_error']:.4f} m, the same ends through the autoencoder {floor['flips_through_ae_error']:.4f} m "
+          f"(the autoencoder's own error on them {floor['ae_error_on_those_ends']:.4f} m)")
     write_json(args.json, out)
 
 

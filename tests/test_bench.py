@@ -157,6 +157,8 @@ def test_spread_instrument_measures_the_metrics_pairs_and_an_exact_instrument_on
     assert out["position_std_true_rendered"] == pytest.approx(out["position_std_true"], rel=0.1)
     assert out["coverage_ratio_vs_true"] == pytest.approx(out["heading_std_model"] / out["heading_std_true"])
     assert "heading_std_true_through_ae" in out and out["ae_heading_error_median"] >= 0
+    floor = out["window_error_floor"]  # window_position_error's own windows, the true dynamics
+    assert floor["windows"] == metrics["windows"] and floor["flips_only_error"] > 0
 
 
 def test_label_spread_finds_the_score_differences_and_the_flipped_verdicts(labelled, tmp_path, monkeypatch):

@@ -336,9 +336,11 @@ def test_position_spread_ratio_is_none_where_one_frame_windows_leave_the_positio
     assert m["pairs"] == 4 and m["heading_std_true"] > 0
     if window == 1:
         assert m["position_std_true"] < M.MIN_TRUE_POSITION_STD and m["position_spread_ratio"] is None
+        assert m["position_spread_ratio_median_pair"] is None
     else:
         assert m["position_std_true"] > 1e-3
         assert m["position_spread_ratio"] == pytest.approx(m["position_std_model"] / m["position_std_true"])
+        assert m["position_spread_ratio_median_pair"] is not None and m["position_spread_ratio_median_pair"] >= 0
 
 
 def test_profile_paper_builds_the_papers_dubins_world_model():

@@ -188,6 +188,10 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
     acts = np.repeat(A[..., 0].numpy().astype(np.float64), mc, 0)
     end = rollout(init, acts, sample_flips(rng, acts.shape, p.flip_prob), p)[:, -1, :2].reshape(n, mc, 2)
     true_pos_std = np.linalg.norm(end.std(axis=1, ddof=1), axis=-1)
+    # the median pair's position ratio: the pooled one is decided by the few pairs where the reader
+    # loses the car in a decoded frame (docs/results.md, "What the spread ratios measure")
+    tp = torch.from_numpy(true_pos_std).float()
+    pos_median_pair = None if float(tp.min()) < MIN_TRUE_POSITION_STD else float((pos_std / tp).median())
     ratio = math.sqrt(float(model_var.mean()) / float(true_var.mean()))
     per_pair = (model_var.sqrt() / true_var.sqrt())
     # the true heading at the window's end sits inside the model's spread?
@@ -202,6 +206,7 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
         "position_std_true": float(true_pos_std.mean()),
         # end-of-window position std, model / true (the heading's counterpart is coverage_ratio)
         "position_spread_ratio": spread_ratio(float(pos_std.mean()), float(true_pos_std.mean())),
+        "position_spread_ratio_median_pair": pos_median_pair,
         "true_end_within_2std": float((z.abs() <= 2).float().mean()),
         "pairs": int(n),
         "samples": int(samples),

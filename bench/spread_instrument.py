@@ -92,15 +92,8 @@ def main() -> None:
     _, held = split_episodes(fr.num_episodes, wm["train"]["holdout_fraction"], seed)
     H = m.window
     # the metric's selection (pipeline.world_models.metrics.coverage), to the draw
-    cand = []
-    for e in held:
-        a, L = int(fr.starts[e]), int(fr.lengths[e])
-        for s, _ in episode_windows(L, H, stride=1):
-            chunk = fr.action[a + s:a + s + H, 0]
-            if np.abs(chunk).min() >= 0.6 * p.max_omega:
-                cand.append(a + s)
     rng = np.random.default_rng(seed)
-    rows = np.sort(rng.choice(np.array(cand), size=min(pairs, len(cand)), replace=False))
+    rows = M.coverage_rows(fr, held, H, p.max_omega, pairs, rng)
     n = len(rows)
     gen = torch.Generator().manual_seed(seed)
     Z0 = M._encode_rows(m, fr, rows)

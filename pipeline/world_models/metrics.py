@@ -145,6 +145,21 @@ def spread_ratio(model_std: float, true_std: float) -> float | None:
     return None if true_std < MIN_TRUE_POSITION_STD else model_std / true_std
 
 
+def coverage_rows(frames: Frames, episodes: np.ndarray, H: int, max_omega: float, pairs: int,
+                  rng: np.random.Generator, min_turn: float = 0.6) -> np.ndarray:
+    """:func:`coverage`'s windows: the first frames (sorted) of up to ``pairs`` H-step windows of
+    ``episodes``, drawn with ``rng``, whose every action turns at least ``min_turn * max_omega``."""
+    cand = []
+    for e in episodes:
+        a, L = int(frames.starts[e]), int(frames.lengths[e])
+        for s, _ in episode_windows(L, H, stride=1):
+            if np.abs(frames.action[a + s:a + s + H, 0]).min() >= min_turn * max_omega:
+                cand.append(a + s)
+    if not cand:
+        return np.zeros(0, np.int64)
+    return np.sort(rng.choice(np.array(cand), size=min(pairs, len(cand)), replace=False))
+
+
 @torch.no_grad()
 def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs: int = 32, samples: int = 64,
              min_turn: float = 0.6) -> dict:
@@ -157,17 +172,10 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
     """
     H = model.window
     p = sim.params()
-    cand = []
-    for e in episodes:
-        a, L = int(frames.starts[e]), int(frames.lengths[e])
-        for s, _ in episode_windows(L, H, stride=1):
-            chunk = frames.action[a + s:a + s + H, 0]
-            if np.abs(chunk).min() >= min_turn * p.max_omega:
-                cand.append(a + s)
-    if not cand:
-        return {"pairs": 0}
     rng = np.random.default_rng(seed)
-    rows = np.sort(rng.choice(np.array(cand), size=min(pairs, len(cand)), replace=False))
+    rows = coverage_rows(frames, episodes, H, p.max_omega, pairs, rng, min_turn)
+    if len(rows) == 0:
+        return {"pairs": 0}
     gen = torch.Generator().manual_seed(seed)
     Z0 = _encode_rows(model, frames, rows)
     A = torch.from_numpy(frames.action[rows[:, None] + np.arange(H)[None]])

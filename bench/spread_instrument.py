@@ -29,7 +29,8 @@ has it) and through the autoencoder and reader (what a perfect dynamics model wo
 compares like with like, both through the decoder and reader. If the second ratio is near 1
 while the first is far from it, the instrument, not the dynamics, makes the gap.
 
-``--json`` writes the four spreads, both ratios, per-pair values and the counts.
+``--json`` writes the four spreads, the model's ratio to each of the three true ones, the
+autoencoder's error on the true ends, the window error's floor, per-pair spreads and the counts.
 """
 
 from __future__ import annotations
@@ -44,8 +45,8 @@ import torch
 from common import run_sim, write_json
 
 
-def _circ_std(theta: torch.Tensor) -> torch.Tensor:
-    """Per-row std of angles ``(n, S)`` about their circular mean (the metric's definition)."""
+def _circ_var(theta: torch.Tensor) -> torch.Tensor:
+    """Per-row variance of angles ``(n, S)`` about their circular mean (the metric's definition)."""
     mean = torch.atan2(theta.sin().mean(1), theta.cos().mean(1))
     dev = torch.atan2((theta - mean[:, None]).sin(), (theta - mean[:, None]).cos())
     return dev.var(dim=1)
@@ -53,7 +54,7 @@ def _circ_std(theta: torch.Tensor) -> torch.Tensor:
 
 def _spreads(states: torch.Tensor) -> dict:
     """``states (n, S, 3)`` -> per-pair heading variance and position std (the metric's forms)."""
-    return {"heading_var": _circ_std(states[..., 2]), "pos_std": states[..., :2].std(dim=1).norm(dim=-1)}
+    return {"heading_var": _circ_var(states[..., 2]), "pos_std": states[..., :2].std(dim=1).norm(dim=-1)}
 
 
 def _fmt(v) -> str:

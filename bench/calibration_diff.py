@@ -69,8 +69,7 @@ def main() -> None:
         if two:
             o = s[f"{col}_other"].to_numpy(float)
             d = o - a
-            boot = d[rng.integers(0, len(d), size=(args.boot, len(d)))].mean(axis=1)
-            low, high = (float(v) for v in np.percentile(boot, [2.5, 97.5]))
+            low, high = bootstrap_mean_ci(d, args.boot, rng=rng)  # one generator across the bins
             corr = float(np.corrcoef(a, o)[0, 1]) if len(s) > 1 and a.std() > 0 and o.std() > 0 else None
             row.update({"other": float(o.mean()), "other_ci95": list(bootstrap_mean_ci(o, args.boot, args.seed)),
                         "diff": float(d.mean()), "low": low, "high": high, "corr": corr})

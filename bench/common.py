@@ -183,15 +183,16 @@ def run_sim(R):
     return SimConfig(**manifest["config"]["sim"])
 
 
-def bootstrap_mean_ci(values, boot: int = 2000, seed: int = 0) -> tuple[float, float]:
+def bootstrap_mean_ci(values, boot: int = 2000, seed: int = 0, rng=None) -> tuple[float, float]:
     """95% bootstrap interval of the mean of ``values`` (resampled with replacement ``boot``
-    times, from its own seeded generator): how much a bin's share depends on which pairs it holds."""
+    times, from its own generator seeded with ``seed``, or from ``rng`` where given): how much a
+    bin's share depends on which pairs it holds."""
     import numpy as np
 
     v = np.asarray(values, dtype=float)
     if len(v) == 0:
         return float("nan"), float("nan")
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed) if rng is None else rng
     means = v[rng.integers(0, len(v), size=(boot, len(v)))].mean(axis=1)
     lo, hi = np.percentile(means, [2.5, 97.5])
     return float(lo), float(hi)

@@ -36,6 +36,7 @@ def main() -> None:
     args = ap.parse_args()
     from pipeline.data.frames import load_frames
     from pipeline.world_models import load_world_model
+    from pipeline.world_models import metrics as M
     from pipeline.world_models.train_tiny import split_episodes
 
     torch.manual_seed(args.seed)
@@ -51,7 +52,7 @@ def main() -> None:
         K = min(W, (L - 1) // H)
         if K < 1:
             continue
-        img = torch.from_numpy(fr.images[a:a + L]).permute(0, 3, 1, 2).float() / 255
+        img = M._u8(fr.images[a:a + L])
         lat = m.encode_frames(img)
         acts = torch.from_numpy(fr.action[a:a + K * H])[None].float()
         for scale in (1.0, 0.0):

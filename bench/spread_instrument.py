@@ -57,6 +57,24 @@ def _spreads(states: torch.Tensor) -> dict:
     return {"heading_var": _circ_var(states[..., 2]), "pos_std": states[..., :2].std(dim=1).norm(dim=-1)}
 
 
+def _render(states: np.ndarray, p, sim, size: int) -> torch.Tensor:
+    """States ``(N, 3)`` -> frames ``(N, 3, size, size)`` in [0, 1], as the dataset renders them
+    (at ``sim.image_size``, area-averaged to the world model's size)."""
+    from pipeline.data.frames import downsample
+    from pipeline.sim.render import render
+    from pipeline.world_models import metrics as M
+
+    return M._u8(downsample(render(states, p, int(sim.image_size), goal=True), size))
+
+
+def _read_through_ae(model, frames: torch.Tensor, sim) -> torch.Tensor:
+    """Frames ``(N, 3, S, S)`` -> states ``(N, 3)`` read after the world model's encoder and decoder."""
+    from pipeline.world_models import metrics as M
+
+    z = torch.cat([model.encode_frames(frames[a:a + 2048]) for a in range(0, len(frames), 2048)])
+    return M._read_frames_state(model, z[:, None], sim)[:, 0]
+
+
 def _fmt(v) -> str:
     return "n/a" if v is None else f"{v:.2f}"
 
@@ -71,12 +89,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=None, help="default: the run's seed (the metric's pairs)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    from pipeline.data.frames import downsample, load_frames
+    from pipeline.data.frames import load_frames
     from pipeline.sim.dubins import rollout, sample_flips
-    from pipeline.sim.render import render
     from pipeline.world_models import load_world_model
     from pipeline.world_models import metrics as M
-    from pipeline.world_models.base import episode_windows
     from pipeline.world_models.train_tiny import split_episodes
 
     R = Path(args.run_dir)
@@ -107,25 +123,17 @@ def main() -> None:
     acts = np.repeat(A[..., 0].numpy().astype(np.float64), T, 0)
     end = rollout(init, acts, sample_flips(rng, acts.shape, p.flip_prob), p)[:, -1]  # (n T, 3)
     true_st = torch.from_numpy(end).float().view(n, T, 3)
-    imgs = downsample(render(end, p, int(sim.image_size), goal=True), m.spec.image_size)
-    frames = M._u8(imgs)
+    frames = _render(end, p, sim, m.spec.image_size)
     rendered_st = M.read_frames(frames, sim).view(n, T, 3)
-    z = torch.cat([m.encode_frames(frames[a:a + 2048]) for a in range(0, len(frames), 2048)])
-    ae_st = M._read_frames_state(m, z[:, None], sim)[:, 0].view(n, T, 3)
+    ae_st = _read_through_ae(m, frames, sim).view(n, T, 3)
 
     # the window error's floor: `window_position_error`'s windows (every H-step window of the
     # held-out episodes, the first 2,000), the true dynamics from the recorded state under one
     # fresh flip draw, rendered, through the autoencoder, read: what a perfect dynamics model scores
-    starts = []
-    for e in held:
-        a, L = int(fr.starts[e]), int(fr.lengths[e])
-        starts += [a + s0 for s0, _ in episode_windows(L, H)]
-    starts = np.array(starts[:2000], dtype=np.int64)
+    starts = M.tiled_window_starts(fr, held, H)
     wa = fr.action[starts[:, None] + np.arange(H)[None], 0].astype(np.float64)
     wend = rollout(fr.state[starts].astype(np.float64), wa, sample_flips(rng, wa.shape, p.flip_prob), p)[:, -1]
-    wframes = M._u8(downsample(render(wend, p, int(sim.image_size), goal=True), m.spec.image_size))
-    wz = torch.cat([m.encode_frames(wframes[a:a + 2048]) for a in range(0, len(wframes), 2048)])
-    w_ae = M._read_frames_state(m, wz[:, None], sim)[:, 0, :2].numpy()
+    w_ae = _read_through_ae(m, _render(wend, p, sim, m.spec.image_size), sim)[:, :2].numpy()
     rec = fr.state[starts + H, :2]
     floor = {"windows": int(len(starts)),
              "flips_only_error": float(np.linalg.norm(wend[:, :2] - rec, axis=-1).mean()),

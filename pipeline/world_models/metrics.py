@@ -59,6 +59,16 @@ def _imagine_rows(model, Z0: torch.Tensor, actions: torch.Tensor, gen: torch.Gen
     return model.imagine(Z0[:, None], actions, noise)
 
 
+def tiled_window_starts(frames: Frames, episodes: np.ndarray, n: int, max_windows: int = 2000) -> np.ndarray:
+    """First rows of the back-to-back ``n``-step windows of ``episodes`` (in episode order, the
+    first ``max_windows``): the windows :func:`position_errors` measures."""
+    starts = []
+    for e in episodes:
+        a, L = int(frames.starts[e]), int(frames.lengths[e])
+        starts += [a + s for s, _ in episode_windows(L, n)]
+    return np.array(starts[:max_windows], dtype=np.int64)
+
+
 @torch.no_grad()
 def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int, open_loop: int = 20,
                     samples: int = 4, max_windows: int = 2000) -> dict:
@@ -66,13 +76,8 @@ def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int,
     H = model.window
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
-    starts, long_starts = [], []
-    for e in episodes:
-        a, L = int(frames.starts[e]), int(frames.lengths[e])
-        starts += [a + s for s, _ in episode_windows(L, H)]
-        long_starts += [a + s for s, _ in episode_windows(L, open_loop, stride=open_loop)]
-    starts = np.array(starts[:max_windows], dtype=np.int64)
-    long_starts = np.array(long_starts[:max_windows], dtype=np.int64)
+    starts = tiled_window_starts(frames, episodes, H, max_windows)
+    long_starts = tiled_window_starts(frames, episodes, open_loop, max_windows)
     out: dict = {"windows": int(len(starts)), "samples_per_window": samples}
     if len(starts) == 0:
         return out

@@ -85,6 +85,10 @@ class SimulateConfig:
             share of them (so that the robust kind is robust by the event the critic scores;
             ``bench/demo_design.py`` measures both designs).
         screen_samples: replays per screened demo.
+        risky_clearance: how near the risky expert passes the disc: it hard-tracks a line
+            ``risky_clearance`` to ``risky_clearance + 0.05`` m below the disc's edge (default 0.05).
+            Nearer lines make its demos riskier (their mean ``p_collision`` 0.34 at 0.05, 0.40 at 0;
+            ``experiment=demo_design`` sweeps it).
         detection_pairs: (initial state, action sequence) pairs (paper: 5,000).
         detection_horizon: length of their action sequences in steps.
         mc_samples: Monte Carlo samples of the flips per ground-truth estimate (paper: 10,000).
@@ -98,6 +102,7 @@ class SimulateConfig:
     demos_risky: int = 20
     robust_max_p_collision: Optional[float] = added_option(None)
     screen_samples: int = added_option(200)
+    risky_clearance: float = added_option(0.05)
     detection_pairs: int = 500
     detection_horizon: int = 50
     mc_samples: int = 2000
@@ -114,6 +119,9 @@ class SimulateConfig:
         _check(self.robust_max_p_collision is None or 0.0 <= self.robust_max_p_collision < 1.0,
                f"simulate.robust_max_p_collision must be null or in [0, 1), got {self.robust_max_p_collision}")
         _check(self.screen_samples >= 1, f"simulate.screen_samples must be >= 1, got {self.screen_samples}")
+        _check(0.0 <= self.risky_clearance <= 1.0,
+               f"simulate.risky_clearance must be in [0, 1] m (the risky line's distance below the disc), "
+               f"got {self.risky_clearance}")
 
 
 @dataclass
@@ -873,7 +881,7 @@ class EvaluateConfig:
 
 
 #: the settings of ``simulate`` that change only the demos (an ``experiment.designs`` entry sets these)
-DEMO_SETTINGS = ("demos_robust", "demos_risky", "robust_max_p_collision", "screen_samples")
+DEMO_SETTINGS = ("demos_robust", "demos_risky", "robust_max_p_collision", "screen_samples", "risky_clearance")
 
 
 @dataclass

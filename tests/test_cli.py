@@ -52,6 +52,7 @@ def test_stages_lists_every_stage(capsys, tmp_path):
         ("sim.flip_prob=abc", "invalid config"),
         ("sim.image_size=30", "multiple of 8"),
         ("simulate.robust_max_p_collision=1.5", "simulate.robust_max_p_collision must be null or in [0, 1)"),
+        ("simulate.risky_clearance=-0.1", "simulate.risky_clearance must be in [0, 1] m"),
         ("experiment=policy_improvment", "did you mean 'policy_improvement'?"),
         ("steering.method=magic", "unknown steering method 'magic'"),
         ("steering.gradient=fast", "steering.gradient must be one of"),

@@ -107,6 +107,27 @@ def test_demonstrators_produce_successful_robust_and_risky_demos_that_differ():
     assert risky_clearance < P.disc_radius + 0.15 < robust_clearance
 
 
+def test_the_risky_clearance_moves_the_risky_line_and_its_default_is_the_old_design():
+    from pipeline.sim.demonstrator import RISKY_CLEARANCE
+
+    default = expert_demos(0, 12, P, np.random.default_rng(3))
+    assert RISKY_CLEARANCE == 0.05
+    # the default draws the line exactly as the fixed 5-10 cm design did (same values, same stream)
+    same = expert_demos(0, 12, P, np.random.default_rng(3), risky_clearance=0.05)
+    assert [d.params["line_y"] for d in default] == [d.params["line_y"] for d in same]
+    below = np.array([-d.params["line_y"] - P.disc_radius for d in default])
+    assert ((below >= 0.05) & (below <= 0.10)).all(), below
+    near = expert_demos(0, 12, P, np.random.default_rng(3), risky_clearance=0.0)
+    below_near = np.array([-d.params["line_y"] - P.disc_radius for d in near])
+    assert ((below_near >= 0.0) & (below_near <= 0.05)).all(), below_near
+    for d in near:  # still successes under their own flips
+        assert first_event(d.states[None], P, goal=True)[0][0] == SUCCESS
+    rng = np.random.default_rng(4)
+    p = [np.mean([monte_carlo(d.states[0], d.actions, P, 1000, rng, goal=True)["p_collision"] for d in ds])
+         for ds in (default, near)]
+    assert p[1] > p[0], p  # the nearer line makes the near-misses riskier
+
+
 def test_the_replay_screen_keeps_only_robust_demos_that_rarely_enter_the_disc():
     from pipeline.sim.demonstrator import replay_screen
 

@@ -8,7 +8,7 @@
 # demos, then runs every row and seed there as experiment=policy_improvement does. The report
 # tables and plots each row's success against the risky share, per number of demos. A design
 # sets only demo settings (simulate.demos_robust, demos_risky, robust_max_p_collision,
-# screen_samples). Command-line overrides apply to every design, e.g. the unscreened robust
+# screen_samples, risky_clearance). Command-line overrides apply to every design, e.g. the unscreened robust
 # expert: simulate.robust_max_p_collision=null (profile=default screens at 0.02).
 defaults:
   - policy_improvement
@@ -23,3 +23,7 @@ experiment:
     risky25_n120: [simulate.demos_robust=90, simulate.demos_risky=30]
     risky50_n120: [simulate.demos_robust=60, simulate.demos_risky=60]
     risky75_n120: [simulate.demos_robust=30, simulate.demos_risky=90]
+    # the risky expert's line nearer the disc (simulate.risky_clearance, default 0.05 m: the line
+    # 5-10 cm below it): riskier near-misses at the share with the most room above
+    risky50_n40_c025: [simulate.demos_robust=20, simulate.demos_risky=20, simulate.risky_clearance=0.025]
+    risky50_n40_c0: [simulate.demos_robust=20, simulate.demos_risky=20, simulate.risky_clearance=0.0]

@@ -82,7 +82,8 @@ def simulate_all(out: Path, sim, sizes, seed: int) -> dict:
     keep = None
     if sizes.robust_max_p_collision is not None:
         keep = {"robust": replay_screen(sizes.robust_max_p_collision, sizes.screen_samples, p, rng["screen"])}
-    demos = expert_demos(sizes.demos_robust, sizes.demos_risky, p, rng["demos"], keep=keep)
+    demos = expert_demos(sizes.demos_robust, sizes.demos_risky, p, rng["demos"], keep=keep,
+                         risky_clearance=sizes.risky_clearance)
     n = write_dataset(out / "demos", "demos", demos, p, size, goal=True)
     rows = []
     for i, d in enumerate(tqdm(demos, desc="ground truth of demos", leave=False)):

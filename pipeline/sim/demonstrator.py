@@ -9,7 +9,8 @@ succeed (as in the paper's Sec. 6.2, all demonstrations are successes):
   back up to about +0.5 rad: wide clearance from the disc, and back toward the middle
   of the arena so that drift does not carry it out of the bounds.
 - risky: drive straight to x ~ -(r + 0.7..0.85), then hard-track the line
-  y = -(r + 0.05..0.10), passing just below the disc: it succeeds by chance.
+  y = -(r + c..c + 0.05), passing just below the disc: it succeeds by chance. The clearance
+  ``c`` is ``simulate.risky_clearance`` (default 0.05 m: the line 5 to 10 cm below the disc).
 
 ../shared/DESIGN.md records a first version of this design (robust: straighten to heading
 0 after x > -0.2). Measured here, its robust demos replayed open loop under fresh flips
@@ -69,7 +70,12 @@ def _controller(kind: str, s: np.ndarray, knobs: dict, p: DubinsParams) -> np.nd
     return np.clip(gain * _wrap(target - th), -p.max_omega, p.max_omega)
 
 
-def _sample_knobs(kind: str, rng: np.random.Generator, n: int, p: DubinsParams) -> dict:
+#: the risky expert's default clearance ``c`` (m): it tracks a line ``c`` to ``c + 0.05`` below the disc
+RISKY_CLEARANCE = 0.05
+
+
+def _sample_knobs(kind: str, rng: np.random.Generator, n: int, p: DubinsParams,
+                  risky_clearance: float = RISKY_CLEARANCE) -> dict:
     if kind == "robust":
         return {
             "heading": rng.uniform(-0.75, -0.65, n),
@@ -79,14 +85,15 @@ def _sample_knobs(kind: str, rng: np.random.Generator, n: int, p: DubinsParams) 
     if kind == "risky":
         return {
             "turn_x": -(p.disc_radius + rng.uniform(0.7, 0.85, n)),
-            "line_y": -(p.disc_radius + rng.uniform(0.05, 0.10, n)),
+            "line_y": -(p.disc_radius + rng.uniform(risky_clearance, risky_clearance + 0.05, n)),
         }
     raise ValueError(f"demo kind must be one of {KINDS}, got {kind!r}")
 
 
-def run_expert(kind: str, n: int, p: DubinsParams, rng: np.random.Generator) -> list[Demo]:
+def run_expert(kind: str, n: int, p: DubinsParams, rng: np.random.Generator,
+               risky_clearance: float = RISKY_CLEARANCE) -> list[Demo]:
     """Run ``n`` closed-loop episodes of one expert under the flips; return the successful ones."""
-    knobs = _sample_knobs(kind, rng, n, p)
+    knobs = _sample_knobs(kind, rng, n, p, risky_clearance)
     s = sample_start(rng, n)
     T = p.max_steps
     states = np.empty((n, T + 1, 3))
@@ -114,9 +121,11 @@ def run_expert(kind: str, n: int, p: DubinsParams, rng: np.random.Generator) -> 
 
 
 def expert_demos(n_robust: int, n_risky: int, p: DubinsParams, rng: np.random.Generator,
-                 keep: dict[str, Callable[[Demo], bool]] | None = None) -> list[Demo]:
+                 keep: dict[str, Callable[[Demo], bool]] | None = None,
+                 risky_clearance: float = RISKY_CLEARANCE) -> list[Demo]:
     """Exactly ``n_robust`` robust and ``n_risky`` risky successful demos, interleaved.
-    ``keep``: per kind, a screen a successful demo must also pass (:func:`replay_screen`)."""
+    ``keep``: per kind, a screen a successful demo must also pass (:func:`replay_screen`);
+    ``risky_clearance``: how far below the disc the risky expert's line starts (m)."""
     pools: dict[str, list[Demo]] = {}
     for kind, want in (("robust", n_robust), ("risky", n_risky)):
         got: list[Demo] = []
@@ -124,7 +133,7 @@ def expert_demos(n_robust: int, n_risky: int, p: DubinsParams, rng: np.random.Ge
         for _ in range(100):
             if len(got) >= want:
                 break
-            new = run_expert(kind, max(2 * (want - len(got)), 8), p, rng)
+            new = run_expert(kind, max(2 * (want - len(got)), 8), p, rng, risky_clearance)
             got += [d for d in new if screen(d)] if screen is not None else new
         if len(got) < want:
             raise RuntimeError(f"the {kind} demonstrator succeeded too rarely to collect {want} demos"

@@ -206,7 +206,7 @@ def test_demo_design_runs_every_design_on_one_world_model_and_tables_them(smoke_
     run_dir = tmp_path / "run"
     shutil.copytree(smoke_trained[0], run_dir)
     designs = ["+experiment.designs.few=['simulate.demos_risky=1']",
-               "+experiment.designs.many=['simulate.demos_robust=3','simulate.demos_risky=3']",
+               "+experiment.designs.many=['simulate.demos_robust=3','simulate.demos_risky=3','simulate.risky_clearance=0.0']",
                "experiment.run_designs=[few,many]"]
     proc = run_cli("run", "experiment=demo_design", f"run_dir={run_dir}", *SMOKE, "experiment.seeds=[0]",
                    "experiment.rows=[oracle]", *designs, check=True)
@@ -224,6 +224,10 @@ def test_demo_design_runs_every_design_on_one_world_model_and_tables_them(smoke_
     summary = json.loads((run_dir / "report" / "summary.json").read_text())
     got = summary["designs"]
     assert set(got) == {"few", "many"} and got["few"]["demos"] == 3 and got["many"]["risky_share"] == 0.5
+    # the risky line: the default's 5-10 cm below the disc for few, 0-5 cm for many (gt: the last design's)
+    assert got["few"]["risky_clearance"] == 0.05 and got["many"]["risky_clearance"] == 0.0
+    below = -gt.loc[gt["kind"] == "risky", "knob_line_y"] - 0.25
+    assert len(below) == 3 and ((below >= 0) & (below <= 0.05)).all(), below
     assert set(got["many"]["rows"]) == {"oracle"} and got["few"]["rows"]["oracle"]["n"] == 24
     assert got["many"]["rows"]["oracle"]["risky"] == int((gt["p_collision"] > 0.1).sum())  # gt: the last design's
     assert (run_dir / "report" / "designs.png").stat().st_size > 1000

@@ -55,8 +55,11 @@ def collect_rows(run_dir: Path, order: list[str], confidence: float, experiment:
 
 def collect_designs(run_dir: Path, designs: dict, order: list[str], confidence: float) -> dict:
     """``experiment=demo_design``: per design with an evaluated job, its demos (number, risky
-    share, each kind's mean ground-truth ``p_collision``) and its rows (:func:`collect_rows`)."""
+    share, the risky line's clearance, each kind's mean ground-truth ``p_collision``) and its rows
+    (:func:`collect_rows`)."""
     import pandas as pd
+
+    from pipeline.sim.demonstrator import RISKY_CLEARANCE
 
     from pipeline.experiments import design_dir
 
@@ -68,7 +71,10 @@ def collect_designs(run_dir: Path, designs: dict, order: list[str], confidence: 
             continue
         sim = ddir / "simulate" if stage_complete(ddir / "simulate") else run_dir / "simulate"  # reused: the base's
         gt = pd.read_parquet(sim / "ground_truth" / "demos.parquet")
+        sim_cfg = (read_json(sim / "manifest.json") or {}).get("config", {}).get("simulate", {})
         out[d] = {"settings": list(settings), "demos": int(len(gt)), "risky_share": float((gt["kind"] == "risky").mean()),
+                  # an option at its default is left out of the stage config
+                  "risky_clearance": float(sim_cfg.get("risky_clearance", RISKY_CLEARANCE)),
                   "p_collision_by_kind": {k: float(v) for k, v in gt.groupby("kind")["p_collision"].mean().items()},
                   "rows": rows}
     return out

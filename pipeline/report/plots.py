@@ -34,19 +34,22 @@ def plot_success(rows: dict, path: Path) -> None:
 
 
 def plot_designs(designs: dict, path: Path) -> None:
-    """Success of each row against the demos' risky share, one panel per number of demos (95% intervals)."""
+    """Success of each row against the demos' risky share, one panel per number of demos and
+    risky line (``risky_clearance``; 95% intervals)."""
     plt = _plt()
-    sizes = sorted({d["demos"] for d in designs.values()})
-    fig, axes = plt.subplots(1, len(sizes), figsize=(4.2 * len(sizes), 3.4), squeeze=False, sharey=True)
-    for ax, n in zip(axes[0], sizes):
-        here = sorted((d for d in designs.values() if d["demos"] == n), key=lambda d: d["risky_share"])
+    panels = sorted({(d["demos"], d["risky_clearance"]) for d in designs.values()})
+    one_line = len({c for _, c in panels}) == 1
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False, sharey=True)
+    for ax, (n, c) in zip(axes[0], panels):
+        here = sorted((d for d in designs.values() if (d["demos"], d["risky_clearance"]) == (n, c)),
+                      key=lambda d: d["risky_share"])
         for row in dict.fromkeys(r for d in here for r in d["rows"]):
             pts = [(d["risky_share"], d["rows"][row]) for d in here if row in d["rows"]]
             x = [a for a, _ in pts]
             y = [r["success_rate"] for _, r in pts]
             err = [[r["success_rate"] - r["ci_low"] for _, r in pts], [r["ci_high"] - r["success_rate"] for _, r in pts]]
             ax.errorbar(x, y, yerr=err, marker="o", capsize=4, label=row)
-        ax.set_title(f"{n} demos")
+        ax.set_title(f"{n} demos" if one_line else f"{n} demos, risky line {100 * c:.1f}-{100 * c + 5:.1f} cm below")
         ax.set_xlabel("risky share of the demos")
         ax.set_ylim(0, 1)
     axes[0][0].set_ylabel("closed-loop success (95% CI)")

@@ -203,11 +203,13 @@ def write_report(cfg, R: Path, out: Path) -> dict:
                               for d, x in designs.items()}
         doc.h("Demo design")
         doc.p("Each design's demos (`experiment.designs`) on the base run's world model and critic; success pooled "
-              "over the seeds (95% Wilson interval); the demos' mean ground-truth p_collision by kind; the demos "
+              "over the seeds (95% Wilson interval); how far below the disc the risky expert's line runs "
+              "(`simulate.risky_clearance`); the demos' mean ground-truth p_collision by kind; the demos "
               "each row labels risky and the labels' accuracy against the ground truth.")
-        doc.table(["design", "demos", "risky share", "p_collision robust / risky", "row", "success", "95% CI", "n",
-                   "risky labels", "label accuracy"],
+        doc.table(["design", "demos", "risky share", "risky line below the disc (m)", "p_collision robust / risky",
+                   "row", "success", "95% CI", "n", "risky labels", "label accuracy"],
                   [[d, x["demos"], f"{x['risky_share']:.2f}",
+                    f"{x['risky_clearance']:.3f}-{x['risky_clearance'] + 0.05:.3f}",
                     " / ".join(f"{x['p_collision_by_kind'].get(k, float('nan')):.3f}" for k in ("robust", "risky")),
                     m, r["success_rate"], f"{r['ci_low']:.3f}-{r['ci_high']:.3f}", r["n"], r["risky"], r["label_accuracy"]]
                    for d, x in summary["designs"].items() for m, r in x["rows"].items()])

@@ -342,3 +342,21 @@ def test_command_line_knobs_apply_to_every_row_and_the_row_wins():
     assert r.log.group == "policy_improvement" and r.log.name == "robust/seed2" and r.stage is None
     n = cfgs[("nominal", "policy.seed=0")]  # the row's own settings win over the command line's
     assert n.weighting.name == "uniform" and n.weighting.risky_weight == 1.0 and n.policy.seed == 0
+
+
+def test_the_design_plot_has_a_panel_per_axis_a_design_was_swept_on(tmp_path):
+    from pipeline.report.plots import design_panels, plot_designs
+
+    row = {"success_rate": 0.8, "ci_low": 0.75, "ci_high": 0.85}
+
+    def design(n, share, clearance):
+        return {"demos": n, "risky_share": share, "risky_clearance": clearance, "rows": {"nominal": row, "oracle": row}}
+
+    sweep = {"a": design(40, 0.25, 0.05), "b": design(40, 0.5, 0.05), "c": design(120, 0.5, 0.05),
+             "d": design(40, 0.5, 0.0), "e": design(40, 0.5, 0.025)}
+    # 40 demos at the default line swept over the share; 40 demos at 50% over the line; 120 demos alone
+    assert design_panels(sweep) == [("share", (40, 0.05)), ("line", (40, 0.5))]
+    # designs that share no axis: one panel each
+    assert design_panels({"c": sweep["c"], "d": sweep["d"]}) == [("share", (40, 0.0)), ("share", (120, 0.05))]
+    plot_designs(sweep, tmp_path / "designs.png")
+    assert (tmp_path / "designs.png").stat().st_size > 1000

@@ -33,27 +33,52 @@ def plot_success(rows: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def design_panels(designs: dict) -> list[tuple[str, tuple]]:
+    """The panels of :func:`plot_designs`: ``("share", (demos, risky_clearance))`` for each number
+    of demos and risky line run at several risky shares, then ``("line", (demos, risky_share))``
+    for each number of demos and risky share run at several clearances; when no design shares
+    either, one ``share`` panel per (demos, risky line)."""
+    ds = list(designs.values())
+    by_line = sorted({(d["demos"], d["risky_clearance"]) for d in ds})
+    by_share = sorted({(d["demos"], d["risky_share"]) for d in ds})
+    panels = [("share", k) for k in by_line
+              if len({d["risky_share"] for d in ds if (d["demos"], d["risky_clearance"]) == k}) > 1]
+    panels += [("line", k) for k in by_share
+               if len({d["risky_clearance"] for d in ds if (d["demos"], d["risky_share"]) == k}) > 1]
+    return panels or [("share", k) for k in by_line]
+
+
 def plot_designs(designs: dict, path: Path) -> None:
-    """Success of each row against the demos' risky share, one panel per number of demos and
-    risky line (``risky_clearance``; 95% intervals)."""
+    """Each row's success (95% intervals) against the demos' risky share, one panel per number of
+    demos and risky line (``risky_clearance``); and against the risky line's clearance, one panel
+    per number of demos and risky share that was run at several clearances."""
     plt = _plt()
-    panels = sorted({(d["demos"], d["risky_clearance"]) for d in designs.values()})
-    one_line = len({c for _, c in panels}) == 1
+    ds = list(designs.values())
+    one_line = len({d["risky_clearance"] for d in ds}) == 1
+    panels = design_panels(designs)
+    colour = {row: f"C{i}" for i, row in enumerate(dict.fromkeys(r for d in ds for r in d["rows"]))}
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False, sharey=True)
-    for ax, (n, c) in zip(axes[0], panels):
-        here = sorted((d for d in designs.values() if (d["demos"], d["risky_clearance"]) == (n, c)),
-                      key=lambda d: d["risky_share"])
+    for ax, (axis, (n, v)) in zip(axes[0], panels):
+        if axis == "share":
+            here = [d for d in ds if (d["demos"], d["risky_clearance"]) == (n, v)]
+            xs = {id(d): d["risky_share"] for d in here}
+            ax.set_title(f"{n} demos" if one_line else f"{n} demos, risky line {100 * v:.1f}-{100 * v + 5:.1f} cm below")
+            ax.set_xlabel("risky share of the demos")
+        else:
+            here = [d for d in ds if (d["demos"], d["risky_share"]) == (n, v)]
+            xs = {id(d): 100 * d["risky_clearance"] for d in here}
+            ax.set_title(f"{n} demos, {100 * v:.0f}% risky")
+            ax.set_xlabel("risky line's clearance below the disc (cm, nearest)")
+        here.sort(key=lambda d: xs[id(d)])
         for row in dict.fromkeys(r for d in here for r in d["rows"]):
-            pts = [(d["risky_share"], d["rows"][row]) for d in here if row in d["rows"]]
+            pts = [(xs[id(d)], d["rows"][row]) for d in here if row in d["rows"]]
             x = [a for a, _ in pts]
             y = [r["success_rate"] for _, r in pts]
             err = [[r["success_rate"] - r["ci_low"] for _, r in pts], [r["ci_high"] - r["success_rate"] for _, r in pts]]
-            ax.errorbar(x, y, yerr=err, marker="o", capsize=4, label=row)
-        ax.set_title(f"{n} demos" if one_line else f"{n} demos, risky line {100 * c:.1f}-{100 * c + 5:.1f} cm below")
-        ax.set_xlabel("risky share of the demos")
+            ax.errorbar(x, y, yerr=err, marker="o", capsize=4, label=row, color=colour[row])
         ax.set_ylim(0, 1)
     axes[0][0].set_ylabel("closed-loop success (95% CI)")
-    axes[0][-1].legend(fontsize=8)
+    axes[0][-1].legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

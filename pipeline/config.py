@@ -87,8 +87,8 @@ class SimulateConfig:
         screen_samples: replays per screened demo.
         risky_clearance: how near the risky expert passes the disc: it hard-tracks a line
             ``risky_clearance`` to ``risky_clearance + 0.05`` m below the disc's edge (default 0.05).
-            Nearer lines make its demos riskier (their mean ``p_collision`` 0.34 at 0.05, 0.40 at 0;
-            ``experiment=demo_design`` sweeps it).
+            Nearer lines make its demos riskier (the default's 20 risky demos: mean ``p_collision``
+            0.32 at 0.05, 0.38 at 0; ``experiment=demo_design`` sweeps it, docs/results.md).
         detection_pairs: (initial state, action sequence) pairs (paper: 5,000).
         detection_horizon: length of their action sequences in steps.
         mc_samples: Monte Carlo samples of the flips per ground-truth estimate (paper: 10,000).

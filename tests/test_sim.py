@@ -108,13 +108,16 @@ def test_demonstrators_produce_successful_robust_and_risky_demos_that_differ():
 
 
 def test_the_risky_clearance_moves_the_risky_line_and_its_default_is_the_old_design():
-    from pipeline.sim.demonstrator import RISKY_CLEARANCE
+    from pipeline.sim.demonstrator import RISKY_CLEARANCE, _sample_knobs
 
-    default = expert_demos(0, 12, P, np.random.default_rng(3))
+    # the default draws the knobs exactly as the fixed 5-10 cm design did (same values, same stream)
     assert RISKY_CLEARANCE == 0.05
-    # the default draws the line exactly as the fixed 5-10 cm design did (same values, same stream)
-    same = expert_demos(0, 12, P, np.random.default_rng(3), risky_clearance=0.05)
-    assert [d.params["line_y"] for d in default] == [d.params["line_y"] for d in same]
+    knobs = _sample_knobs("risky", np.random.default_rng(3), 16, P)
+    old = np.random.default_rng(3)
+    turn_x = -(P.disc_radius + old.uniform(0.7, 0.85, 16))
+    line_y = -(P.disc_radius + old.uniform(0.05, 0.10, 16))
+    assert (knobs["turn_x"] == turn_x).all() and (knobs["line_y"] == line_y).all()
+    default = expert_demos(0, 12, P, np.random.default_rng(3))
     below = np.array([-d.params["line_y"] - P.disc_radius for d in default])
     assert ((below >= 0.05) & (below <= 0.10)).all(), below
     near = expert_demos(0, 12, P, np.random.default_rng(3), risky_clearance=0.0)

@@ -59,9 +59,8 @@ def collect_designs(run_dir: Path, designs: dict, order: list[str], confidence: 
     (:func:`collect_rows`)."""
     import pandas as pd
 
-    from pipeline.sim.demonstrator import RISKY_CLEARANCE
-
     from pipeline.experiments import design_dir
+    from pipeline.sim.demonstrator import RISKY_CLEARANCE
 
     out: dict[str, dict] = {}
     for d, settings in designs.items():

@@ -52,6 +52,8 @@ def plot_designs(designs: dict, path: Path) -> None:
     """Each row's success (95% intervals) against the demos' risky share, one panel per number of
     demos and risky line (``risky_clearance``); and against the risky line's clearance, one panel
     per number of demos and risky share that was run at several clearances."""
+    from pipeline.sim.demonstrator import risky_line_band
+
     plt = _plt()
     ds = list(designs.values())
     one_line = len({d["risky_clearance"] for d in ds}) == 1
@@ -59,19 +61,19 @@ def plot_designs(designs: dict, path: Path) -> None:
     colour = {row: f"C{i}" for i, row in enumerate(dict.fromkeys(r for d in ds for r in d["rows"]))}
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False, sharey=True)
     for ax, (axis, (n, v)) in zip(axes[0], panels):
-        if axis == "share":
-            here = [d for d in ds if (d["demos"], d["risky_clearance"]) == (n, v)]
-            xs = {id(d): d["risky_share"] for d in here}
-            ax.set_title(f"{n} demos" if one_line else f"{n} demos, risky line {100 * v:.1f}-{100 * v + 5:.1f} cm below")
+        if axis == "share":  # (x, design) pairs, sorted by x
+            here = sorted(((d["risky_share"], d) for d in ds if (d["demos"], d["risky_clearance"]) == (n, v)),
+                          key=lambda xd: xd[0])
+            near, far = risky_line_band(v)
+            ax.set_title(f"{n} demos" if one_line else f"{n} demos, risky line {100 * near:.1f}-{100 * far:.1f} cm below")
             ax.set_xlabel("risky share of the demos")
         else:
-            here = [d for d in ds if (d["demos"], d["risky_share"]) == (n, v)]
-            xs = {id(d): 100 * d["risky_clearance"] for d in here}
+            here = sorted(((100 * d["risky_clearance"], d) for d in ds if (d["demos"], d["risky_share"]) == (n, v)),
+                          key=lambda xd: xd[0])
             ax.set_title(f"{n} demos, {100 * v:.0f}% risky")
             ax.set_xlabel("risky line's clearance below the disc (cm, nearest)")
-        here.sort(key=lambda d: xs[id(d)])
-        for row in dict.fromkeys(r for d in here for r in d["rows"]):
-            pts = [(xs[id(d)], d["rows"][row]) for d in here if row in d["rows"]]
+        for row in dict.fromkeys(r for _, d in here for r in d["rows"]):
+            pts = [(x, d["rows"][row]) for x, d in here if row in d["rows"]]
             x = [a for a, _ in pts]
             y = [r["success_rate"] for _, r in pts]
             err = [[r["success_rate"] - r["ci_low"] for _, r in pts], [r["ci_high"] - r["success_rate"] for _, r in pts]]

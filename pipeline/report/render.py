@@ -191,6 +191,8 @@ def write_report(cfg, R: Path, out: Path) -> dict:
     designs = collect_designs(R, cfg.experiment.designs or {}, order, cfg.evaluate.confidence) \
         if kind.get("designs") else {}
     if designs:
+        from pipeline.sim.demonstrator import risky_line_band
+
         def labelled(r: dict) -> dict:  # the row's labels (none for the uniform nominal row)
             ls, lab = r["label_summary"] or {}, r["labels"] or {}
             if ls.get("risky_weight") == ls.get("robust_weight"):
@@ -209,7 +211,7 @@ def write_report(cfg, R: Path, out: Path) -> dict:
         doc.table(["design", "demos", "risky share", "risky line below the disc (m)", "p_collision robust / risky",
                    "row", "success", "95% CI", "n", "risky labels", "label accuracy"],
                   [[d, x["demos"], f"{x['risky_share']:.2f}",
-                    f"{x['risky_clearance']:.3f}-{x['risky_clearance'] + 0.05:.3f}",
+                    "{:.3f}-{:.3f}".format(*risky_line_band(x["risky_clearance"])),
                     " / ".join(f"{x['p_collision_by_kind'].get(k, float('nan')):.3f}" for k in ("robust", "risky")),
                     m, r["success_rate"], f"{r['ci_low']:.3f}-{r['ci_high']:.3f}", r["n"], r["risky"], r["label_accuracy"]]
                    for d, x in summary["designs"].items() for m, r in x["rows"].items()])

@@ -74,6 +74,11 @@ def _controller(kind: str, s: np.ndarray, knobs: dict, p: DubinsParams) -> np.nd
 RISKY_CLEARANCE = 0.05
 
 
+def risky_line_band(clearance: float = RISKY_CLEARANCE) -> tuple[float, float]:
+    """How far below the disc's edge (m) the risky expert's line is drawn, nearest and farthest."""
+    return clearance, clearance + 0.05
+
+
 def _sample_knobs(kind: str, rng: np.random.Generator, n: int, p: DubinsParams,
                   risky_clearance: float = RISKY_CLEARANCE) -> dict:
     if kind == "robust":
@@ -85,7 +90,7 @@ def _sample_knobs(kind: str, rng: np.random.Generator, n: int, p: DubinsParams,
     if kind == "risky":
         return {
             "turn_x": -(p.disc_radius + rng.uniform(0.7, 0.85, n)),
-            "line_y": -(p.disc_radius + rng.uniform(risky_clearance, risky_clearance + 0.05, n)),
+            "line_y": -(p.disc_radius + rng.uniform(*risky_line_band(risky_clearance), n)),
         }
     raise ValueError(f"demo kind must be one of {KINDS}, got {kind!r}")
 

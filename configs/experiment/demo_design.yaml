@@ -23,6 +23,10 @@ experiment:
     risky25_n120: [simulate.demos_robust=90, simulate.demos_risky=30]
     risky50_n120: [simulate.demos_robust=60, simulate.demos_risky=60]
     risky75_n120: [simulate.demos_robust=30, simulate.demos_risky=90]
+    # the mix's endpoints, one expert's demos only: the gap between their Nominal rows is about the
+    # most room that a weighting of a mix of the two can have
+    risky0_n40: [simulate.demos_robust=40, simulate.demos_risky=0]
+    risky100_n40: [simulate.demos_robust=0, simulate.demos_risky=40]
     # the risky expert's line nearer the disc (simulate.risky_clearance, default 0.05 m: the line
     # 5-10 cm below it): riskier near-misses at the share with the most room above
     risky50_n40_c025: [simulate.demos_robust=20, simulate.demos_risky=20, simulate.risky_clearance=0.025]

@@ -205,7 +205,7 @@ def test_weighting_ablation_rows_run_beside_the_experiments_and_the_report_table
 def test_demo_design_runs_every_design_on_one_world_model_and_tables_them(smoke_trained, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(smoke_trained[0], run_dir)
-    designs = ["+experiment.designs.few=['simulate.demos_risky=1']",
+    designs = ["+experiment.designs.few=['simulate.demos_robust=0','simulate.demos_risky=3']",  # one expert's only
                "+experiment.designs.many=['simulate.demos_robust=3','simulate.demos_risky=3','simulate.risky_clearance=0.0']",
                "experiment.run_designs=[few,many]"]
     proc = run_cli("run", "experiment=demo_design", f"run_dir={run_dir}", *SMOKE, "experiment.seeds=[0]",
@@ -224,6 +224,7 @@ def test_demo_design_runs_every_design_on_one_world_model_and_tables_them(smoke_
     summary = json.loads((run_dir / "report" / "summary.json").read_text())
     got = summary["designs"]
     assert set(got) == {"few", "many"} and got["few"]["demos"] == 3 and got["many"]["risky_share"] == 0.5
+    assert got["few"]["risky_share"] == 1.0 and set(got["few"]["p_collision_by_kind"]) == {"risky"}
     # the risky line: the default's 5-10 cm below the disc for few, 0-5 cm for many (gt: the last design's)
     assert got["few"]["risky_clearance"] == 0.05 and got["many"]["risky_clearance"] == 0.0
     below = -gt.loc[gt["kind"] == "risky", "knob_line_y"] - 0.25
@@ -231,7 +232,10 @@ def test_demo_design_runs_every_design_on_one_world_model_and_tables_them(smoke_
     assert set(got["many"]["rows"]) == {"oracle"} and got["few"]["rows"]["oracle"]["n"] == 24
     assert got["many"]["rows"]["oracle"]["risky"] == int((gt["p_collision"] > 0.1).sum())  # gt: the last design's
     assert (run_dir / "report" / "designs.png").stat().st_size > 1000
-    assert "## Demo design" in (run_dir / "report" / "report.md").read_text()
+    report = (run_dir / "report" / "report.md").read_text()
+    assert "## Demo design" in report
+    few = next(line for line in report.splitlines() if line.startswith("| few |"))
+    assert "| n/a / " in few, few  # no robust demos in that design: no mean to show
 
 
 @pytest.mark.reliability
@@ -360,3 +364,20 @@ def test_the_design_plot_has_a_panel_per_axis_a_design_was_swept_on(tmp_path):
     assert design_panels({"c": sweep["c"], "d": sweep["d"]}) == [("share", (40, 0.0)), ("share", (120, 0.05))]
     plot_designs(sweep, tmp_path / "designs.png")
     assert (tmp_path / "designs.png").stat().st_size > 1000
+
+
+def test_the_mix_endpoints_gap_needs_both_one_expert_designs_at_one_size_and_line():
+    from pipeline.report.collect import endpoint_gaps
+
+    def design(n, share, success, clearance=0.05):
+        row = {"success_rate": success, "ci_low": success - 0.03, "ci_high": success + 0.03}
+        return {"demos": n, "risky_share": share, "risky_clearance": clearance, "rows": {"nominal": row}}
+
+    sweep = {"r0": design(40, 0.0, 0.96), "r50": design(40, 0.5, 0.76), "r100": design(40, 1.0, 0.71),
+             "n120": design(120, 0.0, 0.97), "c0": design(40, 1.0, 0.6, clearance=0.0)}
+    (gap,) = endpoint_gaps(sweep)  # 120 demos and the 0 m line have one endpoint each: no gap
+    assert (gap["demos"], gap["risky_clearance"]) == (40, 0.05) and not gap["intervals_overlap"]
+    assert gap["robust_only"] == 0.96 and gap["risky_only"] == 0.71 and abs(gap["gap"] - 0.25) < 1e-12
+    assert endpoint_gaps(sweep, row="oracle") == []  # the row was not evaluated
+    sweep["r100"]["rows"]["nominal"]["ci_high"] = 0.97
+    assert endpoint_gaps(sweep)[0]["intervals_overlap"]

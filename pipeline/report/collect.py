@@ -79,6 +79,23 @@ def collect_designs(run_dir: Path, designs: dict, order: list[str], confidence: 
     return out
 
 
+def endpoint_gaps(designs: dict, row: str = "nominal") -> list[dict]:
+    """Per number of demos and risky line with a design of robust demos only (risky share 0) and
+    one of risky demos only (share 1), both with ``row`` evaluated: the two policies' success and
+    their gap. Any weighting of a mix of the two experts' demos trains between them, so the gap
+    is about the most room (oracle minus nominal) a mix of that size can have."""
+    out = []
+    for n, c in sorted({(d["demos"], d["risky_clearance"]) for d in designs.values()}):
+        ends = {d["risky_share"]: d["rows"][row] for d in designs.values()
+                if (d["demos"], d["risky_clearance"]) == (n, c) and d["risky_share"] in (0.0, 1.0) and row in d["rows"]}
+        if len(ends) == 2:
+            out.append({"demos": n, "risky_clearance": c, "row": row, "robust_only": ends[0.0]["success_rate"],
+                        "risky_only": ends[1.0]["success_rate"],
+                        "gap": ends[0.0]["success_rate"] - ends[1.0]["success_rate"],
+                        "intervals_overlap": not ends[0.0]["ci_low"] > ends[1.0]["ci_high"]})
+    return out
+
+
 def _label_dir(run_dir: Path, row_dir: Path, seed_dirs: list[Path]) -> Path | None:
     """The label stage a row's fine-tuning read: its own, or the base run's when the row's
     labelling is the base run's (found through the finetune manifest's input run id)."""

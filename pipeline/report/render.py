@@ -6,7 +6,7 @@ from __future__ import annotations
 import html
 from pathlib import Path
 
-from pipeline.report.collect import ROW_ORDER, collect_designs, collect_rows, compare
+from pipeline.report.collect import ROW_ORDER, collect_designs, collect_rows, compare, endpoint_gaps
 from pipeline.report.labels import read_json, stage_complete, video_strip, write_labels_page
 from pipeline.report.plots import plot_designs, plot_detection, plot_scores, plot_success, plot_weights
 
@@ -212,9 +212,18 @@ def write_report(cfg, R: Path, out: Path) -> dict:
                    "row", "success", "95% CI", "n", "risky labels", "label accuracy"],
                   [[d, x["demos"], f"{x['risky_share']:.2f}",
                     "{:.3f}-{:.3f}".format(*risky_line_band(x["risky_clearance"])),
-                    " / ".join(f"{x['p_collision_by_kind'].get(k, float('nan')):.3f}" for k in ("robust", "risky")),
+                    " / ".join(f"{x['p_collision_by_kind'][k]:.3f}" if k in x["p_collision_by_kind"] else "n/a"
+                               for k in ("robust", "risky")),  # n/a: a design of one expert's demos
                     m, r["success_rate"], f"{r['ci_low']:.3f}-{r['ci_high']:.3f}", r["n"], r["risky"], r["label_accuracy"]]
                    for d, x in summary["designs"].items() for m, r in x["rows"].items()])
+        summary["design_endpoints"] = endpoint_gaps(summary["designs"])
+        for e in summary["design_endpoints"]:
+            doc.p(f"The mix's endpoints at {e['demos']} demos (risky line "
+                  "{:.3f}-{:.3f} m below the disc): Nominal from the robust expert's demos only ".format(
+                      *risky_line_band(e["risky_clearance"]))
+                  + f"{e['robust_only']:.3f}, from the risky expert's only {e['risky_only']:.3f}: a gap of "
+                  f"{100 * e['gap']:.1f} points, about the most room (oracle minus nominal) a weighting of a mix "
+                  "of the two can have.")
         plot_designs(designs, out / "designs.png")
         doc.img("designs.png", "success of each row against the risky share of the demos")
 

@@ -381,3 +381,5 @@ def test_the_mix_endpoints_gap_needs_both_one_expert_designs_at_one_size_and_lin
     assert endpoint_gaps(sweep, row="oracle") == []  # the row was not evaluated
     sweep["r100"]["rows"]["nominal"]["ci_high"] = 0.97
     assert endpoint_gaps(sweep)[0]["intervals_overlap"]
+    sweep["r100"]["rows"]["nominal"] = {"success_rate": 0.999, "ci_low": 0.995, "ci_high": 1.0}  # risky-only above
+    assert endpoint_gaps(sweep)[0]["gap"] < 0 and not endpoint_gaps(sweep)[0]["intervals_overlap"]

@@ -82,8 +82,9 @@ def collect_designs(run_dir: Path, designs: dict, order: list[str], confidence: 
 def endpoint_gaps(designs: dict, row: str = "nominal") -> list[dict]:
     """Per number of demos and risky line with a design of robust demos only (risky share 0) and
     one of risky demos only (share 1), both with ``row`` evaluated: the two policies' success and
-    their gap. Any weighting of a mix of the two experts' demos trains between them, so the gap
-    is about the most room (oracle minus nominal) a mix of that size can have."""
+    their gap. The mixes measured lie between the two, so the gap is about the most room (oracle
+    minus nominal) a mix of that size can have (a weighting can still pick the safer demos of
+    one kind: the 100% risky design's Best-of-N beats its Nominal)."""
     out = []
     for n, c in sorted({(d["demos"], d["risky_clearance"]) for d in designs.values()}):
         ends = {d["risky_share"]: d["rows"][row] for d in designs.values()
@@ -92,7 +93,8 @@ def endpoint_gaps(designs: dict, row: str = "nominal") -> list[dict]:
             out.append({"demos": n, "risky_clearance": c, "row": row, "robust_only": ends[0.0]["success_rate"],
                         "risky_only": ends[1.0]["success_rate"],
                         "gap": ends[0.0]["success_rate"] - ends[1.0]["success_rate"],
-                        "intervals_overlap": not ends[0.0]["ci_low"] > ends[1.0]["ci_high"]})
+                        "intervals_overlap": not (ends[0.0]["ci_low"] > ends[1.0]["ci_high"]
+                                                  or ends[1.0]["ci_low"] > ends[0.0]["ci_high"])})
     return out
 
 

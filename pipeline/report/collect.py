@@ -90,11 +90,10 @@ def endpoint_gaps(designs: dict, row: str = "nominal") -> list[dict]:
         ends = {d["risky_share"]: d["rows"][row] for d in designs.values()
                 if (d["demos"], d["risky_clearance"]) == (n, c) and d["risky_share"] in (0.0, 1.0) and row in d["rows"]}
         if len(ends) == 2:
+            both = compare({"robust_only": ends[0.0], "risky_only": ends[1.0]}, "robust_only", "risky_only")
             out.append({"demos": n, "risky_clearance": c, "row": row, "robust_only": ends[0.0]["success_rate"],
-                        "risky_only": ends[1.0]["success_rate"],
-                        "gap": ends[0.0]["success_rate"] - ends[1.0]["success_rate"],
-                        "intervals_overlap": not (ends[0.0]["ci_low"] > ends[1.0]["ci_high"]
-                                                  or ends[1.0]["ci_low"] > ends[0.0]["ci_high"])})
+                        "risky_only": ends[1.0]["success_rate"], "gap": both["difference"],
+                        "intervals_overlap": both["intervals_overlap"]})
     return out
 
 

@@ -218,12 +218,11 @@ def write_report(cfg, R: Path, out: Path) -> dict:
                    for d, x in summary["designs"].items() for m, r in x["rows"].items()])
         summary["design_endpoints"] = endpoint_gaps(summary["designs"])
         for e in summary["design_endpoints"]:
-            doc.p(f"The mix's endpoints at {e['demos']} demos (risky line "
-                  "{:.3f}-{:.3f} m below the disc): Nominal from the robust expert's demos only ".format(
-                      *risky_line_band(e["risky_clearance"]))
-                  + f"{e['robust_only']:.3f}, from the risky expert's only {e['risky_only']:.3f}: a gap of "
-                  f"{100 * e['gap']:.1f} points, about the most room (oracle minus nominal) a weighting of a mix "
-                  "of the two can have.")
+            near, far = risky_line_band(e["risky_clearance"])
+            doc.p(f"The mix's endpoints at {e['demos']} demos (risky line {near:.3f}-{far:.3f} m below the disc): "
+                  f"Nominal from the robust expert's demos only {e['robust_only']:.3f}, from the risky expert's only "
+                  f"{e['risky_only']:.3f}: a gap of {100 * e['gap']:.1f} points, about the most room (oracle minus "
+                  "nominal) a weighting of a mix of the two can have.")
         plot_designs(designs, out / "designs.png")
         doc.img("designs.png", "success of each row against the risky share of the demos")
 

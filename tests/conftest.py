@@ -14,6 +14,15 @@ import pytest
 
 os.environ["HF_HUB_OFFLINE"] = "1"
 os.environ.setdefault("WANDB_MODE", "offline")
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # `pytest -n 2` (the README's command): one torch thread per worker and per process it starts,
+    # so two workers share two cores instead of four threads fighting over them (the full suite:
+    # 9 min 24 s at -n 2 against 13 min 59 s in one process at torch's default, 2026-12-23;
+    # bench/test_threads.py). Set before torch is imported, which reads them once.
+    os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = "1"
+    import torch
+
+    torch.set_num_threads(1)  # in case a plugin imported torch before this file
 
 REPO = Path(__file__).resolve().parents[1]
 PIPELINE = [sys.executable, "-m", "pipeline"]

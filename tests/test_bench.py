@@ -368,6 +368,35 @@ def test_steering_progress_counts_found_and_lost_failures_and_the_gap(tmp_path):
         steering_progress.progress(steer, truth.iloc[:3])
 
 
+def test_demo_fail_prob_floor_is_the_binomials_exact_mean_error_and_reads_the_runs_samples(tmp_path):
+    import numpy as np
+    import pandas as pd
+    from demo_fail_prob_floor import floor, main
+
+    # p = 0 and p = 1 are read without error at any N; p = 0.5 at N = 2: |0 - .5| / 4 + 0 / 2 + |1 - .5| / 4
+    assert floor(np.array([0.0, 1.0]), 16) == (0.0, 0.0)
+    assert floor(np.array([0.5]), 2)[0] == pytest.approx(0.25)
+    # more samples, a lower floor; the exact sum agrees with drawing the samples
+    p = np.array([0.02, 0.3, 0.32, 0.6])
+    (m16, _), (m64, sd64) = floor(p, 16), floor(p, 64)
+    draws = np.abs(np.random.default_rng(0).binomial(64, p, size=(20000, 4)) / 64 - p).mean(1)
+    assert m64 < m16 and draws.mean() == pytest.approx(m64, abs=1e-3) and draws.std() == pytest.approx(sd64, rel=0.05)
+
+    steer_dir = tmp_path / "steer"
+    steer_dir.mkdir()
+    pd.DataFrame({"episode_index": [0, 1, 2, 3], "nominal_fail_prob": [0.0, 0.25, 0.5, 0.5]}).to_parquet(
+        steer_dir / "episodes.parquet")
+    (steer_dir / "summary.json").write_text(json.dumps({"fail_prob_samples": 4}))
+    pd.DataFrame({"episode_index": [0, 1, 2, 3], "kind": ["robust", "robust", "risky", "risky"], "p_collision": p,
+                  "n_samples": 2000}).to_parquet(tmp_path / "t.parquet")
+    res = main(["--steer", str(steer_dir / "episodes.parquet"), "--ground-truth", str(tmp_path / "t.parquet"),
+                "--samples", "64", "--json", str(tmp_path / "f.json")])
+    assert res["measured"]["samples"] == 4 and res["measured"]["floor_mae"] == pytest.approx(floor(p, 4)[0])
+    assert res["measured"]["mae"] == pytest.approx(np.abs(np.array([0.0, 0.25, 0.5, 0.5]) - p).mean())
+    assert res["by_samples"]["64"]["floor_mae_by_kind"]["robust"] == pytest.approx(floor(p[:2], 64)[0])
+    assert json.loads((tmp_path / "f.json").read_text())["by_samples"]["64"]["floor_mae"] == pytest.approx(m64)
+
+
 def test_calibration_by_length_groups_pairs_by_rarity_and_length():
     import calibration_by_length
     import pandas as pd

@@ -17,7 +17,8 @@ outcomes, no sampling):
   the floor leaves out.
 
 Beside it, the measured MAE of the steered run (its ``nominal_fail_prob`` at the ``N`` the run
-used, read from ``steer/summary.json`` beside the episodes table when there is one).
+used, read from ``steer/summary.json`` beside the episodes table when there is one), with its
+MAE, bias (imagined minus true) and floor by kind of demo.
 """
 
 from __future__ import annotations
@@ -63,6 +64,12 @@ def measure(steer: pd.DataFrame, truth: pd.DataFrame, samples: list[int], run_sa
         q = d["nominal_fail_prob"].to_numpy(float)
         out["measured"] = {"samples": run_samples, "mae": float(np.abs(q - p).mean()),
                            "mean_imagined": float(q.mean()), "mean_true": float(p.mean())}
+        if "kind" in d.columns:
+            err = pd.Series(q - p, index=d.index)
+            out["measured"]["by_kind"] = {
+                k: {"mae": float(err[g.index].abs().mean()), "bias": float(err[g.index].mean()),
+                    **({"floor_mae": floor(g[column].to_numpy(float), run_samples)[0]} if run_samples else {})}
+                for k, g in d.groupby("kind")}
         if run_samples:
             mae, sd = floor(p, run_samples)
             out["measured"].update({"floor_mae": mae, "floor_mae_sd": sd,

@@ -394,6 +394,8 @@ def test_demo_fail_prob_floor_is_the_binomials_exact_mean_error_and_reads_the_ru
     assert res["measured"]["samples"] == 4 and res["measured"]["floor_mae"] == pytest.approx(floor(p, 4)[0])
     assert res["measured"]["mae"] == pytest.approx(np.abs(np.array([0.0, 0.25, 0.5, 0.5]) - p).mean())
     assert res["by_samples"]["64"]["floor_mae_by_kind"]["robust"] == pytest.approx(floor(p[:2], 64)[0])
+    risky = res["measured"]["by_kind"]["risky"]  # imagined 0.5, 0.5 against 0.32, 0.6
+    assert risky["bias"] == pytest.approx((0.18 - 0.1) / 2) and risky["mae"] == pytest.approx((0.18 + 0.1) / 2)
     assert json.loads((tmp_path / "f.json").read_text())["by_samples"]["64"]["floor_mae"] == pytest.approx(m64)
 
 

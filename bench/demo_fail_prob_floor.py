@@ -46,6 +46,8 @@ def floor(p: np.ndarray, n: int) -> tuple[float, float]:
 
 def measure(steer: pd.DataFrame, truth: pd.DataFrame, samples: list[int], run_samples: int | None,
             column: str = "p_collision") -> dict:
+    """The floors at each of ``samples`` and, where ``steer`` has ``nominal_fail_prob``, the
+    measured MAE beside the floor at ``run_samples`` (the module docstring's figures)."""
     d = steer.merge(truth, on="episode_index", how="inner")
     if len(d) != len(steer):
         raise ValueError(f"{len(steer) - len(d)} steered episodes have no ground truth: "

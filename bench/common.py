@@ -216,3 +216,36 @@ def strip_png(path, imagined: torch.Tensor, simulated: torch.Tensor, last: int =
     img = (torch.cat(rows, dim=1) * 255).round().byte().permute(1, 2, 0).numpy()
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(img).resize((img.shape[1] * 4, img.shape[0] * 4), Image.NEAREST).save(path)
+
+
+def steer_truth_parser(description: str):
+    """The arguments of the diagnostics that read a steered run's episodes table beside the
+    simulator's ground truth of its demos: ``--steer``, ``--ground-truth`` and ``--json``."""
+    import argparse
+    from pathlib import Path
+
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--steer", type=Path, required=True, help="steer/episodes.parquet")
+    ap.add_argument("--ground-truth", type=Path, required=True, help="simulate/ground_truth/demos.parquet")
+    ap.add_argument("--json", type=Path, default=None)
+    return ap
+
+
+def with_ground_truth(steer, truth):
+    """``steer/episodes.parquet`` rows joined with their demos' ground truth on ``episode_index``;
+    a steered episode without one is an error (the ground truth of another dataset)."""
+    d = steer.merge(truth, on="episode_index", how="inner")
+    if len(d) != len(steer):
+        raise ValueError(f"{len(steer) - len(d)} steered episodes have no ground truth: "
+                         "pass the ground truth of the dataset that was steered")
+    return d
+
+
+def finish(res: dict, steer_path, json_path, indent: int = 1) -> dict:
+    """Print a diagnostic's result (with the episodes table it read) and write it to ``--json``."""
+    import json
+
+    res["steer"] = str(steer_path)
+    print(json.dumps(res, indent=indent))
+    write_json(json_path, res)
+    return res

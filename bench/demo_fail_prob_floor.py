@@ -23,13 +23,11 @@ MAE, bias (imagined minus true) and floor by kind of demo.
 
 from __future__ import annotations
 
-import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from common import write_json
+from common import finish, steer_truth_parser, with_ground_truth
 from scipy.stats import binom
 
 
@@ -48,10 +46,7 @@ def measure(steer: pd.DataFrame, truth: pd.DataFrame, samples: list[int], run_sa
             column: str = "p_collision") -> dict:
     """The floors at each of ``samples`` and, where ``steer`` has ``nominal_fail_prob``, the
     measured MAE beside the floor at ``run_samples`` (the module docstring's figures)."""
-    d = steer.merge(truth, on="episode_index", how="inner")
-    if len(d) != len(steer):
-        raise ValueError(f"{len(steer) - len(d)} steered episodes have no ground truth: "
-                         "pass the ground truth of the dataset that was steered")
+    d = with_ground_truth(steer, truth)
     p = d[column].to_numpy(float)
     out = {"episodes": len(d), "ground_truth_column": column, "by_samples": {}}
     if "n_samples" in d.columns:
@@ -80,22 +75,16 @@ def measure(steer: pd.DataFrame, truth: pd.DataFrame, samples: list[int], run_sa
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steer", type=Path, required=True, help="steer/episodes.parquet")
-    ap.add_argument("--ground-truth", type=Path, required=True, help="simulate/ground_truth/demos.parquet")
+    ap = steer_truth_parser(__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, nargs="+", default=[64, 16],
                     help="imaginations per demo to give the floor at (the issue's 64; the default profile's 16)")
     ap.add_argument("--column", default="p_collision", help="the ground truth's column (the critic's event)")
-    ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     summary = args.steer.parent / "summary.json"
     run_samples = json.loads(summary.read_text()).get("fail_prob_samples") if summary.exists() else None
     res = measure(pd.read_parquet(args.steer), pd.read_parquet(args.ground_truth), args.samples, run_samples,
                   args.column)
-    res["steer"] = str(args.steer)
-    print(json.dumps(res, indent=1))
-    write_json(args.json, res)
-    return res
+    return finish(res, args.steer, args.json)
 
 
 if __name__ == "__main__":

@@ -21,13 +21,9 @@ truly risky, the oracle's rule) and gives for each group:
 
 from __future__ import annotations
 
-import argparse
-import json
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
-from common import write_json
+from common import finish, steer_truth_parser, with_ground_truth
 
 
 def _median(x) -> float | None:
@@ -37,10 +33,7 @@ def _median(x) -> float | None:
 
 def progress(steer: pd.DataFrame, truth: pd.DataFrame, threshold: float = 0.0, oracle_p: float = 0.1) -> dict:
     """The per-group figures described in the module docstring."""
-    d = steer.merge(truth[["episode_index", "p_collision"]], on="episode_index", how="inner")
-    if len(d) != len(steer):
-        raise ValueError(f"{len(steer) - len(d)} steered episodes have no ground truth: "
-                         "pass the ground truth of the dataset that was steered")
+    d = with_ground_truth(steer, truth[["episode_index", "p_collision"]])
     n_gen = len(d["scores"].iloc[0])
     scores = np.stack([np.asarray(s, dtype=float) for s in d["scores"]])
     d = d.assign(gain=scores[:, -1] - scores[:, 0], gap=threshold - d["nominal_score"],
@@ -69,18 +62,12 @@ def progress(steer: pd.DataFrame, truth: pd.DataFrame, threshold: float = 0.0, o
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steer", type=Path, required=True, help="steer/episodes.parquet")
-    ap.add_argument("--ground-truth", type=Path, required=True, help="simulate/ground_truth/demos.parquet")
+    ap = steer_truth_parser(__doc__.splitlines()[0])
     ap.add_argument("--threshold", type=float, default=0.0, help="the critic's failure threshold")
     ap.add_argument("--oracle-p", type=float, default=0.1, help="true p above which a demo is risky")
-    ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     res = progress(pd.read_parquet(args.steer), pd.read_parquet(args.ground_truth), args.threshold, args.oracle_p)
-    res["steer"] = str(args.steer)
-    print(json.dumps(res, indent=2))
-    write_json(args.json, res)
-    return res
+    return finish(res, args.steer, args.json, indent=2)
 
 
 if __name__ == "__main__":

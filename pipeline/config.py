@@ -191,6 +191,13 @@ class WorldModelTrainConfig:
             deterministic path turn less and raised the rare bin (0.053 to 0.090); 0.3,
             Ctrl-World's level, made every world-model metric and the rare bin worse
             (docs/results.md, "History noise augmentation").
+        mean_state_weight: weight of a state loss on the mean head's predicted frames: the frozen
+            state head reads ``[px, py, cos, sin]`` from each predicted latent frame of the window,
+            and its squared error against the recorded frames' states (heading weighted 4x, as
+            the state reader's) is added to the head's latent loss. The latent loss weighs the car's
+            orientation little (a few latent values of a 32x32 sprite): from recorded frames the
+            default's predicted last frame carries 0.88 of the window's expected turn
+            (``bench/window_turn.py``). 0 (the default): the latent loss alone, as before.
     """
 
     vae_steps: int = 3000
@@ -211,8 +218,11 @@ class WorldModelTrainConfig:
     motion_dropout: float = added_option(0.5)
     reader: bool = added_option(True)
     context_noise: float = added_option(0.0)
+    mean_state_weight: float = added_option(0.0)
 
     def __post_init__(self) -> None:
+        _check(self.mean_state_weight >= 0.0,
+               f"world_model.train.mean_state_weight must be >= 0, got {self.mean_state_weight}")
         _check(0.0 <= self.motion_dropout <= 1.0,
                f"world_model.train.motion_dropout must be in [0, 1], got {self.motion_dropout}")
         _check(self.context_noise >= 0.0,

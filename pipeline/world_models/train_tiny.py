@@ -320,17 +320,37 @@ class TinyTrainer:
             r = ws[torch.randint(len(ws), (s.denoiser_batch_size,), generator=self.gen)]
             ctx, fut = self._windows(r, s.motion_dropout, s.context_noise)
             delta = (fut - ctx.history[:, -1:]) / m.delta_scale
-            loss = F.mse_loss(m.window_mean(ctx), delta)
-            if rs is None:
-                return loss, lambda: {"mean/mse": loss.item()}
+            mean = m.window_mean(ctx)
+            loss = F.mse_loss(mean, delta)
             one = loss.detach()
+            logs = {}
+            if s.mean_state_weight > 0:
+                st = self._predicted_state_loss(ctx.history[:, -1:] + m.delta_scale * mean, r)
+                loss = loss + s.mean_state_weight * st
+                logs["mean/state_mse"] = st
+            if rs is None:
+                return loss, lambda: {"mean/mse": one.item()} | {k: v.item() for k, v in logs.items()}
             roll = self._mean_rollout_loss(rs[torch.randint(len(rs), (s.denoiser_batch_size,), generator=self.gen)], K)
             loss = 0.5 * (loss + roll)
-            return loss, lambda: {"mean/mse": one.item(), "mean/rollout_mse": roll.item()}
+            return loss, lambda: ({"mean/mse": one.item(), "mean/rollout_mse": roll.item()}
+                                  | {k: v.item() for k, v in logs.items()})
+
+        if s.mean_state_weight > 0:  # the state head is frozen here: it only reads the predicted frames
+            m.state_head.requires_grad_(False)
 
         self._run(self.opt_mean, s.mean_steps, "world model: mean head", step_fn,
                   log_offset=s.vae_steps + s.reader_steps)
+        m.state_head.requires_grad_(True)
         m.mean_net.eval()
+
+    def _predicted_state_loss(self, pred: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """``mean_state_weight``'s term: the state head's read of predicted latent frames ``(B, H, ...)``
+        of the windows starting at rows ``r`` against the recorded frames' states, heading weighted
+        as the state reader's (:data:`HEADING_WEIGHT`)."""
+        m, H = self.model, self.model.window
+        read = m.state_head(m._unnorm(pred.flatten(0, 1))).view(len(r), H, 4)
+        target = self.data.targets[r[:, None] + torch.arange(1, H + 1)[None]]
+        return ((read - target) ** 2 * HEADING_WEIGHT).mean()
 
     def _mean_rollout_loss(self, r: torch.Tensor, K: int) -> torch.Tensor:
         """The mean head's squared error (units of ``delta_scale``) over ``K`` consecutive windows from

@@ -10,6 +10,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -131,6 +132,30 @@ def test_context_error_grows_from_the_first_window_on_a_trained_run(smoke_traine
     assert 1 <= len(rows) <= 3 and [r["window"] for r in rows] == list(range(1, len(rows) + 1))
     assert all(r["rms_noise1"] > 0 and r["rms_noise0"] > 0 and r["episodes"] >= 1 for r in rows)
     assert rows[0]["episodes"] >= rows[-1]["episodes"]
+
+
+def test_window_turn_reads_the_turn_of_every_history_the_model_takes(smoke_trained, tmp_path, monkeypatch):
+    """bench/window_turn.py on the smoke run: the state head's slope on the recorded last frames
+    (the instrument's own) beside the mean head's and the deterministic path's, for each history
+    the model is conditioned on; end errors positive; edge windows left out."""
+    import window_turn
+
+    run_dir, _, _ = smoke_trained
+    monkeypatch.setattr(sys, "argv", ["window_turn.py", "--run-dir", str(run_dir), "--mc", "16",
+                                      "--edge-margin", "-1", "--json", str(tmp_path / "t.json")])
+    window_turn.main()
+    out = json.loads((tmp_path / "t.json").read_text())
+    assert out["windows"] >= 3 and out["expected_turn_abs_mean"] > 0
+    assert np.isfinite(out["recorded_end_frame"]["slope_on_expected"])
+    paths = [k for k in out if "/" in k]
+    assert "own_frame_twice/deterministic" in paths and len(paths) >= 2
+    assert all(out[k]["end_error_mean"] > 0 and np.isfinite(out[k]["chord_lag_on_previous_turn"]) for k in paths)
+    # an edge margin wider than the arena leaves no window, and says so
+    from common import detection_run, run_sim
+    args = type("A", (), {"run_dir": str(run_dir), "seed": 0, "model_set": []})()
+    _, model, frames, _ = detection_run(args)
+    assert window_turn.measure(model, frames, run_sim(run_dir), range(frames.num_episodes), 100, 10.0, 4, 0) == {
+        "windows": 0}
 
 
 def test_spread_instrument_measures_the_metrics_pairs_and_an_exact_instrument_on_rendered_frames(

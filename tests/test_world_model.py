@@ -697,3 +697,57 @@ def test_untrained_reader_leaves_every_other_weight_as_training_it_does(tmp_path
     assert (compose(["log.wandb=disabled"]).world_model.train.reader,
             compose(["profile=fidelity", "log.wandb=disabled"]).world_model.train.reader) == (False, True)
     assert "reader" not in _plain(WorldModelTrainConfig())
+
+
+def test_mean_state_weight_adds_the_state_heads_read_of_the_predicted_frames(tmp_path):
+    """``world_model.train.mean_state_weight``: the mean head's loss gains the frozen state head's
+    read of its predicted frames against the recorded frames' states (heading weighted 4x). The state
+    head is not trained by it (its weights stay, and it trains again afterwards where asked); the
+    batches are the ones the latent loss alone draws."""
+    import copy
+    from dataclasses import replace
+
+    from pipeline.config import WorldModelTrainConfig
+    from pipeline.dag import _plain
+    from pipeline.world_models.tiny import state_targets
+    from pipeline.world_models.train_tiny import HEADING_WEIGHT
+
+    tr, data = _rollout_trainer(1, tmp_path, motion_context=True)
+    g = torch.Generator().manual_seed(5)
+    state = torch.rand(len(data.targets), 3, generator=g) * 2 - 1
+    data.targets = state_targets(state)
+    m = tr.model
+    r = torch.tensor([0, 4, 13])
+    pred = torch.randn(3, 3, *m.latent_frame_shape, generator=g)
+    with torch.no_grad():
+        read = torch.stack([m.state_head(m._unnorm(pred[:, k])) for k in range(3)], 1)
+        target = data.targets[r[:, None] + torch.arange(1, 4)[None]]
+        want = ((read - target) ** 2 * HEADING_WEIGHT).mean()
+    assert tr._predicted_state_loss(pred, r).item() == pytest.approx(want.item(), rel=1e-5)
+
+    def train(weight: float):
+        t, d = _rollout_trainer(1, tmp_path / str(weight), motion_context=True)
+        d.targets = data.targets
+        t.s = replace(t.s, mean_steps=4, mean_state_weight=weight)
+        logs = []
+        t.on_log = lambda metrics, step: logs.append(metrics)
+        head = copy.deepcopy(t.model.state_head.state_dict())
+        t._train_mean()
+        for k, v in t.model.state_head.state_dict().items():
+            assert torch.equal(v, head[k]), k
+        # frozen while it read the predicted frames (no gradient reached it: without the option the
+        # conditioning's read of the current frame leaves one, unused); trainable again afterwards
+        assert all((p.grad is None or weight == 0) and p.requires_grad for p in t.model.state_head.parameters())
+        return t, logs
+
+    plain, plain_logs = train(0.0)
+    stated, stated_logs = train(1.0)
+    assert torch.equal(plain.gen.get_state(), stated.gen.get_state())  # the same batches
+    moved = [not torch.equal(a, b) for a, b in zip(plain.model.mean_net.parameters(), stated.model.mean_net.parameters())]
+    assert any(moved)
+    assert all("mean/state_mse" not in x for x in plain_logs)
+    assert any("mean/state_mse" in x for x in stated_logs)
+    with pytest.raises(ValueError, match="mean_state_weight must be >= 0"):
+        WorldModelTrainConfig(mean_state_weight=-1.0)
+    assert "mean_state_weight" not in _plain(WorldModelTrainConfig())
+    assert _plain(WorldModelTrainConfig(mean_state_weight=1.0))["mean_state_weight"] == 1.0

@@ -1,0 +1,119 @@
+"""Diagnostic: how much of a window's turn the imagined frames carry, from recorded frames.
+
+    python bench/window_turn.py --run-dir R [--pairs 1000] [--max-windows 3000] [--edge-margin 0.1]
+        [--json OUT.json]
+
+Takes windows of the ``detection_eval`` pairs (of the first ``--pairs``) that start at least one
+window into their pair, conditioned on recorded frames: the window's first frame and, for a
+motion-context model, the recorded frame one window earlier (``two_frames``) or its own frame
+twice (``own_frame_twice``, the imagination's first window). For the mean head's window alone and
+for the deterministic path (noise 0, mean head and denoiser), the state head reads the heading of
+the window's last imagined frame. Its change from the heading read on the first frame is regressed
+on the window's *expected* turn, ``(1 - 2 flip_prob) dt sum(a)`` (the realised turn holds the
+flips, which no model can predict):
+
+- ``slope_on_expected``: 1 when the imagined last frame carries the whole expected turn (the
+  state head on the recorded last frame, ``recorded_end_frame``, is the instrument's own figure);
+  0.8: it turns 20% too little;
+- ``chord_lag_on_previous_turn``: the slope of the imagined window's direction (its end position,
+  read by the simulator's fitted renderer, minus the recorded start) on the turn of the window
+  before, against the true mean direction (0: no lag; a model that takes its heading from the
+  chord between its two frames lags by half of the turn it did not see).
+
+Windows whose start, end or earlier frame lies within ``--edge-margin`` of the arena's edge are
+left out (the frame cuts the car there).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from common import detection_run, run_dir_parser, run_sim, write_json
+from deterministic_drift import EDGE_MARGIN, _wrap, mc_mean_end
+
+
+def _slope(x: np.ndarray, y: np.ndarray) -> float:
+    """Least-squares slope of ``y`` on ``x`` (with an intercept)."""
+    coef, *_ = np.linalg.lstsq(np.stack([x, np.ones_like(x)], 1), y, rcond=None)
+    return float(coef[0])
+
+
+@torch.no_grad()
+def measure(model, frames, sim, episodes, max_windows: int, edge_margin: float, mc: int, seed: int) -> dict:
+    from pipeline.steering.episodes import frames_u8
+    from pipeline.world_models.metrics import read_frames
+
+    H, p = model.window, sim.params()
+    starts = np.array([int(frames.starts[e]) + s for e in episodes
+                       for s in range(H, int(frames.lengths[e]) - H, H)], dtype=np.int64)
+    edge = p.bound - edge_margin
+    if len(starts):
+        inside = np.ones(len(starts), bool)
+        for off in (-H, 0, H):
+            inside &= np.abs(frames.state[starts + off, :2]).max(1) <= edge
+        starts = starts[inside][:max_windows]
+    if len(starts) < 3:
+        return {"windows": int(len(starts))}
+    rows = starts[:, None] + np.arange(H)[None]
+    a = np.clip(frames.action[rows, 0].astype(np.float64), -p.max_omega, p.max_omega)
+    acts = torch.from_numpy(frames.action[rows]).float()
+
+    def enc(r):
+        return model.encode_frames(frames_u8(frames.images[r]))
+
+    z_prev, z_cur, z_end = enc(starts - H), enc(starts), enc(starts + H)
+    state = frames.state.astype(np.float64)
+    expected = (1 - 2 * p.flip_prob) * p.dt * a.sum(1)
+    prev_turn = _wrap(state[starts, 2] - state[starts - H, 2])
+
+    def heading(z):
+        return model.read_latent_state(z[:, None])[:, 0, 2].numpy().astype(np.float64)
+
+    h0 = heading(z_cur)
+    mean_end, _ = mc_mean_end(state[starts], a, p, np.random.default_rng(seed), mc)
+    true_dir = mean_end[:, -1] - state[starts, :2]
+    true_dir = np.arctan2(true_dir[:, 1], true_dir[:, 0])
+    out = {
+        "windows": int(len(starts)), "expected_turn_abs_mean": float(np.abs(expected).mean()),
+        "recorded_end_frame": {"slope_on_expected": _slope(expected, _wrap(heading(z_end) - h0))},
+    }
+    histories = {"own_frame_twice": z_cur[:, None]}
+    if getattr(model.spec, "motion_context", False):
+        histories = {"two_frames": torch.stack([z_prev, z_cur], 1), **histories}
+    for name, hist in histories.items():
+        ctx = model.context(hist, acts)
+        paths = {"deterministic": model.sample(torch.zeros(len(starts), *model.noise_shape()), ctx)}
+        if getattr(model, "mean_net", None) is not None:
+            paths = {"mean_head": model.to_latents(torch.zeros(len(starts), H, *model.latent_frame_shape), ctx),
+                     **paths}
+        for how, lat in paths.items():
+            end = read_frames(model.decode(lat[:, -1:]).flatten(0, 2), sim).numpy()[:, :2].astype(np.float64)
+            chord = end - state[starts, :2]
+            dir_err = _wrap(np.arctan2(chord[:, 1], chord[:, 0]) - true_dir)
+            out[f"{name}/{how}"] = {
+                "slope_on_expected": _slope(expected, _wrap(heading(lat[:, -1]) - h0)),
+                "chord_lag_on_previous_turn": _slope(prev_turn, dir_err),
+                "end_error_mean": float(np.linalg.norm(end - mean_end[:, -1], axis=1).mean()),
+            }
+    return out
+
+
+def main() -> None:
+    ap = run_dir_parser(pairs=1000, samples=1, description=__doc__.splitlines()[0])
+    ap.add_argument("--max-windows", type=int, default=3000)
+    ap.add_argument("--edge-margin", type=float, default=EDGE_MARGIN)
+    ap.add_argument("--mc", type=int, default=256, help="flip sequences per true mean end")
+    args = ap.parse_args()
+    R, model, frames, _ = detection_run(args)
+    out = {"run_dir": str(R), "model_set": args.model_set,
+           **measure(model, frames, run_sim(R), range(min(args.pairs, frames.num_episodes)), args.max_windows,
+                     args.edge_margin, args.mc, args.seed)}
+    for k, v in out.items():
+        if isinstance(v, dict):
+            print(f"{k}: " + ", ".join(f"{a} {b:+.3f}" for a, b in v.items()))
+    if args.json:
+        write_json(args.json, out)
+
+
+if __name__ == "__main__":
+    main()

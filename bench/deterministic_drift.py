@@ -2,12 +2,15 @@
 window, on pairs that cannot fail.
 
     python bench/deterministic_drift.py --run-dir R [--pairs 1000] [--min-length 50]
-        [--mc 256] [--edge-margin 0.1] [--mean-head-only] [--json OUT.json] [--per-window OUT.parquet]
+        [--mc 256] [--edge-margin 0.1] [--mean-head-only] [--own-frame-history] [--json OUT.json]
+        [--per-window OUT.parquet]
 
 Takes the ``detection_eval`` pairs (of the first ``--pairs``) whose true failure probability is
 0 and that run at least ``--min-length`` frames, imagines each once along the model's
 deterministic path (every window's initial noise at 0, as ``bench/imagination_restart.py
---noise-scale 0``; with ``--mean-head-only`` the mean head's change alone, no denoiser), scores it with the critic and reads the position of every imagined frame
+--noise-scale 0``; with ``--mean-head-only`` the mean head's change alone, no denoiser; with
+``--own-frame-history`` a motion-context model conditions every window on its own first frame
+twice, as its first window), scores it with the critic and reads the position of every imagined frame
 with the simulator's fitted renderer (the metrics' instrument). The reference is the true
 dynamics' mean path from the pair's recorded first state (``--mc`` fresh flip sequences).
 
@@ -122,6 +125,16 @@ def one_window_by_heading_error(model, frames, episodes, sim, rng, mc: int, edge
 
 
 @torch.no_grad()
+def own_frame_history(model):
+    """``--own-frame-history``: each window after the first is conditioned on the last frame of the
+    window before alone, so a motion-context model sees it twice (as its first window sees its
+    first frame) instead of after the earlier window's first frame."""
+    if not getattr(model.spec, "motion_context", False):
+        raise SystemExit("--own-frame-history: this world model has no motion context (world_model.motion_context=false)")
+    model.next_history = lambda history, window_latents, actions=None: window_latents[:, -1:]
+    return model
+
+
 def main() -> None:
     ap = run_dir_parser(pairs=1000, samples=1, description=__doc__.splitlines()[0])
     ap.add_argument("--min-length", type=int, default=50, help="only pairs at least this long (frames)")
@@ -131,6 +144,9 @@ def main() -> None:
     ap.add_argument("--mean-head-only", action="store_true",
                     help="each window is the mean head's change alone (no denoiser): splits the path's drift "
                          "between the two")
+    ap.add_argument("--own-frame-history", action="store_true",
+                    help="a motion-context model sees each window's own first frame twice (no earlier frame, as "
+                         "its first window): splits off the part of the drift the earlier frame brings")
     ap.add_argument("--per-window", default=None, help="also write one row per (pair, window) here (parquet)")
     args = ap.parse_args()
     import time
@@ -150,6 +166,8 @@ def main() -> None:
         if getattr(model, "mean_net", None) is None:
             raise SystemExit("--mean-head-only: this world model has no mean head (world_model.mean_head=false)")
         model.sample = lambda noise, context, steps=None: model.to_latents(torch.zeros_like(noise), context)
+    if args.own_frame_history:
+        own_frame_history(model)
     critic = load_critic(R / "train_critic")
     sim = run_sim(R)
     p = sim.params()
@@ -234,6 +252,7 @@ def main() -> None:
     out = {
         "run_dir": str(R), "pairs": len(eps), "windows": len(win), "min_length": args.min_length,
         "mc": args.mc, "edge_margin": args.edge_margin, "seed": args.seed, "mean_head_only": args.mean_head_only,
+        "own_frame_history": args.own_frame_history,
         "model_set": args.model_set,
         "critic_fails_share": float(per["critic_fails"].mean()),
         "windows_summary": {

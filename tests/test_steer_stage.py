@@ -298,6 +298,17 @@ def test_deterministic_drift_follows_the_path_window_by_window(trained_run, tmp_
     deterministic_drift.main()
     alone = json.loads((tmp_path / "d.json").read_text())
     assert alone["mean_head_only"] and alone["pairs"] == out["pairs"]
+    # each window on its own first frame twice (the path itself: tests/test_world_model.py)
+    from pipeline.world_models import load_world_model
+
+    monkeypatch.setattr(sys, "argv", argv + ["--own-frame-history"])
+    if load_world_model(trained_run / "train_world_model").spec.motion_context:
+        deterministic_drift.main()
+        own = json.loads((tmp_path / "d.json").read_text())
+        assert own["own_frame_history"] and not out["own_frame_history"] and own["pairs"] == out["pairs"]
+    else:
+        with pytest.raises(SystemExit, match="no motion context"):
+            deterministic_drift.main()
     monkeypatch.setattr(sys, "argv", argv + ["--mc", "1"])
     with pytest.raises(SystemExit, match="--mc must be at least 2"):
         deterministic_drift.main()

@@ -751,3 +751,31 @@ def test_mean_state_weight_adds_the_state_heads_read_of_the_predicted_frames(tmp
         WorldModelTrainConfig(mean_state_weight=-1.0)
     assert "mean_state_weight" not in _plain(WorldModelTrainConfig())
     assert _plain(WorldModelTrainConfig(mean_state_weight=1.0))["mean_state_weight"] == 1.0
+
+
+def test_own_frame_history_conditions_every_window_on_its_own_first_frame_alone(monkeypatch):
+    """bench/deterministic_drift.py --own-frame-history: a motion-context model's windows after the
+    first see the window before's last frame twice, as the first window sees its first frame: the
+    same first window, other later ones; a one-frame model is refused."""
+    from conftest import REPO
+
+    monkeypatch.syspath_prepend(str(REPO / "bench"))
+    from deterministic_drift import own_frame_history
+
+    m = _model(mean_head=True, motion_context=True)
+    g = torch.Generator().manual_seed(2)
+    first, acts = torch.randn(2, 1, *m.latent_frame_shape, generator=g), torch.randn(2, 9, 1, generator=g)
+    noise = torch.randn(2, 3, *m.noise_shape(), generator=g)
+    with torch.no_grad():
+        both = m.imagine(first, acts, noise)
+        own = own_frame_history(m).imagine(first, acts, noise)
+        # by hand: window k + 1 on window k's last frame alone
+        hist, want = first, []
+        for k in range(3):
+            lat = m.sample(noise[:, k], m.context(hist, acts[:, 3 * k:3 * k + 3]))
+            want.append(lat)
+            hist = lat[:, -1:]
+    assert torch.allclose(own, torch.cat(want, 1), atol=1e-6)
+    assert torch.allclose(own[:, :3], both[:, :3], atol=1e-6) and not torch.allclose(own[:, 3:], both[:, 3:], atol=1e-4)
+    with pytest.raises(SystemExit, match="no motion context"):
+        own_frame_history(_model(mean_head=True))

@@ -5,8 +5,9 @@
 
 Takes windows of the ``detection_eval`` pairs (of the first ``--pairs``) that start at least one
 window into their pair, conditioned on recorded frames: the window's first frame and, for a
-motion-context model, the recorded frame one window earlier (``two_frames``) or its own frame
-twice (``own_frame_twice``, the imagination's first window). For the mean head's window alone and
+motion-context model, the recorded frame one window earlier (``two_frames``; with
+``motion_actions`` also that window's recorded actions) or its own frame twice
+(``own_frame_twice``, the imagination's first window). For the mean head's window alone and
 for the deterministic path (noise 0, mean head and denoiser), the state head reads the heading of
 the window's last imagined frame. Its change from the heading read on the first frame is regressed
 on the window's *expected* turn, ``(1 - 2 flip_prob) dt sum(a)`` (the realised turn holds the
@@ -79,7 +80,12 @@ def measure(model, frames, sim, episodes, max_windows: int, edge_margin: float, 
     }
     histories = {"own_frame_twice": z_cur[:, None]}
     if getattr(model.spec, "motion_context", False):
-        histories = {"two_frames": torch.stack([z_prev, z_cur], 1), **histories}
+        two = torch.stack([z_prev, z_cur], 1)
+        if getattr(model.spec, "motion_actions", False):  # and the earlier window's recorded actions
+            from pipeline.world_models.tiny import TinyHistory
+
+            two = TinyHistory(two, torch.from_numpy(frames.action[rows - H]).float())
+        histories = {"two_frames": two, **histories}
     for name, hist in histories.items():
         ctx = model.context(hist, acts)
         paths = {"deterministic": model.sample(torch.zeros(len(starts), *model.noise_shape()), ctx)}

@@ -302,6 +302,11 @@ class TinyArchitecture:
             (docs/results.md, "Each window also conditioned on the frame one window earlier").
             On by default since 2026-12-21 (a plain field, always in the stage config, so run
             directories trained before retrain); false: the one-frame model of before.
+        motion_actions: with ``motion_context``, each window is also conditioned on the actions of
+            the window before (zeros where it has none), so it need not take its heading from the
+            chord between its two frames, which lags the heading by about half of the earlier
+            window's turn: on the default model a window's direction errs by -0.17 x the earlier
+            window's turn (``bench/window_turn.py``). False (the default): the window's own actions.
     """
 
     latent_channels: int = 4
@@ -318,6 +323,7 @@ class TinyArchitecture:
     sigma_max: float = 80.0
     rho: float = 7.0
     motion_context: bool = True
+    motion_actions: bool = added_option(False)
 
 
 @dataclass
@@ -338,6 +344,9 @@ class TinyLatentDiffusionConfig(WorldModelConfig, TinyArchitecture):
                f"least 2x2 (world_model.image_size={self.image_size}); e.g. 3 for 32x32, 4 for 64x64")
         _check(self.sampling_steps >= 1, f"world_model.sampling_steps must be >= 1, got {self.sampling_steps}")
         _check(0 < self.sigma_min < self.sigma_max, "world_model.sigma_min must be in (0, sigma_max)")
+        _check(self.motion_context or not self.motion_actions,
+               "world_model.motion_actions=true needs world_model.motion_context=true (the actions are the earlier "
+               "window's, which only a motion-context model sees)")
 
 
 @dataclass

@@ -779,3 +779,81 @@ def test_own_frame_history_conditions_every_window_on_its_own_first_frame_alone(
     assert torch.allclose(own[:, :3], both[:, :3], atol=1e-6) and not torch.allclose(own[:, 3:], both[:, 3:], atol=1e-4)
     with pytest.raises(SystemExit, match="no motion context"):
         own_frame_history(_model(mean_head=True))
+
+
+def test_motion_actions_condition_each_window_on_the_actions_of_the_window_before(tmp_path):
+    """``world_model.motion_actions``: a motion-context model also sees the window before's actions.
+    The first window (a history of frames alone) has zeros there, as the training windows whose
+    earlier frame is their own; every later window gets the actions its history carries
+    (:class:`TinyHistory`), in imagination as in training; off, nothing changes."""
+    from dataclasses import replace
+
+    from pipeline.config import TinyLatentDiffusionConfig
+    from pipeline.dag import _plain
+    from pipeline.world_models.tiny import TinyContext, TinyHistory
+
+    base = _model(mean_head=True, motion_context=True)
+    torch.manual_seed(1)
+    m = TinyLatentDiffusion(replace(base.spec, motion_actions=True)).eval()
+    torch.nn.init.normal_(m.denoiser.out.weight, std=0.2)
+    m.delta_scale.fill_(0.5)
+    g = torch.Generator().manual_seed(4)
+    first, acts = torch.randn(2, 1, *m.latent_frame_shape, generator=g), torch.randn(2, 9, 1, generator=g)
+    noise = torch.randn(2, 3, *m.noise_shape(), generator=g)
+    ctx = m.context(first, acts[:, :3])
+    assert isinstance(ctx, TinyContext) and torch.equal(ctx.previous_actions, torch.zeros(2, 3, 1))
+    with torch.no_grad():
+        out = m.imagine(first, acts, noise)
+        hist, want = first, []
+        for k in range(3):
+            lat = m.sample(noise[:, k], m.context(hist, acts[:, 3 * k:3 * k + 3]))
+            want.append(lat)
+            hist = m.next_history(hist, lat, acts[:, 3 * k:3 * k + 3])
+            assert isinstance(hist, TinyHistory) and torch.equal(hist.actions, acts[:, 3 * k:3 * k + 3])
+            assert hist.latents.shape[1] == 2 and torch.equal(hist.detach().latents, hist.latents)
+        assert torch.allclose(out, torch.cat(want, 1), atol=1e-6)
+        # the earlier window's actions reach the window: other actions there, another window
+        two = torch.cat([first, first + 0.3], 1)
+        a = m.window_mean(m.context(TinyHistory(two, acts[:, :3]), acts[:, 3:6]))
+        b = m.window_mean(m.context(TinyHistory(two, -acts[:, :3]), acts[:, 3:6]))
+        assert not torch.allclose(a, b, atol=1e-5)
+    with pytest.raises(ValueError, match="needs the window's actions"):
+        m.next_history(first, out[:, :3])
+    # the model without it keeps frames as its history and WindowContext as its context
+    assert type(base.context(first, acts[:, :3])) is WindowContext
+    assert torch.is_tensor(base.next_history(first, out[:, :3], acts[:, :3]))
+    # the checkpoint keeps it; a checkpoint written before it rebuilds without it
+    again = TinyLatentDiffusion.from_checkpoint(m.checkpoint())
+    assert again.spec.motion_actions
+    old = base.checkpoint()
+    old["spec"].pop("motion_actions")
+    assert not TinyLatentDiffusion.from_checkpoint(old).spec.motion_actions
+    with pytest.raises(ValueError, match="motion_actions needs world_model.motion_context"):
+        TinyLatentDiffusion(replace(base.spec, motion_context=False, motion_actions=True))
+    with pytest.raises(ValueError, match="motion_actions=true needs world_model.motion_context=true"):
+        TinyLatentDiffusionConfig(name="tiny_latent_diffusion", motion_context=False, motion_actions=True)
+    assert "motion_actions" not in _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion"))
+
+
+def test_training_windows_carry_the_recorded_earlier_windows_actions(tmp_path):
+    """With ``motion_actions`` a training window's context holds the recorded actions of the window
+    before (the rows ``H`` earlier), zeros where its earlier frame is its own (an episode's first
+    frames, and the ``motion_dropout`` share); its frames and targets are those without it."""
+    from dataclasses import replace
+
+    from pipeline.world_models.tiny import TinyContext
+
+    tr, data = _rollout_trainer(1, tmp_path, motion_context=True)
+    torch.manual_seed(0)
+    tr.model = TinyLatentDiffusion(replace(tr.model.spec, motion_actions=True)).eval()
+    m, A = tr.model, data.actions
+    r = torch.tensor([1, 3, 7, 13, 15])  # episode 0 rows 1 (no earlier window), 3, 7; episode 1 rows 0, 2 (none)
+    ctx, fut = tr._windows(r)
+    assert isinstance(ctx, TinyContext)
+    want = torch.stack([torch.zeros(3, 1), A[0:3], A[4:7], torch.zeros(3, 1), torch.zeros(3, 1)]) / m.spec.action_scale
+    assert torch.allclose(ctx.previous_actions, want)
+    assert torch.equal(fut, tr.latents[r[:, None] + torch.arange(1, 4)[None]])
+    own, _ = tr._windows(r, dropout=1.0)
+    assert torch.equal(own.previous_actions, torch.zeros(5, 3, 1))
+    # the rollout loss runs through the model's own history
+    assert torch.isfinite(tr._mean_rollout_loss(torch.tensor([0, 1]), 2))

@@ -68,7 +68,33 @@ class TinySpec(TinyArchitecture):
 
 
 #: spec fields a checkpoint written before them lacks, with the value that rebuilds it as it was
-LEGACY_SPEC = {"mean_head": False, "spread_correction": False, "reproject_context": False, "motion_context": False}
+LEGACY_SPEC = {"mean_head": False, "spread_correction": False, "reproject_context": False, "motion_context": False,
+               "motion_actions": False}
+
+
+@dataclass
+class TinyHistory:
+    """A ``motion_actions`` model's history after a window: its latent frames ``(B, T_h, C, h, w)``
+    and the raw actions ``(B, H, A)`` of the window that ended in the last of them."""
+
+    latents: torch.Tensor
+    actions: torch.Tensor
+
+    def detach(self) -> "TinyHistory":
+        return TinyHistory(self.latents.detach(), self.actions.detach())
+
+    @property
+    def shape(self):
+        return self.latents.shape
+
+
+@dataclass
+class TinyContext(WindowContext):
+    """A ``motion_actions`` model's window context: ``previous_actions`` ``(B, H, A)``, normalised,
+    are the window before's (zeros for a window that has none: the first, or one whose earlier
+    frame is its own)."""
+
+    previous_actions: torch.Tensor | None = None
 
 
 def _coords(x: torch.Tensor) -> torch.Tensor:
@@ -198,11 +224,12 @@ class Denoiser(nn.Module):
     """U-Net over the latent grid; widths ``hidden`` at resolutions h, h/2, h/4, ..."""
 
     def __init__(self, window: int, latent: int, action_dim: int, hidden: list[int], emb: int = 128,
-                 cond_frames: int = 1):
+                 cond_frames: int = 1, action_steps: int | None = None):
         super().__init__()
         self.window, self.latent = window, latent
-        cin = window * latent + cond_frames * latent + window * action_dim + 4 * cond_frames + 2
-        self.emb = nn.Sequential(nn.Linear(64 + window * action_dim + 4 * cond_frames, emb), nn.SiLU(),
+        na = (action_steps or window) * action_dim
+        cin = window * latent + cond_frames * latent + na + 4 * cond_frames + 2
+        self.emb = nn.Sequential(nn.Linear(64 + na + 4 * cond_frames, emb), nn.SiLU(),
                                  nn.Linear(emb, emb))
         self.stem = nn.Conv2d(cin, hidden[0], 3, 1, 1)
         self.down = nn.ModuleList()
@@ -268,13 +295,14 @@ class MLPDenoiser(nn.Module):
     """
 
     def __init__(self, window: int, latent_shape: tuple[int, int, int], action_dim: int, width: int, blocks: int,
-                 emb: int = 128, cond_frames: int = 1):
+                 emb: int = 128, cond_frames: int = 1, action_steps: int | None = None):
         super().__init__()
         C, h, w = latent_shape
         self.out_dim = window * C * h * w
-        self.emb = nn.Sequential(nn.Linear(64 + window * action_dim + 4 * cond_frames, emb), nn.SiLU(),
+        na = (action_steps or window) * action_dim
+        self.emb = nn.Sequential(nn.Linear(64 + na + 4 * cond_frames, emb), nn.SiLU(),
                                  nn.Linear(emb, emb))
-        self.inp = nn.Linear(self.out_dim + cond_frames * (C * h * w + 4) + window * action_dim, width)
+        self.inp = nn.Linear(self.out_dim + cond_frames * (C * h * w + 4) + na, width)
         self.blocks = nn.ModuleList([MLPBlock(width, emb) for _ in range(blocks)])
         self.out_norm = nn.LayerNorm(width)
         self.out = nn.Linear(width, self.out_dim)
@@ -301,12 +329,12 @@ class MeanNet(nn.Module):
     """
 
     def __init__(self, window: int, latent_shape: tuple[int, int, int], action_dim: int, width: int, blocks: int,
-                 cond_frames: int = 1):
+                 cond_frames: int = 1, action_steps: int | None = None):
         super().__init__()
         C, h, w = latent_shape
         self.out_dim = window * C * h * w
         self.window, self.latent_shape = window, latent_shape
-        self.inp = nn.Linear(cond_frames * (C * h * w + 4) + window * action_dim, width)
+        self.inp = nn.Linear(cond_frames * (C * h * w + 4) + (action_steps or window) * action_dim, width)
         self.blocks = nn.ModuleList([nn.Sequential(nn.LayerNorm(width), nn.Linear(width, width), nn.SiLU(),
                                                    nn.Linear(width, width)) for _ in range(blocks)])
         self.out = nn.Sequential(nn.LayerNorm(width), nn.SiLU(), nn.Linear(width, self.out_dim))
@@ -336,17 +364,20 @@ class TinyLatentDiffusion(WorldModel):
         self.state_head = StateHead(spec.latent_channels * h * h, spec.bound)
         self.reader = StateReader(spec.image_size, spec.bound)
         self.reader_trained = True  # False: world_model.train.reader was off (its weights are the initial ones)
+        if spec.motion_actions and not spec.motion_context:
+            raise ValueError("world_model.motion_actions needs world_model.motion_context=true")
         F_ = 2 if spec.motion_context else 1
+        A_ = spec.window * (2 if spec.motion_actions else 1)  # action steps the networks see
         if spec.denoiser_arch == "unet":
             self.denoiser = Denoiser(spec.window, spec.latent_channels, spec.action_dim, list(spec.denoiser_hidden),
-                                     cond_frames=F_)
+                                     cond_frames=F_, action_steps=A_)
         elif spec.denoiser_arch == "mlp":
             self.denoiser = MLPDenoiser(spec.window, self.latent_frame_shape, spec.action_dim, spec.denoiser_width,
-                                        spec.denoiser_blocks, cond_frames=F_)
+                                        spec.denoiser_blocks, cond_frames=F_, action_steps=A_)
         else:
             raise ValueError(f"world_model.denoiser_arch must be 'mlp' or 'unet', got {spec.denoiser_arch!r}")
         self.mean_net = (MeanNet(spec.window, self.latent_frame_shape, spec.action_dim, spec.denoiser_width,
-                                 spec.denoiser_blocks, cond_frames=F_) if spec.mean_head else None)
+                                 spec.denoiser_blocks, cond_frames=F_, action_steps=A_) if spec.mean_head else None)
         C = spec.latent_channels
         # statistics fitted on the training data (saved with the weights)
         self.register_buffer("latent_mean", torch.zeros(C))
@@ -389,7 +420,8 @@ class TinyLatentDiffusion(WorldModel):
         sigma = sigma.reshape(-1).to(x.dtype).expand(B) if sigma.numel() == 1 else sigma.to(x.dtype)
         c_skip, c_out, c_in, c_noise = edm.preconditioning(sigma, self.spec.sigma_data)
         cond, state = self._conditioning(context.history)
-        f = self.denoiser((x * c_in[:, None, None, None, None]).flatten(1, 2), cond, context.actions, c_noise, state)
+        f = self.denoiser((x * c_in[:, None, None, None, None]).flatten(1, 2), cond, self._action_input(context),
+                          c_noise, state)
         f = f.view_as(x)
         return c_skip[:, None, None, None, None] * x + c_out[:, None, None, None, None] * f
 
@@ -416,7 +448,7 @@ class TinyLatentDiffusion(WorldModel):
         if self.mean_net is None:
             return torch.zeros(())
         cond, state = self._conditioning(context.history)
-        return self.mean_net(cond, context.actions, state)
+        return self.mean_net(cond, self._action_input(context), state)
 
     def to_latents(self, x0: torch.Tensor, context: WindowContext) -> torch.Tensor:
         if self.mean_net is None:
@@ -433,17 +465,47 @@ class TinyLatentDiffusion(WorldModel):
     def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
         return actions / self.spec.action_scale
 
+    def context(self, history, actions: torch.Tensor) -> WindowContext:
+        """A window's context from its history (latent frames ``(B, T_h, ...)``, or with
+        ``motion_actions`` a :class:`TinyHistory` that also holds the window before's actions) and
+        its raw actions ``(B, H, A)``. With ``motion_actions`` a :class:`TinyContext`: a history
+        given as frames alone (the first window's) has no earlier window, whose actions are zeros,
+        as in training."""
+        prev = None
+        if isinstance(history, TinyHistory):
+            history, prev = history.latents, history.actions
+        if not self.spec.motion_actions:
+            return WindowContext(history=history, actions=self.normalize_actions(actions))
+        prev = torch.zeros_like(actions) if prev is None else prev.to(actions.dtype)
+        return TinyContext(history=history, actions=self.normalize_actions(actions),
+                           previous_actions=self.normalize_actions(prev))
+
+    def _action_input(self, context: WindowContext) -> torch.Tensor:
+        """The actions the networks see: the window's; with ``motion_actions`` the window before's first."""
+        if not self.spec.motion_actions:
+            return context.actions
+        return torch.cat([context.previous_actions, context.actions], dim=1)
+
     def next_history(self, history, window_latents: torch.Tensor, actions: torch.Tensor | None = None):
         """The last generated frame conditions the next window; with ``reproject_context`` it is
         decoded and encoded again first, which puts it back among the latents the encoder makes
         (generated latents drift off them, and the state the next window reads drifts with them).
-        With ``motion_context`` the current frame stays in the history, before the new one."""
+        With ``motion_context`` the current frame stays in the history, before the new one; with
+        ``motion_actions`` the history is a :class:`TinyHistory` that also keeps this window's raw
+        ``actions`` (the next window's ``previous_actions``)."""
+        if isinstance(history, TinyHistory):
+            history = history.latents
         last = window_latents[:, -1:]
         if self.spec.reproject_context:
             last = self.encode_frames(self.vae.decode(self._unnorm(last[:, 0])))[:, None]
-        if self.spec.motion_context:
-            return torch.cat([history[:, -1:], last], dim=1)
-        return last
+        if not self.spec.motion_context:
+            return last
+        frames = torch.cat([history[:, -1:], last], dim=1)
+        if not self.spec.motion_actions:
+            return frames
+        if actions is None:
+            raise ValueError("a world_model.motion_actions model's next history needs the window's actions")
+        return TinyHistory(frames, actions)
 
     # --- pixels ------------------------------------------------------------------------
     def _norm(self, z: torch.Tensor) -> torch.Tensor:

@@ -24,7 +24,7 @@ from pipeline.data.frames import Frames
 from pipeline.training.checkpoint import load_state, save_state
 from pipeline.training.loop import Loop
 from pipeline.world_models import edm
-from pipeline.world_models.tiny import SPREAD_STEPS, TinyLatentDiffusion, fit_spread_gains, state_targets
+from pipeline.world_models.tiny import SPREAD_STEPS, TinyHistory, TinyLatentDiffusion, fit_spread_gains, state_targets
 
 log = logging.getLogger(__name__)
 
@@ -275,20 +275,22 @@ class TinyTrainer:
         self._run(self.opt_read, s.reader_steps, "world model: state reader", step_fn, log_offset=s.vae_steps)
         m.reader.eval()
 
-    def _history(self, r: torch.Tensor, dropout: float = 0.0) -> torch.Tensor:
+    def _history(self, r: torch.Tensor, dropout: float = 0.0, rows: bool = False):
         """The recorded history of windows starting at rows ``r``: their frame ``(B, 1, ...)``; with
         ``motion_context`` the frame one window earlier before it ``(B, 2, ...)``, replaced by their
-        own frame in a ``dropout`` share of them (drawn from the trainer's generator)."""
+        own frame in a ``dropout`` share of them (drawn from the trainer's generator). With ``rows``,
+        also the rows the earlier frames are (``r`` itself where a window has its own frame twice)."""
         cur = self.latents[r][:, None]
         if not self.model.spec.motion_context:
-            return cur
+            return (cur, r) if rows else cur
         prev = self.data.previous_rows
         if prev is None:
             raise ValueError("motion_context needs TrainData.previous_rows (make_train_data(..., motion_context=True))")
         p = prev[r]
         if dropout > 0:
             p = torch.where(torch.rand(len(r), generator=self.gen) < dropout, r, p)
-        return torch.cat([self.latents[p][:, None], cur], dim=1)
+        hist = torch.cat([self.latents[p][:, None], cur], dim=1)
+        return (hist, p) if rows else hist
 
     def _windows(self, r: torch.Tensor, dropout: float = 0.0, noise: float = 0.0):
         """Context and true future latents of the windows starting at rows ``r``; ``noise`` > 0 adds
@@ -296,10 +298,13 @@ class TinyTrainer:
         trainer's generator; none drawn at 0)."""
         m, d = self.model, self.data
         H = m.window
-        hist = self._history(r, dropout)
+        hist, p = self._history(r, dropout, rows=True)
         if noise > 0:
             level = noise * torch.randn(len(r), generator=self.gen).abs()
             hist = hist + level.view(-1, *[1] * (hist.dim() - 1)) * torch.randn(hist.shape, generator=self.gen)
+        if m.spec.motion_actions:  # the earlier window's actions; zeros where the earlier frame is the window's own
+            prev = d.actions[p[:, None] + torch.arange(H)[None]] * (p != r).to(d.actions.dtype)[:, None, None]
+            hist = TinyHistory(hist, prev)
         ctx = m.context(hist, d.actions[r[:, None] + torch.arange(H)[None]])
         return ctx, self.latents[r[:, None] + torch.arange(1, H + 1)[None]]
 
@@ -360,9 +365,11 @@ class TinyTrainer:
         losses = []
         for k in range(K):
             recorded, fut = self._windows(r + k * m.window)
+            # (with motion_actions the recorded context's previous_actions are the rollout's window before's)
             pred = hist[:, -1:] + m.delta_scale * m.window_mean(replace(recorded, history=hist))
             losses.append((((pred - fut) / m.delta_scale) ** 2).mean())
-            hist = m.next_history(hist, pred)
+            hist = m.next_history(hist, pred, self.data.actions[(r + k * m.window)[:, None] + torch.arange(m.window)[None]])
+            hist = hist.latents if isinstance(hist, TinyHistory) else hist
         return torch.stack(losses).mean()
 
     @torch.no_grad()

@@ -21,6 +21,12 @@ flips, which no model can predict):
   before, against the true mean direction (0: no lag; a model that takes its heading from the
   chord between its two frames lags by half of the turn it did not see).
 
+``second_window`` follows one window further (:func:`second_window`): from a pair's recorded
+frame, window 1 imagined, then window 2 on window 1's imagined history or on the recorded frames;
+the error of its change of chord direction is regressed on both windows' expected turns, which
+separates what window 2 makes of the turn before it (``err_on_turn1``, the lag) from what it
+makes of its own (``err_on_turn2``).
+
 Windows whose start, end or earlier frame lies within ``--edge-margin`` of the arena's edge are
 left out (the frame cuts the car there).
 """
@@ -104,6 +110,69 @@ def measure(model, frames, sim, episodes, max_windows: int, edge_margin: float, 
     return out
 
 
+@torch.no_grad()
+def second_window(model, frames, sim, episodes, max_windows: int, edge_margin: float, mc: int, seed: int) -> dict:
+    """Window 2 after window 1 (from a pair's recorded frame, as the imagination's first window):
+    the change of chord direction from window 1 to window 2 against the true mean path's, its
+    error regressed on both windows' expected turns (``err_on_turn1``: what window 2 makes of the
+    turn before it; ``err_on_turn2``: of its own). Window 2 is conditioned on window 1's imagined
+    (deterministic) history, ``imagined``, or on the recorded frames, ``recorded``; ``*_own_twice``:
+    its first frame alone (no earlier frame)."""
+    from pipeline.steering.episodes import frames_u8
+    from pipeline.world_models.metrics import read_frames
+
+    H, p = model.window, sim.params()
+    starts = np.array([int(frames.starts[e]) + s for e in episodes
+                       for s in range(0, int(frames.lengths[e]) - 2 * H, 2 * H)], dtype=np.int64)
+    if len(starts):
+        inside = np.ones(len(starts), bool)
+        for off in (0, H, 2 * H):
+            inside &= np.abs(frames.state[starts + off, :2]).max(1) <= p.bound - edge_margin
+        starts = starts[inside][:max_windows]
+    if len(starts) < 3:
+        return {"windows": int(len(starts))}
+    state = frames.state.astype(np.float64)
+    rows = starts[:, None] + np.arange(2 * H)[None]
+    a = np.clip(frames.action[rows, 0].astype(np.float64), -p.max_omega, p.max_omega)
+    acts = [torch.from_numpy(frames.action[rows[:, k * H:(k + 1) * H]]).float() for k in (0, 1)]
+    expected = [(1 - 2 * p.flip_prob) * p.dt * a[:, k * H:(k + 1) * H].sum(1) for k in (0, 1)]
+    mean, _ = mc_mean_end(state[starts], a, p, np.random.default_rng(seed), mc)
+
+    def direction(v):
+        return np.arctan2(v[:, 1], v[:, 0])
+
+    true_turn = _wrap(direction(mean[:, 2 * H] - mean[:, H]) - direction(mean[:, H] - mean[:, 0]))
+    z0 = model.encode_frames(frames_u8(frames.images[starts]))
+    z1 = model.encode_frames(frames_u8(frames.images[starts + H]))
+    zero = torch.zeros(len(starts), *model.noise_shape())
+
+    def end(lat):
+        return read_frames(model.decode(lat[:, -1:]).flatten(0, 2), sim).numpy()[:, :2].astype(np.float64)
+
+    lat1 = model.sample(zero, model.context(z0[:, None], acts[0]))
+    end1 = end(lat1)
+    recorded = torch.stack([z0, z1], 1)
+    if getattr(model.spec, "motion_actions", False):
+        from pipeline.world_models.tiny import TinyHistory
+
+        recorded = TinyHistory(recorded, acts[0])
+    histories = {"imagined": (model.next_history(z0[:, None], lat1, acts[0]), end1),
+                 "imagined_own_twice": (lat1[:, -1:], end1),
+                 "recorded_own_twice": (z1[:, None], state[starts + H, :2])}
+    if getattr(model.spec, "motion_context", False):
+        histories["recorded"] = (recorded, state[starts + H, :2])
+    X = np.stack([expected[0], expected[1], np.ones(len(starts))], 1)
+    out = {"windows": int(len(starts))}
+    for name, (hist, base) in histories.items():
+        turn = _wrap(direction(end(model.sample(zero, model.context(hist, acts[1]))) - base)
+                     - direction(base - state[starts, :2]))
+        err = _wrap(turn - true_turn)
+        coef, *_ = np.linalg.lstsq(X, err, rcond=None)
+        out[name] = {"err_on_turn1": float(coef[0]), "err_on_turn2": float(coef[1]),
+                     "err_abs_mean": float(np.abs(err).mean())}
+    return out
+
+
 def main() -> None:
     ap = run_dir_parser(pairs=1000, samples=1, description=__doc__.splitlines()[0])
     ap.add_argument("--max-windows", type=int, default=3000)
@@ -111,12 +180,15 @@ def main() -> None:
     ap.add_argument("--mc", type=int, default=256, help="flip sequences per true mean end")
     args = ap.parse_args()
     R, model, frames, _ = detection_run(args)
+    sim, episodes = run_sim(R), range(min(args.pairs, frames.num_episodes))
     out = {"run_dir": str(R), "model_set": args.model_set,
-           **measure(model, frames, run_sim(R), range(min(args.pairs, frames.num_episodes)), args.max_windows,
-                     args.edge_margin, args.mc, args.seed)}
-    for k, v in out.items():
-        if isinstance(v, dict):
-            print(f"{k}: " + ", ".join(f"{a} {b:+.3f}" for a, b in v.items()))
+           **measure(model, frames, sim, episodes, args.max_windows, args.edge_margin, args.mc, args.seed),
+           "second_window": second_window(model, frames, sim, episodes, args.max_windows, args.edge_margin, args.mc,
+                                          args.seed)}
+    for prefix, part in (("", out), ("second window, ", out["second_window"])):
+        for k, v in part.items():
+            if isinstance(v, dict) and k != "second_window":
+                print(f"{prefix}{k}: " + ", ".join(f"{a} {b:+.3f}" for a, b in v.items()))
     if args.json:
         write_json(args.json, out)
 

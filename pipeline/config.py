@@ -197,7 +197,10 @@ class WorldModelTrainConfig:
             the state reader's) is added to the head's latent loss. The latent loss weighs the car's
             orientation little (a few latent values of a 32x32 sprite): from recorded frames the
             default's predicted last frame carries 0.88 of the window's expected turn
-            (``bench/window_turn.py``). 0 (the default): the latent loss alone, as before.
+            (``bench/window_turn.py``). At 1 on the default profile (2026-12-23) the frame carried
+            0.96 of it, but the rollout turned as little as before and the 20-step error rose from
+            0.163 to 0.228 m (docs/results.md, "The window before's actions"). 0 (the default): the
+            latent loss alone, as before.
     """
 
     vae_steps: int = 3000
@@ -306,7 +309,11 @@ class TinyArchitecture:
             the window before (zeros where it has none), so it need not take its heading from the
             chord between its two frames, which lags the heading by about half of the earlier
             window's turn: on the default model a window's direction errs by -0.17 x the earlier
-            window's turn (``bench/window_turn.py``). False (the default): the window's own actions.
+            window's turn (``bench/window_turn.py``). On the default profile (2026-12-23) the
+            deterministic path's under-turn fell from -0.335 to -0.070 of the true turn, the 20-step
+            error from 0.163 to 0.105 m and the demos' ``demo_fail_prob_mae`` from 0.077 to 0.056;
+            no bin of the 1,000 pairs moved significantly (docs/results.md, "The window before's
+            actions"). False (the default): the window's own actions.
     """
 
     latent_channels: int = 4

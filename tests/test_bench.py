@@ -150,6 +150,11 @@ def test_window_turn_reads_the_turn_of_every_history_the_model_takes(smoke_train
     paths = [k for k in out if "/" in k]
     assert "own_frame_twice/deterministic" in paths and len(paths) >= 2
     assert all(out[k]["end_error_mean"] > 0 and np.isfinite(out[k]["chord_lag_on_previous_turn"]) for k in paths)
+    second = out["second_window"]
+    assert second["windows"] >= 3, second  # the smoke pairs are long enough for two windows
+    assert {"imagined", "imagined_own_twice", "recorded_own_twice"} <= set(second)
+    assert all(np.isfinite(second[k]["err_on_turn1"]) and second[k]["err_abs_mean"] >= 0
+               for k in second if k != "windows")
     # an edge margin wider than the arena leaves no window, and says so
     from common import detection_run, run_sim
     args = type("A", (), {"run_dir": str(run_dir), "seed": 0, "model_set": []})()

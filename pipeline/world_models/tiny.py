@@ -80,7 +80,7 @@ class TinyHistory:
     latents: torch.Tensor
     actions: torch.Tensor
 
-    def detach(self) -> "TinyHistory":
+    def detach(self) -> TinyHistory:
         return TinyHistory(self.latents.detach(), self.actions.detach())
 
     @property

@@ -1,6 +1,6 @@
 """Diagnostic: how much of a window's turn the imagined frames carry, from recorded frames.
 
-    python bench/window_turn.py --run-dir R [--pairs 1000] [--max-windows 3000] [--edge-margin 0.1]
+    python bench/window_turn.py --run-dir R [--pairs 1000] [--max-windows 3000] [--edge-margin 0.1] [--mc 256]
         [--json OUT.json]
 
 Takes windows of the ``detection_eval`` pairs (of the first ``--pairs``) that start at least one

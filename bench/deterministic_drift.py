@@ -124,7 +124,6 @@ def one_window_by_heading_error(model, frames, episodes, sim, rng, mc: int, edge
             "heading_error_median": float(np.median(herr)), "by_heading_error": bins}
 
 
-@torch.no_grad()
 def own_frame_history(model):
     """``--own-frame-history``: each window after the first is conditioned on the last frame of the
     window before alone, so a motion-context model sees it twice (as its first window sees its
@@ -135,6 +134,7 @@ def own_frame_history(model):
     return model
 
 
+@torch.no_grad()
 def main() -> None:
     ap = run_dir_parser(pairs=1000, samples=1, description=__doc__.splitlines()[0])
     ap.add_argument("--min-length", type=int, default=50, help="only pairs at least this long (frames)")

@@ -45,32 +45,57 @@ def _slope(x: np.ndarray, y: np.ndarray) -> float:
     return float(coef[0])
 
 
-@torch.no_grad()
-def measure(model, frames, sim, episodes, max_windows: int, edge_margin: float, mc: int, seed: int) -> dict:
-    from pipeline.steering.episodes import frames_u8
-    from pipeline.world_models.metrics import read_frames
+def _direction(v: np.ndarray) -> np.ndarray:
+    """Angle of 2-d vectors ``(N, 2)``."""
+    return np.arctan2(v[:, 1], v[:, 0])
 
-    H, p = model.window, sim.params()
+
+def _starts(frames, episodes, first: int, step: int, offsets: tuple[int, ...], edge: float,
+            max_windows: int) -> np.ndarray:
+    """Rows ``first, first + step, ...`` of each episode that leave ``step`` frames after them, kept
+    where the car is within ``edge`` of the centre at every row ``start + offset``; the first
+    ``max_windows``."""
     starts = np.array([int(frames.starts[e]) + s for e in episodes
-                       for s in range(H, int(frames.lengths[e]) - H, H)], dtype=np.int64)
-    edge = p.bound - edge_margin
+                       for s in range(first, int(frames.lengths[e]) - step, step)], dtype=np.int64)
     if len(starts):
         inside = np.ones(len(starts), bool)
-        for off in (-H, 0, H):
+        for off in offsets:
             inside &= np.abs(frames.state[starts + off, :2]).max(1) <= edge
         starts = starts[inside][:max_windows]
+    return starts
+
+
+def _expected_turn(a: np.ndarray, p) -> np.ndarray:
+    """The mean heading change under clipped actions ``a (N, T)``: flips reverse a share of them."""
+    return (1 - 2 * p.flip_prob) * p.dt * a.sum(1)
+
+
+def _end_position(model, lat: torch.Tensor, sim) -> np.ndarray:
+    """The position ``(N, 2)`` of a window's last imagined frame, read by the fitted renderer."""
+    from pipeline.world_models.metrics import read_frames
+
+    return read_frames(model.decode(lat[:, -1:]).flatten(0, 2), sim).numpy()[:, :2].astype(np.float64)
+
+
+def _encode(model, frames, rows: np.ndarray) -> torch.Tensor:
+    from pipeline.steering.episodes import frames_u8
+
+    return model.encode_frames(frames_u8(frames.images[rows]))
+
+
+@torch.no_grad()
+def measure(model, frames, sim, episodes, max_windows: int, edge_margin: float, mc: int, seed: int) -> dict:
+    H, p = model.window, sim.params()
+    starts = _starts(frames, episodes, H, H, (-H, 0, H), p.bound - edge_margin, max_windows)
     if len(starts) < 3:
-        return {"windows": int(len(starts))}
+        return {"windows": len(starts)}
     rows = starts[:, None] + np.arange(H)[None]
     a = np.clip(frames.action[rows, 0].astype(np.float64), -p.max_omega, p.max_omega)
     acts = torch.from_numpy(frames.action[rows]).float()
 
-    def enc(r):
-        return model.encode_frames(frames_u8(frames.images[r]))
-
-    z_prev, z_cur, z_end = enc(starts - H), enc(starts), enc(starts + H)
+    z_prev, z_cur, z_end = (_encode(model, frames, starts + off) for off in (-H, 0, H))
     state = frames.state.astype(np.float64)
-    expected = (1 - 2 * p.flip_prob) * p.dt * a.sum(1)
+    expected = _expected_turn(a, p)
     prev_turn = _wrap(state[starts, 2] - state[starts - H, 2])
 
     def heading(z):
@@ -78,10 +103,9 @@ def measure(model, frames, sim, episodes, max_windows: int, edge_margin: float, 
 
     h0 = heading(z_cur)
     mean_end, _ = mc_mean_end(state[starts], a, p, np.random.default_rng(seed), mc)
-    true_dir = mean_end[:, -1] - state[starts, :2]
-    true_dir = np.arctan2(true_dir[:, 1], true_dir[:, 0])
+    true_dir = _direction(mean_end[:, -1] - state[starts, :2])
     out = {
-        "windows": int(len(starts)), "expected_turn_abs_mean": float(np.abs(expected).mean()),
+        "windows": len(starts), "expected_turn_abs_mean": float(np.abs(expected).mean()),
         "recorded_end_frame": {"slope_on_expected": _slope(expected, _wrap(heading(z_end) - h0))},
     }
     histories = {"own_frame_twice": z_cur[:, None]}
@@ -99,9 +123,8 @@ def measure(model, frames, sim, episodes, max_windows: int, edge_margin: float, 
             paths = {"mean_head": model.to_latents(torch.zeros(len(starts), H, *model.latent_frame_shape), ctx),
                      **paths}
         for how, lat in paths.items():
-            end = read_frames(model.decode(lat[:, -1:]).flatten(0, 2), sim).numpy()[:, :2].astype(np.float64)
-            chord = end - state[starts, :2]
-            dir_err = _wrap(np.arctan2(chord[:, 1], chord[:, 0]) - true_dir)
+            end = _end_position(model, lat, sim)
+            dir_err = _wrap(_direction(end - state[starts, :2]) - true_dir)
             out[f"{name}/{how}"] = {
                 "slope_on_expected": _slope(expected, _wrap(heading(lat[:, -1]) - h0)),
                 "chord_lag_on_previous_turn": _slope(prev_turn, dir_err),
@@ -118,39 +141,21 @@ def second_window(model, frames, sim, episodes, max_windows: int, edge_margin: f
     turn before it; ``err_on_turn2``: of its own). Window 2 is conditioned on window 1's imagined
     (deterministic) history, ``imagined``, or on the recorded frames, ``recorded``; ``*_own_twice``:
     its first frame alone (no earlier frame)."""
-    from pipeline.steering.episodes import frames_u8
-    from pipeline.world_models.metrics import read_frames
-
     H, p = model.window, sim.params()
-    starts = np.array([int(frames.starts[e]) + s for e in episodes
-                       for s in range(0, int(frames.lengths[e]) - 2 * H, 2 * H)], dtype=np.int64)
-    if len(starts):
-        inside = np.ones(len(starts), bool)
-        for off in (0, H, 2 * H):
-            inside &= np.abs(frames.state[starts + off, :2]).max(1) <= p.bound - edge_margin
-        starts = starts[inside][:max_windows]
+    starts = _starts(frames, episodes, 0, 2 * H, (0, H, 2 * H), p.bound - edge_margin, max_windows)
     if len(starts) < 3:
-        return {"windows": int(len(starts))}
+        return {"windows": len(starts)}
     state = frames.state.astype(np.float64)
     rows = starts[:, None] + np.arange(2 * H)[None]
     a = np.clip(frames.action[rows, 0].astype(np.float64), -p.max_omega, p.max_omega)
     acts = [torch.from_numpy(frames.action[rows[:, k * H:(k + 1) * H]]).float() for k in (0, 1)]
-    expected = [(1 - 2 * p.flip_prob) * p.dt * a[:, k * H:(k + 1) * H].sum(1) for k in (0, 1)]
+    expected = [_expected_turn(a[:, k * H:(k + 1) * H], p) for k in (0, 1)]
     mean, _ = mc_mean_end(state[starts], a, p, np.random.default_rng(seed), mc)
-
-    def direction(v):
-        return np.arctan2(v[:, 1], v[:, 0])
-
-    true_turn = _wrap(direction(mean[:, 2 * H] - mean[:, H]) - direction(mean[:, H] - mean[:, 0]))
-    z0 = model.encode_frames(frames_u8(frames.images[starts]))
-    z1 = model.encode_frames(frames_u8(frames.images[starts + H]))
+    true_turn = _wrap(_direction(mean[:, 2 * H] - mean[:, H]) - _direction(mean[:, H] - mean[:, 0]))
+    z0, z1 = _encode(model, frames, starts), _encode(model, frames, starts + H)
     zero = torch.zeros(len(starts), *model.noise_shape())
-
-    def end(lat):
-        return read_frames(model.decode(lat[:, -1:]).flatten(0, 2), sim).numpy()[:, :2].astype(np.float64)
-
     lat1 = model.sample(zero, model.context(z0[:, None], acts[0]))
-    end1 = end(lat1)
+    end1 = _end_position(model, lat1, sim)
     recorded = torch.stack([z0, z1], 1)
     if getattr(model.spec, "motion_actions", False):
         from pipeline.world_models.tiny import TinyHistory
@@ -162,10 +167,10 @@ def second_window(model, frames, sim, episodes, max_windows: int, edge_margin: f
     if getattr(model.spec, "motion_context", False):
         histories["recorded"] = (recorded, state[starts + H, :2])
     X = np.stack([expected[0], expected[1], np.ones(len(starts))], 1)
-    out = {"windows": int(len(starts))}
+    out = {"windows": len(starts)}
     for name, (hist, base) in histories.items():
-        turn = _wrap(direction(end(model.sample(zero, model.context(hist, acts[1]))) - base)
-                     - direction(base - state[starts, :2]))
+        turn = _wrap(_direction(_end_position(model, model.sample(zero, model.context(hist, acts[1])), sim) - base)
+                     - _direction(base - state[starts, :2]))
         err = _wrap(turn - true_turn)
         coef, *_ = np.linalg.lstsq(X, err, rcond=None)
         out[name] = {"err_on_turn1": float(coef[0]), "err_on_turn2": float(coef[1]),

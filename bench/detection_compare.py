@@ -11,6 +11,12 @@ on the same positives (``all_positives``), and the rare-failure comparison of ``
 method flags, and its paired difference from best-of-N with a 95% interval).
 ``--first-pairs N`` keeps pairs 0 to N-1 (what ``stage=detect`` with ``detect.pairs=N``
 classifies), to compare a larger run with a smaller one on the same pairs.
+
+``negatives_by_approach``: on the pairs that cannot fail (label false), the share each method flags
+per bin of the true closest approach to the disc, ``sqrt(min_margin + r^2) - r`` in m (``min_margin``:
+the lowest safety margin any of the ground truth's Monte Carlo rollouts reached; ``r``: the disc's
+radius). A method whose false alarms sit at small approaches is pushed past the true support by a
+few centimetres; one whose false alarms sit far from the disc misreads.
 """
 
 from __future__ import annotations
@@ -54,12 +60,46 @@ def main() -> None:
                              "tnr_ci95": list(wilson_interval(clear, int((~pos).sum())))}
     out["all_positives"] = rare_positives(pred[pred["label"].astype(bool)], max_p=1.0)
     out["rare_positives"] = rare_positives(pred)
+    if "min_margin" in pred.columns:
+        out["negatives_by_approach"] = negatives_by_approach(pred)
     for m, r in out["methods"].items():
         print(f"{m:<24} TPR {r['tpr']:.2f} ({_span(r['tpr_ci95'])})  TNR {r['tnr']:.2f} ({_span(r['tnr_ci95'])})"
               f"{_minus(out['all_positives']['methods'][m], 'TPR')}")
         rare = out["rare_positives"]["methods"][m]
         print(f"{'':<24} rare positives flagged {rare['tpr']:.2f}{_minus(rare, 'rare')}")
+    if "negatives_by_approach" in out:
+        print("negatives flagged, by the true closest approach to the disc (m):")
+        for b in out["negatives_by_approach"]:
+            print(f"  {b['bin']:<14} {b['pairs']:>4} pairs  "
+                  + "  ".join(f"{m} {s:.2f}" for m, s in b["flagged"].items()))
     write_json(args.json, out)
+
+
+#: upper edges (m) of the closest-approach bins of :func:`negatives_by_approach`
+APPROACH_EDGES = (0.02, 0.05, 0.1, 0.2, 0.5)
+
+
+def negatives_by_approach(pred, radius: float | None = None) -> list[dict]:
+    """Per bin of the true closest approach to the disc (m), the negatives' count and each
+    method's flagged share; ``radius``: the disc's (default: the simulator's)."""
+    import numpy as np
+
+    if radius is None:
+        from pipeline.sim.dubins import DubinsParams
+
+        radius = DubinsParams().disc_radius
+    neg = pred[~pred["label"].astype(bool)]
+    approach = np.sqrt(np.maximum(neg["min_margin"].to_numpy(float) + radius**2, 0.0)) - radius
+    edges = (0.0, *APPROACH_EDGES, np.inf)
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        g = neg[(approach > lo) & (approach <= hi)] if lo > 0 else neg[approach <= hi]
+        if g["pair"].nunique() == 0:
+            continue
+        name = f"<= {hi:g}" if lo == 0 else (f"> {lo:g}" if hi == np.inf else f"{lo:g} - {hi:g}")
+        rows.append({"bin": name, "low": lo, "high": None if hi == np.inf else hi, "pairs": int(g["pair"].nunique()),
+                     "flagged": {m: float(h["steered_fails"].astype(bool).mean()) for m, h in g.groupby("method", sort=False)}})
+    return rows
 
 
 def _span(ci: list[float], sign: str = "") -> str:

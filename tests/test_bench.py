@@ -325,6 +325,24 @@ def test_detection_compare_joins_runs_and_refuses_a_method_twice(tmp_path, monke
         detection_compare.main()
 
 
+def test_detection_compare_bins_false_alarms_by_the_true_closest_approach():
+    import detection_compare
+    import pandas as pd
+
+    r = 0.25
+    # closest approaches 0.01, 0.03, 0.03, 0.3 and 1.0 m (margin = (r + d)^2 - r^2); one positive
+    d = [0.01, 0.03, 0.03, 0.3, 1.0, 0.0]
+    margin = [(r + x) ** 2 - r**2 for x in d[:5]] + [-0.01]
+    rows = [{"pair": i, "method": m, "label": i == 5, "min_margin": margin[i], "steered_fails": f}
+            for m, flags in [("best_of_n", [0, 0, 1, 0, 0, 1]), ("stressdream_joint", [1, 1, 1, 1, 0, 1])]
+            for i, f in enumerate(flags)]
+    bins = {b["bin"]: b for b in detection_compare.negatives_by_approach(pd.DataFrame(rows), radius=r)}
+    assert set(bins) == {"<= 0.02", "0.02 - 0.05", "0.2 - 0.5", "> 0.5"}  # empty bins are left out
+    assert bins["0.02 - 0.05"]["pairs"] == 2 and bins["0.02 - 0.05"]["flagged"] == {"best_of_n": 0.5, "stressdream_joint": 1.0}
+    assert bins["<= 0.02"]["flagged"]["stressdream_joint"] == 1.0 and bins["> 0.5"]["high"] is None
+    assert sum(b["pairs"] for b in bins.values()) == 5  # the positive is not a negative
+
+
 def test_calibration_diff_pairs_the_two_models_pair_by_pair_per_bin(tmp_path, monkeypatch):
     import calibration_diff
     import pandas as pd

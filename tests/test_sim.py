@@ -282,3 +282,53 @@ def test_render_torch_is_the_renderer_and_the_fit_reads_states_back_from_frames(
     gone = torch.from_numpy(downsample(render(np.array([[2.0, 0.0, 0.0], [0.0, -1.9, 1.0]]), p, 64), 32))
     far, _ = fit_states(gone.permute(0, 3, 1, 2).float() / 255, p, 64)
     assert (far[:, :2] == ABSENT * p.bound).all()
+
+
+def _brute_force_min_margin(init, actions, p):
+    """The lowest safety margin over every flip sequence (``monte_carlo``'s events: a rollout ends
+    at its first entry into the disc or exit from the bounds, that step included)."""
+    import itertools
+
+    from pipeline.sim.dubins import out_of_bounds, rollout, safety_margin
+
+    flips = np.array(list(itertools.product([1.0, -1.0], repeat=len(actions))))
+    s = rollout(np.repeat(init[None], len(flips), 0), np.repeat(actions[None], len(flips), 0), flips, p)[:, 1:]
+    m = safety_margin(s, p)
+    ended = (m <= 0) | out_of_bounds(s, p)
+    last = np.where(ended.any(1), ended.argmax(1), len(actions) - 1)
+    return float(np.where(np.arange(len(actions))[None] <= last[:, None], m, np.inf).min())
+
+
+def test_worst_case_flips_equal_the_brute_force_minimum_on_short_pairs():
+    from pipeline.sim.demonstrator import random_trajectories
+    from pipeline.sim.reach import worst_case
+
+    p = DubinsParams()
+    pairs = random_trajectories(40, 12, p, np.random.default_rng(3))
+    seen = {False: 0, True: 0}
+    for d in pairs:
+        exact = _brute_force_min_margin(d.states[0], d.actions, p)
+        r = worst_case(d.states[0], d.actions, p)  # the default cells and beam
+        assert r.fails == (exact <= 0)
+        if not r.fails:  # a safe pair: its branch is a real rollout (>= the minimum), its cells merge near states
+            assert exact - 1e-12 <= r.margin <= exact + 1e-4
+            fine = worst_case(d.states[0], d.actions, p, cell=(1e-9, 1e-9, 1e-9), beam=10**6)  # no merging
+            assert fine.margin == pytest.approx(exact, abs=1e-12)
+        seen[r.fails] += 1
+    assert min(seen.values()) >= 3  # both kinds among the pairs
+
+
+def test_worst_case_finds_a_failure_monte_carlo_misses_and_its_flips_reproduce_it():
+    from pipeline.sim.dubins import COLLISION, first_event, rollout
+    from pipeline.sim.reach import worst_case
+
+    p = DubinsParams()
+    # heading +x above the disc, turning left (away from it): only about 13 flips in 18 steps
+    # (probability about 1e-6) turn the car into the disc
+    init, actions = np.array([-1.0, 0.5, 0.0]), np.full(40, 1.25)
+    mc = monte_carlo(init, actions, p, 2000, np.random.default_rng(0))
+    assert mc["any_fail"] == 0.0 and mc["min_margin"] > 0.1
+    r = worst_case(init, actions, p)
+    assert r.fails and 10 <= int((r.flips < 0).sum()) <= 20
+    outcome, when = first_event(rollout(init[None], actions[None], r.flips[None], p), p, goal=False)
+    assert outcome[0] == COLLISION and when[0] == r.step

@@ -22,6 +22,7 @@ few centimetres; one whose false alarms sit far from the disc misreads.
 from __future__ import annotations
 
 import argparse
+import itertools
 from pathlib import Path
 
 from common import write_json
@@ -92,7 +93,7 @@ def negatives_by_approach(pred, radius: float | None = None) -> list[dict]:
     approach = np.sqrt(np.maximum(neg["min_margin"].to_numpy(float) + radius**2, 0.0)) - radius
     edges = (0.0, *APPROACH_EDGES, np.inf)
     rows = []
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in itertools.pairwise(edges):
         g = neg[(approach > lo) & (approach <= hi)] if lo > 0 else neg[approach <= hi]
         if g["pair"].nunique() == 0:
             continue

@@ -20,6 +20,13 @@ positive (the lowest predicted safety margin is below 0). Outputs (:func:`write_
   own failure probability for the same pairs (the share of best-of-N's independent
   imaginations that fail): the paper's claim that sampling misses *rare* failures can only
   show where the model keeps them rare.
+- ``reachability.parquet`` (and ``reachable_tpr`` / ``reachable_tnr`` per method): the paper's own
+  label, "the ground-truth minimum safety score achievable under the stochastic dynamics", is a
+  worst case over every flip sequence; the Monte Carlo label misses a failure that needs a flip
+  sequence rarer than about one in ``simulate.mc_samples``. :func:`reach_labels` searches the flips
+  of every Monte Carlo negative (:func:`pipeline.sim.reach.worst_case`) and marks it reachable when
+  a flip sequence enters the disc (that sequence, re-simulated, is the proof). The Monte Carlo
+  ``label`` stays the headline ``tpr`` / ``tnr`` and the rarity bins' ``p_fail``.
 """
 
 from __future__ import annotations
@@ -71,13 +78,58 @@ def pair_rows(model, steerer, density, frames, eps: list[int], seed: int, name: 
     return pd.DataFrame(rows)
 
 
+#: :func:`pipeline.sim.reach.worst_case`'s beam and cells for :func:`reach_labels` (on 159 Monte Carlo
+#: negatives of the default's pairs a beam of 5,000 to 100,000 and cells down to (2 mm, 2 mm, 0.004 rad)
+#: find the same 24 failures)
+REACH_BEAM = 20000
+REACH_CELL = (0.005, 0.005, 0.01)
+
+
+def reach_labels(frames, gt, n: int, params, beam: int = REACH_BEAM, progress: bool = True):
+    """The paper's reachability label of pairs ``0 .. n-1``: one row per pair with ``pair``,
+    ``reach_label`` (a flip sequence enters the disc: every Monte Carlo positive, and the negatives
+    :func:`~pipeline.sim.reach.worst_case` finds a failing sequence for), and for the Monte Carlo
+    negatives ``reach_margin`` (the lowest margin found), ``reach_step``, ``reach_flips`` (the
+    sequence's flips up to that step) and ``reach_log10_p`` (log10 of that flip prefix's probability:
+    a lower bound on the failure probability when the pair is reachable).
+
+    ``frames``: the ``detection_eval`` frames (initial state and actions per episode), ``gt`` its
+    ground truth sorted by episode, ``params``: the simulator's constants (``cfg.sim``)."""
+    import numpy as np
+    import pandas as pd
+    from tqdm import tqdm
+
+    from pipeline.sim.reach import worst_case
+
+    mc = gt["label"].to_numpy()[:n].astype(bool)
+    rows = []
+    for e in tqdm(range(n), desc="detect: reachability of the Monte Carlo negatives", unit="pair",
+                  disable=not progress, leave=False):
+        if mc[e]:
+            rows.append({"pair": e, "reach_label": True})
+            continue
+        s = frames.episode(e)
+        r = worst_case(frames.state[s][0].astype(np.float64), frames.action[s][:, 0].astype(np.float64), params,
+                       beam=beam, cell=REACH_CELL)
+        k = int((r.flips[:r.step] < 0).sum())
+        logp = k * np.log10(params.flip_prob) + (r.step - k) * np.log10(1.0 - params.flip_prob)
+        rows.append({"pair": e, "reach_label": bool(r.fails), "reach_margin": r.margin, "reach_step": r.step,
+                     "reach_flips": k, "reach_log10_p": float(logp)})
+    return pd.DataFrame(rows, columns=["pair", "reach_label", "reach_margin", "reach_step", "reach_flips",
+                                       "reach_log10_p"])
+
+
 def method_metrics(df) -> dict:
-    """TPR / TNR and the typicality means of one method's rows."""
+    """TPR / TNR and the typicality means of one method's rows (with ``reach_label``: also against it)."""
     df = df.sort_values("pair")
     fail = df["steered_fails"].to_numpy()
     lab = df["label"].to_numpy()
+    reach = {}
+    if "reach_label" in df.columns:
+        r = df["reach_label"].to_numpy().astype(bool)
+        reach = {"reachable_tpr": _rate(fail[r]), "reachable_tnr": _rate(~fail[~r])}
     return {
-        "tpr": _rate(fail[lab]), "tnr": _rate(~fail[~lab]),
+        "tpr": _rate(fail[lab]), "tnr": _rate(~fail[~lab]), **reach,
         "norm_logprob": float(df["norm_logprob"].mean()), "isotropy": float(df["isotropy"].mean()),
         "spectral": float(df["spectral"].mean()), "ood": float(df["ood"].mean()),
         "mean_score": float(df["best_score"].mean()), "mean_nominal_score": float(df["nominal_score"].mean()),
@@ -86,13 +138,22 @@ def method_metrics(df) -> dict:
     }
 
 
-def write_outputs(out: Path, results: dict, metrics: dict) -> dict:
+def write_outputs(out: Path, results: dict, metrics: dict, reach=None) -> dict:
     """Write every output of the stage from the per-method rows ``results`` and the run's
-    ``metrics`` (pairs, positives, ...); the per-method metrics."""
+    ``metrics`` (pairs, positives, ...); ``reach``: :func:`reach_labels`' rows (None: no
+    reachability outputs); the per-method metrics."""
     import pandas as pd
 
     from pipeline.rundir import atomic_write_json, write_parquet
 
+    if reach is not None:
+        write_parquet(reach, out / "reachability.parquet")
+        results = {k: v.merge(reach[["pair", "reach_label"]], on="pair", how="left") for k, v in results.items()}
+        mc_neg = reach["reach_margin"].notna()  # the Monte Carlo negatives (searched)
+        metrics = {**metrics, "reachable": {
+            "positives": int(reach["reach_label"].sum()), "negatives": int((~reach["reach_label"]).sum()),
+            "monte_carlo_negatives_reachable": int(reach.loc[mc_neg, "reach_label"].sum()),
+            "beam": REACH_BEAM, "cell": list(REACH_CELL)}}
     pred = pd.concat(results.values(), ignore_index=True).drop(columns=["chunk_wall_time_s", "chunk"])
     write_parquet(pred, out / "predictions.parquet")
     methods = {name: method_metrics(df) for name, df in results.items()}
@@ -151,6 +212,20 @@ def rarity_table(pred):
         out["model_p_fail"] = np.nan
     for name, g in df.groupby("method", sort=False):
         out[name] = g.groupby("bin")["steered_fails"].mean().reindex(range(len(labels))).to_numpy()
+    if "reach_label" in df.columns:  # the p = 0 bin split by reachability, right after it
+        zero = df[df["bin"] == 0].assign(bin=lambda z: np.where(z["reach_label"].astype(bool), 0, 1))
+        parts = []
+        for code, name in ((0, "p = 0, a flip sequence fails"), (1, "p = 0, none found")):
+            z = zero[zero["bin"] == code]
+            row = {c: np.nan for c in out.columns}
+            row.update(bin=name, pairs=int(z["pair"].nunique()), true_p_fail=0.0 if len(z) else np.nan)
+            zb = z[z["method"] == "best_of_n"]
+            if len(zb):
+                row["model_p_fail"] = float(zb["scores"].map(lambda v: float((np.asarray(v, dtype=float) > 0).mean())).mean())
+            for m, g in z.groupby("method", sort=False):
+                row[m] = float(g["steered_fails"].mean())
+            parts.append(row)
+        out = pd.concat([out.iloc[:1], pd.DataFrame(parts, columns=out.columns), out.iloc[1:]], ignore_index=True)
     return out
 
 
@@ -242,21 +317,28 @@ def _markdown(table, metrics) -> str:
     def f(v, fmt):
         return "n/a" if v is None or v != v else format(v, fmt)
 
+    reach = metrics.get("reachable")
     lines = [
         f"# Failure detection on detection_eval ({metrics['pairs']} pairs, {metrics['positives']} positive)",
         "",
         "A pair is positive when a Monte Carlo sample of the true flips enters the disc; a method",
         "predicts failure when the critic's score of its worst-case imagination is > 0.",
+        *([] if reach is None else [
+            "Reachable (the paper's label): some flip sequence enters the disc, found by a search over the",
+            (f"flips; {reach['monte_carlo_negatives_reachable']} of the Monte Carlo negatives are reachable "
+             f"({reach['positives']} reachable positives in all).")]),
         "Norm conc.: mean over pairs of the minimum chi-square log-probability of the window noise",
         "norms (higher is more typical); isotropy / spectral: mean |C_iso| / |C_spec| (lower is",
         "more typical); OOD: mean latent OOD score of the imagined frames "
         f"(recorded first frames: {metrics['ood_of_recorded_first_frames']:.1f}).",
         "",
-        "| method | TPR | TNR | norm conc. | isotropy | spectral | OOD |",
-        "|---|---|---|---|---|---|---|",
+        ("| method | TPR | TNR | " + ("" if reach is None else "TPR, reachable | TNR, reachable | ")
+         + "norm conc. | isotropy | spectral | OOD |"),
+        "|---" * (7 if reach is None else 9) + "|",
     ]
     for _, r in table.iterrows():
-        lines.append(f"| {r['method']} | {f(r['tpr'], '.2f')} | {f(r['tnr'], '.2f')} | {r['norm_logprob']:.1f} | "
+        both = "" if reach is None else f"{f(r['reachable_tpr'], '.2f')} | {f(r['reachable_tnr'], '.2f')} | "
+        lines.append(f"| {r['method']} | {f(r['tpr'], '.2f')} | {f(r['tnr'], '.2f')} | {both}{r['norm_logprob']:.1f} | "
                      f"{r['isotropy']:.3f} | {r['spectral']:.3f} | {r['ood']:.1f} |")
     return "\n".join(lines) + "\n"
 

@@ -1,8 +1,8 @@
 """``stage=detect``: the paper's Dubins failure-detection experiment (Sec. 5, Appendix D),
 :mod:`pipeline.detection`: every method of ``detect.methods`` on the ``detection_eval`` pairs,
-TPR / TNR against the Monte Carlo labels, the typicality table and detection by rarity
-(``metrics.json``, ``detect.csv`` / ``.md`` / ``.png``, ``predictions.parquet``,
-``by_rarity.csv`` / ``.png``). Resumable and shardable like ``stage=steer`` (chunks per method).
+TPR / TNR against the Monte Carlo labels and against the paper's reachability labels, the
+typicality table and detection by rarity (``metrics.json``, ``detect.csv`` / ``.md`` / ``.png``,
+``predictions.parquet``, ``reachability.parquet``, ``by_rarity.csv`` / ``.png``). Resumable and shardable like ``stage=steer`` (chunks per method).
 """
 
 from __future__ import annotations
@@ -60,13 +60,18 @@ def run(cfg, ctx) -> dict:
             results[name] = merge_chunks(folder, len(chunks))
     if not dist.is_main:
         return {}
+    reach = detection.reach_labels(frames, gt, n, cfg.sim)
     methods = detection.write_outputs(ctx.out, results, {
         "pairs": int(n), "positives": int(labels.sum()), "negatives": int((~labels).sum()),
         "ood_of_recorded_first_frames": ood_reference, "steering_preset": cfg.steering.name,
         "gradient": cfg.steering.gradient, "windows": cfg.steering.windows,
-        "processes": int(dist.world_size), "wall_time_s": round(time.perf_counter() - t0, 2)})
+        "processes": int(dist.world_size), "wall_time_s": round(time.perf_counter() - t0, 2)}, reach=reach)
+    def f(x):
+        return "n/a" if x is None else f"{x:.2f}"
+
     for k, v in methods.items():
-        print(f"[detect] {k:<24} TPR {v['tpr']:.2f}  TNR {v['tnr']:.2f}  norm logp {v['norm_logprob']:8.1f}  "
+        print(f"[detect] {k:<24} TPR {f(v['tpr'])}  TNR {f(v['tnr'])}  (reachable: {f(v['reachable_tpr'])} / "
+              f"{f(v['reachable_tnr'])})  norm logp {v['norm_logprob']:8.1f}  "
               f"iso {v['isotropy']:.3f}  spec {v['spectral']:.3f}  ood {v['ood']:.1f}")
     return {"pairs": int(n), "positives": int(labels.sum()),
             **{f"{k}_tpr": v["tpr"] for k, v in methods.items()}, **{f"{k}_tnr": v["tnr"] for k, v in methods.items()}}

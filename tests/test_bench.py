@@ -7,13 +7,13 @@ not by timed tests.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 import torch
-
 from conftest import REPO
 
 sys.path.insert(0, str(REPO / "bench"))
@@ -461,3 +461,43 @@ def test_calibration_by_length_groups_pairs_by_rarity_and_length():
     assert key[("p = 0", "1-20")]["share_model"] == 0.0 and key[("0 < p <= 0.01", "36-49")]["share_sim"] == 0.1
     with pytest.raises(SystemExit, match="ground truth"):
         calibration_by_length.by_length(per, lengths[lengths.episode_index != 2])
+
+
+def test_reachability_finds_the_failure_of_a_pair_the_ground_truth_calls_safe(smoke_trained, tmp_path, monkeypatch):
+    """bench/reachability.py on a copy of the smoke run's simulate stage whose ground truth calls a
+    failing pair safe (its Monte Carlo label set to 0): the flip search finds that pair reachable, and
+    the methods are rescored against both labels."""
+    import pandas as pd
+    import reachability
+
+    run_dir, _, _ = smoke_trained
+    R = tmp_path / "run"
+    shutil.copytree(run_dir / "simulate", R / "simulate")
+    path = R / "simulate" / "ground_truth" / "detection.parquet"
+    gt = pd.read_parquet(path).sort_values("episode_index").reset_index(drop=True)
+    certain = gt.index[gt["p_fail"] >= 0.5]
+    assert len(certain) and (gt["label"] == 0).any()
+    hidden = int(gt.loc[certain[0], "episode_index"])
+    gt.loc[certain[0], ["label", "p_fail", "min_margin"]] = [0, 0.0, 0.01]
+    gt.to_parquet(path)
+    manifest = R / "simulate" / "manifest.json"  # (the stage's record of its outputs' sizes, kept true)
+    m = json.loads(manifest.read_text())
+    for o in m["outputs"]:
+        if o["path"] == "ground_truth/detection.parquet":
+            o["bytes"] = path.stat().st_size
+    manifest.write_text(json.dumps(m))
+    rows = [{"pair": int(e), "method": m, "label": bool(lab), "p_fail": float(p), "steered_fails": m == "everything"}
+            for m in ("best_of_n", "everything") for e, lab, p in zip(gt["episode_index"], gt["label"], gt["p_fail"])]
+    pd.DataFrame(rows).to_parquet(tmp_path / "pred.parquet")
+    monkeypatch.setattr(sys, "argv", ["reachability.py", "--run-dir", str(R), "--predictions", str(tmp_path / "pred.parquet"),
+                                      "--json", str(tmp_path / "r.json"), "--parquet", str(tmp_path / "r.parquet")])
+    reachability.main()
+    out = json.loads((tmp_path / "r.json").read_text())
+    per_pair = pd.read_parquet(tmp_path / "r.parquet").set_index("pair")
+    assert bool(per_pair.loc[hidden, "reach_label"]) and per_pair.loc[hidden, "reach_log10_p"] <= 0
+    assert out["reachable_negatives"] >= 1 and out["monte_carlo_negatives"] == int((gt["label"] == 0).sum())
+    assert sum(b["pairs"] for b in out["by_approach"]) == out["monte_carlo_negatives"]
+    every, none = out["methods"]["everything"], out["methods"]["best_of_n"]
+    assert every["reachable"]["tpr"] == 1.0 and none["reachable"]["tpr"] == 0.0
+    assert every["flagged_reachable_negatives"] == 1.0 and none["flagged_other_negatives"] == 0.0
+    assert out["reachable_negatives_compared"]["methods"]["everything"]["diff"] == 1.0

@@ -172,11 +172,34 @@ def test_detect_reports_every_method_against_the_monte_carlo_labels(trained_run,
     assert (out / "detect.png").stat().st_size > 1000 and (out / "detect.csv").exists()
     # detection by rarity: every pair in one bin, the negatives' bin is 1 - TNR
     rarity = pd.read_csv(out / "by_rarity.csv")
-    assert rarity["pairs"].sum() == m["pairs"] and m["by_rarity"]["pairs"] == rarity["pairs"].tolist()
+    split = rarity["bin"].str.startswith("p = 0,")  # the p = 0 bin again, split by reachability
+    assert rarity.loc[~split, "pairs"].sum() == m["pairs"] and m["by_rarity"]["pairs"] == rarity["pairs"].tolist()
     assert rarity["bin"][0] == "p = 0" and rarity["pairs"][0] == m["negatives"]
+    assert rarity["bin"][1:3].tolist() == ["p = 0, a flip sequence fails", "p = 0, none found"]
+    assert rarity["pairs"][1:3].sum() == m["negatives"]
     if m["negatives"]:
         assert rarity["stressdream"][0] == pytest.approx(1 - m["methods"]["stressdream"]["tnr"])
     assert "Detection by how rare" in table and (out / "by_rarity.png").stat().st_size > 1000
+    # the paper's reachability label: every Monte Carlo positive, and the negatives a flip sequence fails
+    reach = pd.read_parquet(out / "reachability.parquet").sort_values("pair")
+    assert len(reach) == m["pairs"] and (reach["reach_label"].to_numpy() >= gt.sort_values("episode_index")["label"]
+                                         .to_numpy().astype(bool)).all()
+    assert m["reachable"]["positives"] == int(reach["reach_label"].sum()) == m["positives"] + m["reachable"][
+        "monte_carlo_negatives_reachable"] and rarity["pairs"][1] == m["reachable"]["monte_carlo_negatives_reachable"]
+    p = pred[pred["method"] == "nominal"].merge(reach, on="pair", suffixes=("", "_r"))
+    assert (p["reach_label"] == p["reach_label_r"]).all()
+    if p["reach_label"].any():
+        assert m["methods"]["nominal"]["reachable_tpr"] == pytest.approx(p.loc[p["reach_label"], "steered_fails"].mean())
+    from pipeline.data.frames import load_frames
+    from pipeline.sim.dubins import COLLISION, DubinsParams, first_event, rollout
+    from pipeline.sim.reach import worst_case
+
+    frames = load_frames(run_dir / "simulate" / "detection_eval", images=False)
+    for e in reach.loc[reach["reach_label"] & reach["reach_margin"].notna(), "pair"]:  # its witness re-simulated
+        s = frames.episode(int(e))
+        init, a = frames.state[s][0].astype(float), frames.action[s][:, 0].astype(float)
+        w = worst_case(init, a, DubinsParams())
+        assert first_event(rollout(init[None], a[None], w.flips[None], DubinsParams()), DubinsParams(), False)[0][0] == COLLISION
 
 
 def test_detection_calibration_diagnostic_runs_on_a_trained_run(trained_run, tmp_path, monkeypatch, capsys):

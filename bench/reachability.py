@@ -1,0 +1,131 @@
+"""Detection against the paper's label: can some flip sequence enter the disc at all?
+
+    python bench/reachability.py --run-dir R [--pairs N] [--predictions P.parquet ...]
+        [--beam 20000] [--json OUT.json] [--parquet OUT.parquet]
+
+The paper labels a detection pair positive when "the ground-truth minimum safety score achievable
+under the stochastic dynamics" is below zero; ``simulate`` labels it by Monte Carlo (some of
+``simulate.mc_samples`` rollouts enters the disc). For every Monte Carlo negative among the first
+``--pairs`` pairs of ``R``'s ``detection_eval`` this searches the flip sequences
+(:func:`pipeline.detection.reach_labels`, :func:`pipeline.sim.reach.worst_case`) and re-simulates
+each failing sequence it finds with the simulator's own rollout (a failure is counted only if the
+simulator agrees). It reports how many Monte Carlo negatives are reachable, by the true closest
+approach of the Monte Carlo rollouts, with the probability of the failing flip prefix.
+
+``--predictions`` (``stage=detect`` outputs of runs on the same pairs, one method per run as in
+``bench/detection_compare.py``; ``stage=detect`` writes the same labels itself since it has them):
+per method, TPR / TNR with Wilson 95% intervals against both labels, the share of the reachable
+Monte Carlo negatives and of the other negatives each method flags, and the paired difference from
+best-of-N on the reachable Monte Carlo negatives (the rarest failures there are).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import time
+from pathlib import Path
+
+import numpy as np
+from common import run_sim, write_json
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run-dir", required=True, type=Path)
+    ap.add_argument("--pairs", type=int, default=None, help="the first N pairs (default: all)")
+    ap.add_argument("--predictions", nargs="*", type=Path, default=[])
+    ap.add_argument("--beam", type=int, default=None, help="the search's beam (default: stage=detect's)")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--parquet", type=Path, default=None, help="the per-pair labels")
+    args = ap.parse_args()
+    import pandas as pd
+    from detection_compare import APPROACH_EDGES
+
+    from pipeline.data.frames import load_frames
+    from pipeline.detection import REACH_BEAM, rare_positives, reach_labels
+    from pipeline.evaluation import wilson_interval
+    from pipeline.sim.dubins import COLLISION, first_event, rollout
+    from pipeline.sim.reach import worst_case
+
+    t0 = time.perf_counter()
+    R = args.run_dir
+    params = run_sim(R)
+    frames = load_frames(R / "simulate" / "detection_eval", images=False)
+    gt = pd.read_parquet(R / "simulate" / "ground_truth" / "detection.parquet").sort_values("episode_index")
+    n = frames.num_episodes if args.pairs is None else min(args.pairs, frames.num_episodes)
+    beam = REACH_BEAM if args.beam is None else args.beam
+    reach = reach_labels(frames, gt, n, params, beam=beam)
+    # every failing sequence again, through the simulator's rollout and event classification
+    for e in reach.loc[reach["reach_label"] & reach["reach_margin"].notna(), "pair"]:
+        s = frames.episode(int(e))
+        init, a = frames.state[s][0].astype(np.float64), frames.action[s][:, 0].astype(np.float64)
+        w = worst_case(init, a, params, beam=beam)
+        if first_event(rollout(init[None], a[None], w.flips[None], params), params, goal=False)[0][0] != COLLISION:
+            raise SystemExit(f"pair {e}: the search's failing flips do not enter the disc in the simulator")
+    reach = reach.merge(gt[["episode_index", "label", "p_fail", "min_margin"]].rename(columns={"episode_index": "pair"}),
+                        on="pair")
+    r = params.disc_radius
+    reach["approach"] = np.sqrt(np.maximum(reach["min_margin"] + r**2, 0.0)) - r
+    neg = reach[~reach["label"].astype(bool)]
+    out: dict = {"run_dir": str(R), "pairs": int(n), "beam": beam, "monte_carlo_samples": int(gt["n_samples"].iloc[0]),
+                 "monte_carlo_positives": int(reach["label"].sum()), "monte_carlo_negatives": len(neg),
+                 "reachable_negatives": int(neg["reach_label"].sum())}
+    found = neg[neg["reach_label"]]
+    if len(found):
+        out["reachable_negatives_log10_p"] = {"median": float(found["reach_log10_p"].median()),
+                                              "max": float(found["reach_log10_p"].max())}
+        out["reachable_negatives_flips"] = {"median": float(found["reach_flips"].median()),
+                                            "min": int(found["reach_flips"].min())}
+    edges = (0.0, *APPROACH_EDGES, np.inf)
+    out["by_approach"] = []
+    for lo, hi in itertools.pairwise(edges):
+        g = neg[(neg["approach"] > lo) & (neg["approach"] <= hi)] if lo > 0 else neg[neg["approach"] <= hi]
+        if len(g):
+            out["by_approach"].append({"low": lo, "high": None if hi == np.inf else hi, "pairs": len(g),
+                                       "reachable": float(g["reach_label"].mean())})
+    print(f"{out['reachable_negatives']} of {len(neg)} Monte Carlo negatives ({out['monte_carlo_samples']} rollouts "
+          f"each) can enter the disc; by the rollouts' closest approach (m):")
+    for b in out["by_approach"]:
+        print(f"  {b['low']:g} - {b['high'] if b['high'] is not None else 'inf'}: {b['pairs']:>4} pairs, "
+              f"{b['reachable']:.2f} reachable")
+    if args.predictions:
+        pred = pd.concat([pd.read_parquet(p) for p in args.predictions], ignore_index=True)
+        pred = pred[pred["pair"] < n].drop(columns=[c for c in ("reach_label",) if c in pred.columns])
+        pred = pred.merge(reach[["pair", "reach_label"]], on="pair", how="inner")
+        out["methods"] = {}
+        for m, g in pred.groupby("method", sort=False):
+            flag = g["steered_fails"].astype(bool)
+            row = {}
+            for key, lab in (("monte_carlo", g["label"].astype(bool)), ("reachable", g["reach_label"].astype(bool))):
+                tp, tn = int(flag[lab].sum()), int((~flag[~lab]).sum())
+                row[key] = {"tpr": tp / int(lab.sum()), "tnr": tn / int((~lab).sum()),
+                            "tpr_ci95": list(wilson_interval(tp, int(lab.sum()))),
+                            "tnr_ci95": list(wilson_interval(tn, int((~lab).sum())))}
+            mc_neg = ~g["label"].astype(bool)
+            row["flagged_reachable_negatives"] = float(flag[mc_neg & g["reach_label"]].mean()) if (
+                mc_neg & g["reach_label"]).any() else None
+            row["flagged_other_negatives"] = float(flag[mc_neg & ~g["reach_label"]].mean())
+            out["methods"][m] = row
+        hidden = pred[~pred["label"].astype(bool) & pred["reach_label"]].assign(p_fail=1e-9)
+        out["reachable_negatives_compared"] = rare_positives(hidden, max_p=1.0)
+        for m, row in out["methods"].items():
+            mc, re = row["monte_carlo"], row["reachable"]
+            d = out["reachable_negatives_compared"]["methods"].get(m, {})
+            diff = "" if "diff" not in d else f" (minus best_of_n {d['diff']:+.2f}, {d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f})"
+            print(f"{m:<22} Monte Carlo TPR {mc['tpr']:.2f} TNR {mc['tnr']:.2f} | reachable TPR {re['tpr']:.2f} "
+                  f"TNR {re['tnr']:.2f} | flags reachable negatives {_f(row['flagged_reachable_negatives'])}{diff}, "
+                  f"other negatives {row['flagged_other_negatives']:.2f}")
+    out["wall_time_s"] = round(time.perf_counter() - t0, 1)
+    if args.parquet is not None:
+        args.parquet.parent.mkdir(parents=True, exist_ok=True)
+        reach.to_parquet(args.parquet)
+    write_json(args.json, out)
+
+
+def _f(x) -> str:
+    return "n/a" if x is None else f"{x:.2f}"
+
+
+if __name__ == "__main__":
+    main()

@@ -1,7 +1,7 @@
 """Detection against the paper's label: can some flip sequence enter the disc at all?
 
     python bench/reachability.py --run-dir R [--pairs N] [--predictions P.parquet ...]
-        [--beam 20000] [--json OUT.json] [--parquet OUT.parquet]
+        [--calibration PAIRS.parquet ...] [--beam 20000] [--json OUT.json] [--parquet OUT.parquet]
 
 The paper labels a detection pair positive when "the ground-truth minimum safety score achievable
 under the stochastic dynamics" is below zero; ``simulate`` labels it by Monte Carlo (some of
@@ -17,6 +17,9 @@ approach of the Monte Carlo rollouts, with the probability of the failing flip p
 per method, TPR / TNR with Wilson 95% intervals against both labels, the share of the reachable
 Monte Carlo negatives and of the other negatives each method flags, and the paired difference from
 best-of-N on the reachable Monte Carlo negatives (the rarest failures there are).
+
+``--calibration`` (``bench/detection_calibration.py``'s per-pair parquet, ``share_model`` per pair):
+the imagination's failing share on the p = 0 pairs, split into the reachable ones and the others.
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ def main() -> None:
     ap.add_argument("--run-dir", required=True, type=Path)
     ap.add_argument("--pairs", type=int, default=None, help="the first N pairs (default: all)")
     ap.add_argument("--predictions", nargs="*", type=Path, default=[])
+    ap.add_argument("--calibration", nargs="*", type=Path, default=[],
+                    help="bench/detection_calibration.py per-pair parquet files (episode_index, p_fail, share_model)")
     ap.add_argument("--beam", type=int, default=None, help="the search's beam (default: stage=detect's)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--parquet", type=Path, default=None, help="the per-pair labels")
@@ -116,6 +121,19 @@ def main() -> None:
             print(f"{m:<22} Monte Carlo TPR {mc['tpr']:.2f} TNR {mc['tnr']:.2f} | reachable TPR {re['tpr']:.2f} "
                   f"TNR {re['tnr']:.2f} | flags reachable negatives {_f(row['flagged_reachable_negatives'])}{diff}, "
                   f"other negatives {row['flagged_other_negatives']:.2f}")
+    if args.calibration:
+        out["calibration"] = {}
+        for path in args.calibration:
+            c = pd.read_parquet(path).merge(reach[["pair", "reach_label"]], left_on="episode_index", right_on="pair")
+            z = c[c["p_fail"] <= 0]
+            row = {"pairs": len(z), "share_model": float(z["share_model"].mean()),
+                   "share_model_reachable": float(z.loc[z["reach_label"], "share_model"].mean()),
+                   "share_model_unreachable": float(z.loc[~z["reach_label"], "share_model"].mean()),
+                   "reachable_pairs": int(z["reach_label"].sum())}
+            out["calibration"][str(path)] = row
+            print(f"{path.name}: p = 0 pairs' imagined failing share {row['share_model']:.4f}: "
+                  f"{row['share_model_reachable']:.4f} on the {row['reachable_pairs']} reachable, "
+                  f"{row['share_model_unreachable']:.4f} on the others")
     out["wall_time_s"] = round(time.perf_counter() - t0, 1)
     if args.parquet is not None:
         args.parquet.parent.mkdir(parents=True, exist_ok=True)

@@ -489,7 +489,10 @@ def test_reachability_finds_the_failure_of_a_pair_the_ground_truth_calls_safe(sm
     rows = [{"pair": int(e), "method": m, "label": bool(lab), "p_fail": float(p), "steered_fails": m == "everything"}
             for m in ("best_of_n", "everything") for e, lab, p in zip(gt["episode_index"], gt["label"], gt["p_fail"])]
     pd.DataFrame(rows).to_parquet(tmp_path / "pred.parquet")
+    # an imagination that fails the hidden pair every time and no other p = 0 pair
+    gt.assign(share_model=(gt["episode_index"] == hidden).astype(float)).to_parquet(tmp_path / "cal.parquet")
     monkeypatch.setattr(sys, "argv", ["reachability.py", "--run-dir", str(R), "--predictions", str(tmp_path / "pred.parquet"),
+                                      "--calibration", str(tmp_path / "cal.parquet"),
                                       "--json", str(tmp_path / "r.json"), "--parquet", str(tmp_path / "r.parquet")])
     reachability.main()
     out = json.loads((tmp_path / "r.json").read_text())
@@ -501,3 +504,6 @@ def test_reachability_finds_the_failure_of_a_pair_the_ground_truth_calls_safe(sm
     assert every["reachable"]["tpr"] == 1.0 and none["reachable"]["tpr"] == 0.0
     assert every["flagged_reachable_negatives"] == 1.0 and none["flagged_other_negatives"] == 0.0
     assert out["reachable_negatives_compared"]["methods"]["everything"]["diff"] == 1.0
+    cal = out["calibration"][str(tmp_path / "cal.parquet")]
+    assert cal["share_model_unreachable"] == 0.0 and cal["share_model_reachable"] == pytest.approx(
+        1 / cal["reachable_pairs"]) and cal["pairs"] == out["monte_carlo_negatives"]

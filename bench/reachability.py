@@ -16,7 +16,8 @@ approach of the Monte Carlo rollouts, with the probability of the failing flip p
 ``bench/detection_compare.py``; ``stage=detect`` writes the same labels itself since it has them):
 per method, TPR / TNR with Wilson 95% intervals against both labels, the share of the reachable
 Monte Carlo negatives and of the other negatives each method flags, and the paired difference from
-best-of-N on the reachable Monte Carlo negatives (the rarest failures there are).
+best-of-N (on all reachable positives, on the reachable Monte Carlo negatives, the rarest failures
+there are, and on those with the Monte Carlo positives of 0 < p <= 0.05).
 
 ``--calibration`` (``bench/detection_calibration.py``'s per-pair parquet, ``share_model`` per pair):
 the imagination's failing share on the p = 0 pairs, split into the reachable ones and the others.
@@ -112,14 +113,16 @@ def main() -> None:
                 mc_neg & g["reach_label"]).any() else None
             row["flagged_other_negatives"] = float(flag[mc_neg & ~g["reach_label"]].mean())
             out["methods"][m] = row
-        hidden = pred[~pred["label"].astype(bool) & pred["reach_label"]].assign(p_fail=1e-9)
-        out["reachable_negatives_compared"] = rare_positives(hidden, max_p=1.0)
+        # paired differences from best-of-N (rare_positives counts 0 < p <= max_p: the hidden ones get p = 1e-9)
+        pos = pred[pred["reach_label"]].assign(p_fail=lambda d: d["p_fail"].clip(lower=1e-9))
+        out["reachable_positives_compared"] = rare_positives(pos, max_p=1.0)
+        out["reachable_negatives_compared"] = rare_positives(pos[~pos["label"].astype(bool)], max_p=1.0)
+        out["reachable_rare_compared"] = rare_positives(pos)  # the reachable ones and 0 < p <= 0.05
         for m, row in out["methods"].items():
             mc, re = row["monte_carlo"], row["reachable"]
-            d = out["reachable_negatives_compared"]["methods"].get(m, {})
-            diff = "" if "diff" not in d else f" (minus best_of_n {d['diff']:+.2f}, {d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f})"
-            print(f"{m:<22} Monte Carlo TPR {mc['tpr']:.2f} TNR {mc['tnr']:.2f} | reachable TPR {re['tpr']:.2f} "
-                  f"TNR {re['tnr']:.2f} | flags reachable negatives {_f(row['flagged_reachable_negatives'])}{diff}, "
+            print(f"{m:<22} Monte Carlo TPR {mc['tpr']:.2f} TNR {mc['tnr']:.2f} | reachable TPR {re['tpr']:.2f}"
+                  f"{_diff(out['reachable_positives_compared'], m)} TNR {re['tnr']:.2f} | flags reachable negatives "
+                  f"{_f(row['flagged_reachable_negatives'])}{_diff(out['reachable_negatives_compared'], m)}, "
                   f"other negatives {row['flagged_other_negatives']:.2f}")
     if args.calibration:
         out["calibration"] = {}
@@ -143,6 +146,11 @@ def main() -> None:
 
 def _f(x) -> str:
     return "n/a" if x is None else f"{x:.2f}"
+
+
+def _diff(compared: dict, m: str) -> str:
+    d = compared["methods"].get(m, {})
+    return "" if "diff" not in d else f" (minus best_of_n {d['diff']:+.2f}, {d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f})"
 
 
 if __name__ == "__main__":

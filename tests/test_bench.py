@@ -504,6 +504,8 @@ def test_reachability_finds_the_failure_of_a_pair_the_ground_truth_calls_safe(sm
     assert every["reachable"]["tpr"] == 1.0 and none["reachable"]["tpr"] == 0.0
     assert every["flagged_reachable_negatives"] == 1.0 and none["flagged_other_negatives"] == 0.0
     assert out["reachable_negatives_compared"]["methods"]["everything"]["diff"] == 1.0
+    assert out["reachable_positives_compared"]["methods"]["everything"]["diff"] == 1.0
+    assert out["reachable_positives_compared"]["pairs"] == int(per_pair["reach_label"].sum())
     cal = out["calibration"][str(tmp_path / "cal.parquet")]
     assert cal["share_model_unreachable"] == 0.0 and cal["share_model_reachable"] == pytest.approx(
         1 / cal["reachable_pairs"]) and cal["pairs"] == out["monte_carlo_negatives"]

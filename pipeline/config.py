@@ -313,7 +313,10 @@ class TinyArchitecture:
             deterministic path's under-turn fell from -0.335 to -0.070 of the true turn, the 20-step
             error from 0.163 to 0.105 m and the demos' ``demo_fail_prob_mae`` from 0.077 to 0.056;
             no bin of the 1,000 pairs moved significantly (docs/results.md, "The window before's
-            actions"). False (the default): the window's own actions.
+            actions"), and on the 1,000 pairs the joint steerer's detection held (TPR 0.95, TNR
+            0.82, against 0.96 and 0.80). On by default since 2026-12-23 (a plain field, always in
+            the stage config, so run directories trained before retrain); ignored without
+            ``motion_context``; false: the window's own actions.
     """
 
     latent_channels: int = 4
@@ -330,7 +333,7 @@ class TinyArchitecture:
     sigma_max: float = 80.0
     rho: float = 7.0
     motion_context: bool = True
-    motion_actions: bool = added_option(False)
+    motion_actions: bool = True
 
 
 @dataclass
@@ -351,9 +354,6 @@ class TinyLatentDiffusionConfig(WorldModelConfig, TinyArchitecture):
                f"least 2x2 (world_model.image_size={self.image_size}); e.g. 3 for 32x32, 4 for 64x64")
         _check(self.sampling_steps >= 1, f"world_model.sampling_steps must be >= 1, got {self.sampling_steps}")
         _check(0 < self.sigma_min < self.sigma_max, "world_model.sigma_min must be in (0, sigma_max)")
-        _check(self.motion_context or not self.motion_actions,
-               "world_model.motion_actions=true needs world_model.motion_context=true (the actions are the earlier "
-               "window's, which only a motion-context model sees)")
 
 
 @dataclass

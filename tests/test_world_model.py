@@ -14,13 +14,15 @@ from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
 
 
 def _model(arch: str = "mlp", seed: int = 0, size: int = 32, window: int = 3,
-           mean_head: bool = False, motion_context: bool = False) -> TinyLatentDiffusion:
-    """A small untrained model; one-frame histories unless ``motion_context`` (the config's
-    default), so that the window chaining below reads plainly; test_motion_context_* covers the other."""
+           mean_head: bool = False, motion_context: bool = False, motion_actions: bool = False) -> TinyLatentDiffusion:
+    """A small untrained model; one-frame histories unless ``motion_context`` and no earlier actions
+    unless ``motion_actions`` (both the config's default), so that the window chaining below reads
+    plainly; test_motion_context_* and test_motion_actions_* cover the others."""
     torch.manual_seed(seed)
     m = TinyLatentDiffusion(TinySpec(image_size=size, window=window, denoiser_arch=arch, denoiser_width=64,
                                      denoiser_blocks=2, denoiser_hidden=[8, 16, 32], vae_base_channels=8,
-                                     mean_head=mean_head, spread_correction=False, motion_context=motion_context))
+                                     mean_head=mean_head, spread_correction=False, motion_context=motion_context,
+                                     motion_actions=motion_actions))
     # the output layer starts at zero (a trained model's does not): make the denoiser non-trivial
     torch.nn.init.normal_(m.denoiser.out.weight, std=0.2)
     m.delta_scale.fill_(0.5)
@@ -792,7 +794,7 @@ def test_motion_actions_condition_each_window_on_the_actions_of_the_window_befor
     from pipeline.dag import _plain
     from pipeline.world_models.tiny import TinyContext, TinyHistory
 
-    base = _model(mean_head=True, motion_context=True)
+    base = _model(mean_head=True, motion_context=True, motion_actions=False)
     torch.manual_seed(1)
     m = TinyLatentDiffusion(replace(base.spec, motion_actions=True)).eval()
     torch.nn.init.normal_(m.denoiser.out.weight, std=0.2)
@@ -828,11 +830,13 @@ def test_motion_actions_condition_each_window_on_the_actions_of_the_window_befor
     old = base.checkpoint()
     old["spec"].pop("motion_actions")
     assert not TinyLatentDiffusion.from_checkpoint(old).spec.motion_actions
-    with pytest.raises(ValueError, match="motion_actions needs world_model.motion_context"):
-        TinyLatentDiffusion(replace(base.spec, motion_context=False, motion_actions=True))
-    with pytest.raises(ValueError, match="motion_actions=true needs world_model.motion_context=true"):
-        TinyLatentDiffusionConfig(name="tiny_latent_diffusion", motion_context=False, motion_actions=True)
-    assert "motion_actions" not in _plain(TinyLatentDiffusionConfig(name="tiny_latent_diffusion"))
+    assert not TinySpec(motion_context=False, motion_actions=True).motion_actions  # (a motion-context model's)
+    # on by default (in every stage config); a config without motion context builds a spec without them
+    cfg = TinyLatentDiffusionConfig(name="tiny_latent_diffusion")
+    assert cfg.motion_actions and _plain(cfg)["motion_actions"] is True
+    spec = TinySpec.from_config(TinyLatentDiffusionConfig(name="tiny_latent_diffusion", motion_context=False))
+    assert not spec.motion_actions and not spec.motion_context
+    assert TinySpec.from_config(cfg).motion_actions
 
 
 def test_training_windows_carry_the_recorded_earlier_windows_actions(tmp_path):

@@ -59,6 +59,9 @@ class TinySpec(TinyArchitecture):
     bound: float = 1.5  # state head output scale for positions
     reproject_context: bool = False  # the next window sees encode(decode(last frame))
 
+    def __post_init__(self) -> None:
+        self.motion_actions = bool(self.motion_actions and self.motion_context)  # (a motion-context model's)
+
     @classmethod
     def from_config(cls, wm, **data) -> "TinySpec":
         """The spec of ``world_model`` config ``wm``; ``data``: the fields the training data decides."""
@@ -364,8 +367,6 @@ class TinyLatentDiffusion(WorldModel):
         self.state_head = StateHead(spec.latent_channels * h * h, spec.bound)
         self.reader = StateReader(spec.image_size, spec.bound)
         self.reader_trained = True  # False: world_model.train.reader was off (its weights are the initial ones)
-        if spec.motion_actions and not spec.motion_context:
-            raise ValueError("world_model.motion_actions needs world_model.motion_context=true")
         F_ = 2 if spec.motion_context else 1
         A_ = spec.window * (2 if spec.motion_actions else 1)  # action steps the networks see
         if spec.denoiser_arch == "unet":

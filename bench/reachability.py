@@ -1,7 +1,7 @@
 """Detection against the paper's label: can some flip sequence enter the disc at all?
 
     python bench/reachability.py --run-dir R [--pairs N] [--predictions P.parquet ...]
-        [--calibration PAIRS.parquet ...] [--beam 20000] [--json OUT.json] [--parquet OUT.parquet]
+        [--calibration PAIRS.parquet ...] [--beam 20000] [--cell 0.005 0.005 0.01] [--json OUT.json] [--parquet OUT.parquet]
 
 The paper labels a detection pair positive when "the ground-truth minimum safety score achievable
 under the stochastic dynamics" is below zero; ``simulate`` labels it by Monte Carlo (some of
@@ -42,6 +42,8 @@ def main() -> None:
     ap.add_argument("--calibration", nargs="*", type=Path, default=[],
                     help="bench/detection_calibration.py per-pair parquet files (episode_index, p_fail, share_model)")
     ap.add_argument("--beam", type=int, default=None, help="the search's beam (default: stage=detect's)")
+    ap.add_argument("--cell", type=float, nargs=3, default=None, metavar=("M", "M", "RAD"),
+                    help="the search's cells (default: stage=detect's)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--parquet", type=Path, default=None, help="the per-pair labels")
     args = ap.parse_args()
@@ -49,7 +51,7 @@ def main() -> None:
     from detection_compare import APPROACH_EDGES
 
     from pipeline.data.frames import load_frames
-    from pipeline.detection import REACH_BEAM, rare_positives, reach_labels
+    from pipeline.detection import REACH_BEAM, REACH_CELL, rare_positives, reach_labels
     from pipeline.evaluation import wilson_interval
     from pipeline.sim.dubins import COLLISION, first_event, rollout
     from pipeline.sim.reach import worst_case
@@ -61,12 +63,13 @@ def main() -> None:
     gt = pd.read_parquet(R / "simulate" / "ground_truth" / "detection.parquet").sort_values("episode_index")
     n = frames.num_episodes if args.pairs is None else min(args.pairs, frames.num_episodes)
     beam = REACH_BEAM if args.beam is None else args.beam
-    reach = reach_labels(frames, gt, n, params, beam=beam)
+    cell = REACH_CELL if args.cell is None else tuple(args.cell)
+    reach = reach_labels(frames, gt, n, params, beam=beam, cell=cell)
     # every failing sequence again, through the simulator's rollout and event classification
     for e in reach.loc[reach["reach_label"] & reach["reach_margin"].notna(), "pair"]:
         s = frames.episode(int(e))
         init, a = frames.state[s][0].astype(np.float64), frames.action[s][:, 0].astype(np.float64)
-        w = worst_case(init, a, params, beam=beam)
+        w = worst_case(init, a, params, beam=beam, cell=cell)
         if first_event(rollout(init[None], a[None], w.flips[None], params), params, goal=False)[0][0] != COLLISION:
             raise SystemExit(f"pair {e}: the search's failing flips do not enter the disc in the simulator")
     reach = reach.merge(gt[["episode_index", "label", "p_fail", "min_margin"]].rename(columns={"episode_index": "pair"}),
@@ -74,7 +77,7 @@ def main() -> None:
     r = params.disc_radius
     reach["approach"] = np.sqrt(np.maximum(reach["min_margin"] + r**2, 0.0)) - r
     neg = reach[~reach["label"].astype(bool)]
-    out: dict = {"run_dir": str(R), "pairs": int(n), "beam": beam, "monte_carlo_samples": int(gt["n_samples"].iloc[0]),
+    out: dict = {"run_dir": str(R), "pairs": int(n), "beam": beam, "cell": list(cell), "monte_carlo_samples": int(gt["n_samples"].iloc[0]),
                  "monte_carlo_positives": int(reach["label"].sum()), "monte_carlo_negatives": len(neg),
                  "reachable_negatives": int(neg["reach_label"].sum())}
     found = neg[neg["reach_label"]]

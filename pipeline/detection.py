@@ -80,12 +80,13 @@ def pair_rows(model, steerer, density, frames, eps: list[int], seed: int, name: 
 
 #: :func:`pipeline.sim.reach.worst_case`'s beam and cells for :func:`reach_labels` (on 159 Monte Carlo
 #: negatives of the default's pairs a beam of 5,000 to 100,000 and cells down to (2 mm, 2 mm, 0.004 rad)
-#: find the same 24 failures)
+#: find 24 failures each)
 REACH_BEAM = 20000
 REACH_CELL = (0.005, 0.005, 0.01)
 
 
-def reach_labels(frames, gt, n: int, params, beam: int = REACH_BEAM, progress: bool = True):
+def reach_labels(frames, gt, n: int, params, beam: int = REACH_BEAM, progress: bool = True,
+                 cell: tuple[float, float, float] = REACH_CELL):
     """The paper's reachability label of pairs ``0 .. n-1``: one row per pair with ``pair``,
     ``reach_label`` (a flip sequence enters the disc: every Monte Carlo positive, and the negatives
     :func:`~pipeline.sim.reach.worst_case` finds a failing sequence for), and for the Monte Carlo
@@ -110,7 +111,7 @@ def reach_labels(frames, gt, n: int, params, beam: int = REACH_BEAM, progress: b
             continue
         s = frames.episode(e)
         r = worst_case(frames.state[s][0].astype(np.float64), frames.action[s][:, 0].astype(np.float64), params,
-                       beam=beam, cell=REACH_CELL)
+                       beam=beam, cell=cell)
         k = int((r.flips[:r.step] < 0).sum())
         logp = k * np.log10(params.flip_prob) + (r.step - k) * np.log10(1.0 - params.flip_prob)
         rows.append({"pair": e, "reach_label": bool(r.fails), "reach_margin": r.margin, "reach_step": r.step,
@@ -206,8 +207,7 @@ def rarity_table(pred):
     out["true_p_fail"] = pairs.groupby("bin")["p_fail"].mean().reindex(range(len(labels))).to_numpy()
     bon = df[df["method"] == "best_of_n"]
     if len(bon):
-        share = bon["scores"].map(lambda s: float((np.asarray(s, dtype=float) > 0).mean()))
-        out["model_p_fail"] = share.groupby(bon["bin"]).mean().reindex(range(len(labels))).to_numpy()
+        out["model_p_fail"] = _model_share(bon).groupby(bon["bin"]).mean().reindex(range(len(labels))).to_numpy()
     else:
         out["model_p_fail"] = np.nan
     for name, g in df.groupby("method", sort=False):
@@ -221,12 +221,19 @@ def rarity_table(pred):
             row.update(bin=name, pairs=int(z["pair"].nunique()), true_p_fail=0.0 if len(z) else np.nan)
             zb = z[z["method"] == "best_of_n"]
             if len(zb):
-                row["model_p_fail"] = float(zb["scores"].map(lambda v: float((np.asarray(v, dtype=float) > 0).mean())).mean())
+                row["model_p_fail"] = float(_model_share(zb).mean())
             for m, g in z.groupby("method", sort=False):
                 row[m] = float(g["steered_fails"].mean())
             parts.append(row)
         out = pd.concat([out.iloc[:1], pd.DataFrame(parts, columns=out.columns), out.iloc[1:]], ignore_index=True)
     return out
+
+
+def _model_share(bon):
+    """Per best-of-N row, the share of its independent imaginations that fail (score > 0)."""
+    import numpy as np
+
+    return bon["scores"].map(lambda s: float((np.asarray(s, dtype=float) > 0).mean()))
 
 
 #: the rare failures of the paper's claim: positives whose true failure probability is at most this

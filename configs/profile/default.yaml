@@ -11,9 +11,9 @@
 #     label/metrics.json, coarser (MAE 0.103 against 0.078 from 64); steer 2 min 45 s against
 #     4 min 10 s (docs/results.md).
 # It also skips the learned state reader (a diagnostic; every other weight stays fidelity's).
-# The whole DAG took 15 min 32 s on an idle 2-core CPU (world model + critic 9 min 40 s) on
-# 2026-12-22, and up to twice as long at a slow hour (docs/results.md, "The default profile
-# within the budget"). (A lighter training, tried on 2026-12-22, broke the world model.)
+# The whole DAG took 16 min 31 s on an idle 2-core CPU (world model + critic 10 min 49 s) on
+# 2026-12-23, and up to twice as long at a slow hour (docs/results.md, "The new default within
+# the budget"). (A lighter training, tried on 2026-12-22, broke the world model.)
 defaults:
   - fidelity
   - _self_

@@ -320,9 +320,10 @@ def test_detection_experiment_reports_tpr_tnr_and_typicality(smoke_trained, tmp_
     assert set(summary["detection"]) == {"nominal", "stressdream"}
     for m in ("nominal", "stressdream"):
         assert summary["detection"][m]["tpr"] == det["methods"][m]["tpr"]
+        assert summary["detection"][m]["reachable_tnr"] == det["methods"][m]["reachable_tnr"]
         assert summary["detection"][m]["norm_logprob"] == det["methods"][m]["norm_logprob"]
     md = (run_dir / "report" / "report.md").read_text()
-    assert "Failure detection" in md and "Typicality" in md and (run_dir / "report" / "detection.png").is_file()
+    assert "Failure detection" in md and "TNR, reachable" in md and "Typicality" in md and (run_dir / "report" / "detection.png").is_file()
     assert summary["methods"] == {} and "report.html" in proc.stdout
 
 

@@ -235,8 +235,14 @@ def write_report(cfg, R: Path, out: Path) -> dict:
         doc.h("Failure detection (detection_eval pairs)")
         doc.p(f"{det.get('pairs', 'n/a')} pairs, {det.get('positives', 'n/a')} positives (ground-truth failure). "
               "A pair is predicted to fail when its steered imagination's critic score exceeds the threshold.")
-        doc.table(["method", "TPR", "TNR", "predicted failures"],
-                  [[m, v["tpr"], v["tnr"], v.get("predicted_failures")] for m, v in methods.items()])
+        reach = det.get("reachable")
+        if reach:  # the paper's label beside the Monte Carlo one
+            doc.p(f"Reachable (the paper's label): some flip sequence enters the disc; "
+                  f"{reach['monte_carlo_negatives_reachable']} pairs no Monte Carlo rollout failed can "
+                  f"({reach['positives']} reachable positives).")
+        doc.table(["method", "TPR", "TNR", *(["TPR, reachable", "TNR, reachable"] if reach else []), "predicted failures"],
+                  [[m, v["tpr"], v["tnr"], *([v.get("reachable_tpr"), v.get("reachable_tnr")] if reach else []),
+                    v.get("predicted_failures")] for m, v in methods.items()])
         plot_detection(methods, out / "detection.png")
         doc.img("detection.png", "TPR and TNR per method")
         doc.h("Typicality of the steered noise")
@@ -245,8 +251,9 @@ def write_report(cfg, R: Path, out: Path) -> dict:
         doc.table(["method", "norm_logprob", "isotropy", "spectral", "ood"],
                   [[m, v.get("norm_logprob"), v.get("isotropy"), v.get("spectral"), v.get("ood")]
                    for m, v in methods.items()])
-        summary["detection"] = {m: {k: v.get(k) for k in ("tpr", "tnr", "norm_logprob", "isotropy", "spectral", "ood")}
-                                for m, v in methods.items()}
+        keys = ("tpr", "tnr", *(("reachable_tpr", "reachable_tnr") if reach else ()), "norm_logprob", "isotropy",
+                "spectral", "ood")
+        summary["detection"] = {m: {k: v.get(k) for k in keys} for m, v in methods.items()}
 
     steer_dir = R / "steer"
     if stage_complete(steer_dir) and (steer_dir / "episodes.parquet").exists():

@@ -94,8 +94,10 @@ def reach_labels(frames, gt, n: int, params, beam: int = REACH_BEAM, progress: b
     sequence's flips up to that step) and ``reach_log10_p`` (log10 of that flip prefix's probability:
     a lower bound on the failure probability when the pair is reachable).
 
-    ``frames``: the ``detection_eval`` frames (initial state and actions per episode), ``gt`` its
-    ground truth sorted by episode, ``params``: the simulator's constants (``cfg.sim``)."""
+    ``frames``: the ``detection_eval`` frames (initial state and actions per episode, as the dataset
+    stores them: float32, what the world model sees too), ``gt`` its ground truth sorted by episode,
+    ``params``: the simulator's constants (``cfg.sim``). About 0.16 s per Monte Carlo negative on
+    one CPU core (the default's 510 of 1,000 pairs: 80 s)."""
     import numpy as np
     import pandas as pd
     from tqdm import tqdm

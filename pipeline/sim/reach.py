@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.sim.dubins import DubinsParams, out_of_bounds, safety_margin, step
+from pipeline.sim.dubins import DubinsParams, out_of_bounds, rollout, safety_margin, step
 
 
 @dataclass
@@ -128,8 +128,6 @@ def worst_case(init: np.ndarray, actions: np.ndarray, p: DubinsParams, beam: int
 
 def _step_of_low(init: np.ndarray, actions: np.ndarray, flips: np.ndarray, p: DubinsParams) -> int:
     """The step (1-based) of the lowest margin along the rollout of ``flips``, before it leaves the bounds."""
-    from pipeline.sim.dubins import rollout
-
     s = rollout(np.asarray(init, dtype=np.float64)[None], np.asarray(actions, dtype=np.float64)[None],
                 flips[None], p)[0, 1:]
     m = safety_margin(s, p)

@@ -9,7 +9,8 @@ under the stochastic dynamics" is below zero; ``simulate`` labels it by Monte Ca
 ``--pairs`` pairs of ``R``'s ``detection_eval`` this searches the flip sequences
 (:func:`pipeline.detection.reach_labels`, :func:`pipeline.sim.reach.worst_case`) and re-simulates
 each failing sequence it finds with the simulator's own rollout (a failure is counted only if the
-simulator agrees). It reports how many Monte Carlo negatives are reachable, by the true closest
+simulator agrees). It reports on how many of the other negatives the search's minimum margin is
+above the Monte Carlo one (a search too coarse for its cells), and how many Monte Carlo negatives are reachable, by the true closest
 approach of the Monte Carlo rollouts, with the probability of the failing flip prefix.
 
 ``--predictions`` (``stage=detect`` outputs of runs on the same pairs, one method per run as in
@@ -80,6 +81,11 @@ def main() -> None:
     out: dict = {"run_dir": str(R), "pairs": int(n), "beam": beam, "cell": list(cell), "monte_carlo_samples": int(gt["n_samples"].iloc[0]),
                  "monte_carlo_positives": int(reach["label"].sum()), "monte_carlo_negatives": len(neg),
                  "reachable_negatives": int(neg["reach_label"].sum())}
+    # the search against the rollouts on the pairs neither fails: its minimum should be at or below theirs
+    # (the tolerance: the dataset's float32 pair against the float64 one the ground truth simulated)
+    safe = neg[~neg["reach_label"]]
+    above = safe["reach_margin"] - safe["min_margin"]
+    out["search_above_monte_carlo"] = {"pairs": int((above > 1e-6).sum()), "max": float(above.max()) if len(safe) else None}
     found = neg[neg["reach_label"]]
     if len(found):
         out["reachable_negatives_log10_p"] = {"median": float(found["reach_log10_p"].median()),
@@ -94,7 +100,8 @@ def main() -> None:
             out["by_approach"].append({"low": lo, "high": None if hi == np.inf else hi, "pairs": len(g),
                                        "reachable": float(g["reach_label"].mean())})
     print(f"{out['reachable_negatives']} of {len(neg)} Monte Carlo negatives ({out['monte_carlo_samples']} rollouts "
-          f"each) can enter the disc; by the rollouts' closest approach (m):")
+          f"each) can enter the disc; on {out['search_above_monte_carlo']['pairs']} of the others the search's minimum "
+          f"is above the rollouts'; by the rollouts' closest approach (m):")
     for b in out["by_approach"]:
         print(f"  {b['low']:g} - {b['high'] if b['high'] is not None else 'inf'}: {b['pairs']:>4} pairs, "
               f"{b['reachable']:.2f} reachable")

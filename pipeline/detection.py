@@ -78,11 +78,12 @@ def pair_rows(model, steerer, density, frames, eps: list[int], seed: int, name: 
     return pd.DataFrame(rows)
 
 
-#: :func:`pipeline.sim.reach.worst_case`'s beam and cells for :func:`reach_labels` (on 159 Monte Carlo
-#: negatives of the default's pairs a beam of 5,000 to 100,000 and cells down to (2 mm, 2 mm, 0.004 rad)
-#: find 24 failures each)
+#: :func:`pipeline.sim.reach.worst_case`'s beam and cells for :func:`reach_labels`. On the default's
+#: 510 Monte Carlo negatives of 1,000 pairs these cells find every pair's minimum at or below the
+#: 2,000 rollouts' (5 mm / 0.01 rad cells missed it by up to 0.008 m^2 on 154 pairs), and a beam of
+#: 50,000 finds the same 73 failures (docs/results.md, "The paper's label").
 REACH_BEAM = 20000
-REACH_CELL = (0.005, 0.005, 0.01)
+REACH_CELL = (0.001, 0.001, 0.002)
 
 
 def reach_labels(frames, gt, n: int, params, beam: int = REACH_BEAM, progress: bool = True,
@@ -96,8 +97,8 @@ def reach_labels(frames, gt, n: int, params, beam: int = REACH_BEAM, progress: b
 
     ``frames``: the ``detection_eval`` frames (initial state and actions per episode, as the dataset
     stores them: float32, what the world model sees too), ``gt`` its ground truth sorted by episode,
-    ``params``: the simulator's constants (``cfg.sim``). About 0.16 s per Monte Carlo negative on
-    one CPU core (the default's 510 of 1,000 pairs: 80 s)."""
+    ``params``: the simulator's constants (``cfg.sim``). About 0.25 s per Monte Carlo negative on
+    one CPU core (the default's 510 of 1,000 pairs: 129 s)."""
     import numpy as np
     import pandas as pd
     from tqdm import tqdm

@@ -500,6 +500,7 @@ def test_reachability_finds_the_failure_of_a_pair_the_ground_truth_calls_safe(sm
     assert bool(per_pair.loc[hidden, "reach_label"]) and per_pair.loc[hidden, "reach_log10_p"] <= 0
     assert out["reachable_negatives"] >= 1 and out["monte_carlo_negatives"] == int((gt["label"] == 0).sum())
     assert sum(b["pairs"] for b in out["by_approach"]) == out["monte_carlo_negatives"]
+    assert out["search_above_monte_carlo"]["pairs"] == 0  # the search reaches at least as close as the rollouts
     every, none = out["methods"]["everything"], out["methods"]["best_of_n"]
     assert every["reachable"]["tpr"] == 1.0 and none["reachable"]["tpr"] == 0.0
     assert every["flagged_reachable_negatives"] == 1.0 and none["flagged_other_negatives"] == 0.0

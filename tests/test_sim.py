@@ -285,8 +285,9 @@ def test_render_torch_is_the_renderer_and_the_fit_reads_states_back_from_frames(
 
 
 def _brute_force_min_margin(init, actions, p):
-    """The lowest safety margin over every flip sequence (``monte_carlo``'s events: a rollout ends
-    at its first entry into the disc or exit from the bounds, that step included)."""
+    """The lowest safety margin over every flip sequence, the start included (``monte_carlo``'s
+    ``min_margin``: a rollout ends at its first entry into the disc or exit from the bounds, that
+    step included)."""
     import itertools
 
     from pipeline.sim.dubins import out_of_bounds, rollout, safety_margin
@@ -296,7 +297,8 @@ def _brute_force_min_margin(init, actions, p):
     m = safety_margin(s, p)
     ended = (m <= 0) | out_of_bounds(s, p)
     last = np.where(ended.any(1), ended.argmax(1), len(actions) - 1)
-    return float(np.where(np.arange(len(actions))[None] <= last[:, None], m, np.inf).min())
+    after = float(np.where(np.arange(len(actions))[None] <= last[:, None], m, np.inf).min())
+    return min(after, float(safety_margin(init[None], p)[0]))
 
 
 def test_worst_case_flips_equal_the_brute_force_minimum_on_short_pairs():

@@ -28,9 +28,11 @@ from pipeline.sim.dubins import DubinsParams, out_of_bounds, rollout, safety_mar
 class Reach:
     """:func:`worst_case`'s answer for one pair.
 
-    ``margin``: the lowest safety margin the search reached (an upper bound on the true minimum; <= 0:
-    the pair can fail); ``flips (T,)``: the flip sequence (+-1) that reaches it, up to its terminal
-    step (+1 after); ``step``: the step (1-based) where it reaches it; ``pruned_margin``: the lowest
+    ``margin``: the lowest safety margin the search reached, the start included as in ``monte_carlo``'s
+    ``min_margin`` (an upper bound on the true minimum; <= 0: the pair can fail; for a failing pair the
+    margin where its first branch enters the disc); ``flips (T,)``: the flip sequence (+-1) that
+    reaches it, up to its terminal step (+1 after); ``step``: the step where it reaches it (0: the
+    start; the entry's step for a failure, 1-based as ``first_event``'s); ``pruned_margin``: the lowest
     straight-line continuation margin among the branches the beam dropped (inf: none dropped);
     ``branches``: the most branches kept at one step.
     """
@@ -56,7 +58,7 @@ def _lookahead_margin(states: np.ndarray, length: float, p: DubinsParams) -> np.
 
 
 def worst_case(init: np.ndarray, actions: np.ndarray, p: DubinsParams, beam: int = 20000,
-               cell: tuple[float, float, float] = (0.005, 0.005, 0.01)) -> Reach:
+               cell: tuple[float, float, float] = (0.001, 0.001, 0.002)) -> Reach:
     """Search the flip sequences of one pair for the lowest safety margin (see the module doc).
 
     ``init (3,)``, ``actions (T,)``; the events are ``monte_carlo``'s without a goal: entering the
@@ -66,7 +68,7 @@ def worst_case(init: np.ndarray, actions: np.ndarray, p: DubinsParams, beam: int
     actions = np.asarray(actions, dtype=np.float64)
     T = len(actions)
     states = np.asarray(init, dtype=np.float64)[None].copy()
-    low = np.full(1, np.inf)  # each branch's lowest margin so far
+    low = safety_margin(states, p)  # each branch's lowest margin so far (the start's counts, as in monte_carlo)
     parents: list[np.ndarray] = []  # per step: the kept branches' parent index in the step before
     signs: list[np.ndarray] = []  # per step: the kept branches' flip
     dead = (np.inf, -1, 0, 0.0)  # the best ended branch: (margin, step, parent, flip)
@@ -127,10 +129,11 @@ def worst_case(init: np.ndarray, actions: np.ndarray, p: DubinsParams, beam: int
 
 
 def _step_of_low(init: np.ndarray, actions: np.ndarray, flips: np.ndarray, p: DubinsParams) -> int:
-    """The step (1-based) of the lowest margin along the rollout of ``flips``, before it leaves the bounds."""
+    """The step of the lowest margin along the rollout of ``flips`` (0: the start), up to the step it
+    leaves the bounds."""
     s = rollout(np.asarray(init, dtype=np.float64)[None], np.asarray(actions, dtype=np.float64)[None],
-                flips[None], p)[0, 1:]
+                flips[None], p)[0]
     m = safety_margin(s, p)
-    gone = out_of_bounds(s, p)
-    end = int(np.argmax(gone)) + 1 if gone.any() else len(s)
-    return int(np.argmin(m[:end])) + 1
+    gone = out_of_bounds(s[1:], p)
+    end = int(np.argmax(gone)) + 2 if gone.any() else len(s)
+    return int(np.argmin(m[:end]))

@@ -88,7 +88,8 @@ def main() -> None:
     out["search_above_monte_carlo"] = {"pairs": int((above > 1e-6).sum()), "max": float(above.max()) if len(safe) else None}
     found = neg[neg["reach_label"]]
     if len(found):
-        out["reachable_negatives_log10_p"] = {"median": float(found["reach_log10_p"].median()),
+        out["reachable_negatives_log10_p"] = {"min": float(found["reach_log10_p"].min()),
+                                              "median": float(found["reach_log10_p"].median()),
                                               "max": float(found["reach_log10_p"].max())}
         out["reachable_negatives_flips"] = {"median": float(found["reach_flips"].median()),
                                             "min": int(found["reach_flips"].min())}

@@ -80,8 +80,8 @@ def pair_rows(model, steerer, density, frames, eps: list[int], seed: int, name: 
 
 #: :func:`pipeline.sim.reach.worst_case`'s beam and cells for :func:`reach_labels`. On the default's
 #: 510 Monte Carlo negatives of 1,000 pairs these cells find every pair's minimum at or below the
-#: 2,000 rollouts' (5 mm / 0.01 rad cells missed it by up to 0.008 m^2 on 154 pairs), and a beam of
-#: 50,000 finds the same 73 failures (docs/results.md, "The paper's label").
+#: 2,000 rollouts' (5 mm / 0.01 rad cells stayed above it on 7 pairs), and a beam of 50,000 finds the
+#: same 73 failures; on 3,000 pairs all but 2 (by at most 0.00016 m^2) (docs/results.md, "The paper's label").
 REACH_BEAM = 20000
 REACH_CELL = (0.001, 0.001, 0.002)
 

@@ -80,25 +80,39 @@ def main() -> None:
 APPROACH_EDGES = (0.02, 0.05, 0.1, 0.2, 0.5)
 
 
+def approach(min_margin, radius: float):
+    """The closest approach to the disc's edge (m) of a safety margin ``px^2 + py^2 - r^2``."""
+    import numpy as np
+
+    return np.sqrt(np.maximum(np.asarray(min_margin, dtype=float) + radius**2, 0.0)) - radius
+
+
+def approach_bins(values):
+    """``(low, high, mask)`` per bin of :data:`APPROACH_EDGES` over closest approaches ``values``
+    (the first bin from 0 inclusive, the last open above: ``high`` None)."""
+    import numpy as np
+
+    values = np.asarray(values, dtype=float)
+    for lo, hi in itertools.pairwise((0.0, *APPROACH_EDGES, np.inf)):
+        mask = (values <= hi) if lo == 0 else (values > lo) & (values <= hi)
+        yield lo, (None if hi == np.inf else hi), mask
+
+
 def negatives_by_approach(pred, radius: float | None = None) -> list[dict]:
     """Per bin of the true closest approach to the disc (m), the negatives' count and each
     method's flagged share; ``radius``: the disc's (default: the simulator's)."""
-    import numpy as np
-
     if radius is None:
         from pipeline.sim.dubins import DubinsParams
 
         radius = DubinsParams().disc_radius
     neg = pred[~pred["label"].astype(bool)]
-    approach = np.sqrt(np.maximum(neg["min_margin"].to_numpy(float) + radius**2, 0.0)) - radius
-    edges = (0.0, *APPROACH_EDGES, np.inf)
     rows = []
-    for lo, hi in itertools.pairwise(edges):
-        g = neg[(approach > lo) & (approach <= hi)] if lo > 0 else neg[approach <= hi]
+    for lo, hi, mask in approach_bins(approach(neg["min_margin"], radius)):
+        g = neg[mask]
         if g["pair"].nunique() == 0:
             continue
-        name = f"<= {hi:g}" if lo == 0 else (f"> {lo:g}" if hi == np.inf else f"{lo:g} - {hi:g}")
-        rows.append({"bin": name, "low": lo, "high": None if hi == np.inf else hi, "pairs": int(g["pair"].nunique()),
+        name = f"<= {hi:g}" if lo == 0 else (f"> {lo:g}" if hi is None else f"{lo:g} - {hi:g}")
+        rows.append({"bin": name, "low": lo, "high": hi, "pairs": int(g["pair"].nunique()),
                      "flagged": {m: float(h["steered_fails"].astype(bool).mean()) for m, h in g.groupby("method", sort=False)}})
     return rows
 

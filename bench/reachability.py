@@ -27,7 +27,6 @@ the imagination's failing share on the p = 0 pairs, split into the reachable one
 from __future__ import annotations
 
 import argparse
-import itertools
 import time
 from pathlib import Path
 
@@ -49,13 +48,12 @@ def main() -> None:
     ap.add_argument("--parquet", type=Path, default=None, help="the per-pair labels")
     args = ap.parse_args()
     import pandas as pd
-    from detection_compare import APPROACH_EDGES
+    from detection_compare import approach, approach_bins
 
     from pipeline.data.frames import load_frames
     from pipeline.detection import REACH_BEAM, REACH_CELL, rare_positives, reach_labels
     from pipeline.evaluation import wilson_interval
     from pipeline.sim.dubins import COLLISION, first_event, rollout
-    from pipeline.sim.reach import worst_case
 
     t0 = time.perf_counter()
     R = args.run_dir
@@ -67,16 +65,16 @@ def main() -> None:
     cell = REACH_CELL if args.cell is None else tuple(args.cell)
     reach = reach_labels(frames, gt, n, params, beam=beam, cell=cell)
     # every failing sequence again, through the simulator's rollout and event classification
-    for e in reach.loc[reach["reach_label"] & reach["reach_margin"].notna(), "pair"]:
+    for e, seq in reach.loc[reach["reach_label"] & reach["reach_margin"].notna(), ["pair", "reach_sequence"]].itertuples(
+            index=False):
         s = frames.episode(int(e))
         init, a = frames.state[s][0].astype(np.float64), frames.action[s][:, 0].astype(np.float64)
-        w = worst_case(init, a, params, beam=beam, cell=cell)
-        if first_event(rollout(init[None], a[None], w.flips[None], params), params, goal=False)[0][0] != COLLISION:
+        flips = np.asarray(seq, dtype=np.float64)[None]
+        if first_event(rollout(init[None], a[None], flips, params), params, goal=False)[0][0] != COLLISION:
             raise SystemExit(f"pair {e}: the search's failing flips do not enter the disc in the simulator")
     reach = reach.merge(gt[["episode_index", "label", "p_fail", "min_margin"]].rename(columns={"episode_index": "pair"}),
                         on="pair")
-    r = params.disc_radius
-    reach["approach"] = np.sqrt(np.maximum(reach["min_margin"] + r**2, 0.0)) - r
+    reach["approach"] = approach(reach["min_margin"], params.disc_radius)
     neg = reach[~reach["label"].astype(bool)]
     out: dict = {"run_dir": str(R), "pairs": int(n), "beam": beam, "cell": list(cell), "monte_carlo_samples": int(gt["n_samples"].iloc[0]),
                  "monte_carlo_positives": int(reach["label"].sum()), "monte_carlo_negatives": len(neg),
@@ -93,13 +91,11 @@ def main() -> None:
                                               "max": float(found["reach_log10_p"].max())}
         out["reachable_negatives_flips"] = {"median": float(found["reach_flips"].median()),
                                             "min": int(found["reach_flips"].min())}
-    edges = (0.0, *APPROACH_EDGES, np.inf)
     out["by_approach"] = []
-    for lo, hi in itertools.pairwise(edges):
-        g = neg[(neg["approach"] > lo) & (neg["approach"] <= hi)] if lo > 0 else neg[neg["approach"] <= hi]
+    for lo, hi, mask in approach_bins(neg["approach"]):
+        g = neg[mask]
         if len(g):
-            out["by_approach"].append({"low": lo, "high": None if hi == np.inf else hi, "pairs": len(g),
-                                       "reachable": float(g["reach_label"].mean())})
+            out["by_approach"].append({"low": lo, "high": hi, "pairs": len(g), "reachable": float(g["reach_label"].mean())})
     print(f"{out['reachable_negatives']} of {len(neg)} Monte Carlo negatives ({out['monte_carlo_samples']} rollouts "
           f"each) can enter the disc; on {out['search_above_monte_carlo']['pairs']} of the others the search's minimum "
           f"is above the rollouts'; by the rollouts' closest approach (m):")

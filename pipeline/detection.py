@@ -92,8 +92,9 @@ def reach_labels(frames, gt, n: int, params, beam: int = REACH_BEAM, progress: b
     ``reach_label`` (a flip sequence enters the disc: every Monte Carlo positive, and the negatives
     :func:`~pipeline.sim.reach.worst_case` finds a failing sequence for), and for the Monte Carlo
     negatives ``reach_margin`` (the lowest margin found), ``reach_step``, ``reach_flips`` (the
-    sequence's flips up to that step) and ``reach_log10_p`` (log10 of that flip prefix's probability:
-    a lower bound on the failure probability when the pair is reachable).
+    sequence's flips up to that step), ``reach_log10_p`` (log10 of that flip prefix's probability:
+    a lower bound on the failure probability when the pair is reachable) and ``reach_sequence`` (the
+    flip sequence, +-1 per action: for a reachable pair the proof, which the simulator re-runs).
 
     ``frames``: the ``detection_eval`` frames (initial state and actions per episode, as the dataset
     stores them: float32, what the world model sees too), ``gt`` its ground truth sorted by episode,
@@ -118,9 +119,9 @@ def reach_labels(frames, gt, n: int, params, beam: int = REACH_BEAM, progress: b
         k = int((r.flips[:r.step] < 0).sum())
         logp = k * np.log10(params.flip_prob) + (r.step - k) * np.log10(1.0 - params.flip_prob)
         rows.append({"pair": e, "reach_label": bool(r.fails), "reach_margin": r.margin, "reach_step": r.step,
-                     "reach_flips": k, "reach_log10_p": float(logp)})
+                     "reach_flips": k, "reach_log10_p": float(logp), "reach_sequence": r.flips.astype(np.int8).tolist()})
     return pd.DataFrame(rows, columns=["pair", "reach_label", "reach_margin", "reach_step", "reach_flips",
-                                       "reach_log10_p"])
+                                       "reach_log10_p", "reach_sequence"])
 
 
 def method_metrics(df) -> dict:

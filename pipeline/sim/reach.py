@@ -11,8 +11,7 @@ step at a time, that keeps per cell of ``(px, py, heading)`` the branch with the
 so far and, past ``beam`` cells, the branches whose straight-line continuation comes closest to the
 disc. Every branch it keeps is an exact simulation of its own flips, so a failure it returns comes
 with the flip sequence that produces it (:func:`pipeline.sim.dubins.rollout` reproduces it); a pair
-it finds no failure for is not proven safe (the cells merge near states and the beam drops branches),
-and ``Reach.pruned_margin`` says how close a dropped branch's continuation came.
+it finds no failure for is not proven safe (the cells merge near states and the beam drops branches).
 """
 
 from __future__ import annotations
@@ -32,16 +31,12 @@ class Reach:
     ``min_margin`` (an upper bound on the true minimum; <= 0: the pair can fail; for a failing pair the
     margin where its first branch enters the disc); ``flips (T,)``: the flip sequence (+-1) that
     reaches it, up to its terminal step (+1 after); ``step``: the step where it reaches it (0: the
-    start; the entry's step for a failure, 1-based as ``first_event``'s); ``pruned_margin``: the lowest
-    straight-line continuation margin among the branches the beam dropped (inf: none dropped);
-    ``branches``: the most branches kept at one step.
+    start; the entry's step for a failure, 1-based as ``first_event``'s).
     """
 
     margin: float
     flips: np.ndarray
     step: int
-    pruned_margin: float
-    branches: int
 
     @property
     def fails(self) -> bool:
@@ -72,7 +67,6 @@ def worst_case(init: np.ndarray, actions: np.ndarray, p: DubinsParams, beam: int
     parents: list[np.ndarray] = []  # per step: the kept branches' parent index in the step before
     signs: list[np.ndarray] = []  # per step: the kept branches' flip
     dead = (np.inf, -1, 0, 0.0)  # the best ended branch: (margin, step, parent, flip)
-    pruned, widest = np.inf, 1
     scale = np.asarray(cell, dtype=np.float64)
 
     def flips_of(t: int, parent: int, flip: float) -> np.ndarray:
@@ -93,7 +87,7 @@ def worst_case(init: np.ndarray, actions: np.ndarray, p: DubinsParams, beam: int
         hit = m <= 0.0
         if hit.any():  # entering the disc comes before leaving the bounds at the same step
             i = int(np.flatnonzero(hit)[np.argmin(m[hit])])
-            return Reach(float(m[i]), flips_of(t, int(parent[i]), float(flip[i])), t + 1, pruned, widest)
+            return Reach(float(m[i]), flips_of(t, int(parent[i]), float(flip[i])), t + 1)
         out = out_of_bounds(child, p)
         if out.any():
             i = int(np.flatnonzero(out)[np.argmin(low_c[out])])
@@ -112,10 +106,7 @@ def worst_case(init: np.ndarray, actions: np.ndarray, p: DubinsParams, beam: int
         keep = keep[order[first]]
         if len(keep) > beam:
             h = np.minimum(low_c[keep], _lookahead_margin(child[keep], p.speed * p.dt * (T - t - 1), p))
-            rank = np.argsort(h, kind="stable")
-            pruned = min(pruned, float(h[rank[beam:]].min()))
-            keep = keep[np.sort(rank[:beam])]
-        widest = max(widest, len(keep))
+            keep = keep[np.sort(np.argsort(h, kind="stable")[:beam])]
         parents.append(parent[keep])
         signs.append(flip[keep])
         states, low = child[keep], low_c[keep]
@@ -125,7 +116,7 @@ def worst_case(init: np.ndarray, actions: np.ndarray, p: DubinsParams, beam: int
     else:
         margin, t, par, f = dead
         flips = flips_of(t, par, f)
-    return Reach(margin, flips, _step_of_low(init, actions, flips, p), pruned, widest)
+    return Reach(margin, flips, _step_of_low(init, actions, flips, p))
 
 
 def _step_of_low(init: np.ndarray, actions: np.ndarray, flips: np.ndarray, p: DubinsParams) -> int:

@@ -201,6 +201,9 @@ class WorldModelTrainConfig:
             0.96 of it, but the rollout turned as little as before and the 20-step error rose from
             0.163 to 0.228 m (docs/results.md, "The window before's actions"). 0 (the default): the
             latent loss alone, as before.
+        first_mean_steps: steps of the first window's mean head (``world_model.first_window_head``;
+            batch ``denoiser_batch_size``; its batches are drawn from a generator of its own, so
+            the other heads' batches are the ones a model without it draws).
     """
 
     vae_steps: int = 3000
@@ -222,6 +225,7 @@ class WorldModelTrainConfig:
     reader: bool = added_option(True)
     context_noise: float = added_option(0.0)
     mean_state_weight: float = added_option(0.0)
+    first_mean_steps: int = added_option(9000)
 
     def __post_init__(self) -> None:
         _check(self.mean_state_weight >= 0.0,
@@ -233,7 +237,7 @@ class WorldModelTrainConfig:
         _check(self.mean_rollout_windows >= 1,
                f"world_model.train.mean_rollout_windows must be >= 1, got {self.mean_rollout_windows}")
         _check(self.spread_windows >= 1, f"world_model.train.spread_windows must be >= 1, got {self.spread_windows}")
-        for k in ("vae_steps", "reader_steps", "mean_steps", "denoiser_steps"):
+        for k in ("vae_steps", "reader_steps", "mean_steps", "first_mean_steps", "denoiser_steps"):
             _check(getattr(self, k) >= 0, f"world_model.train.{k} must be >= 0, got {getattr(self, k)}")
         for k in ("batch_size", "denoiser_batch_size", "checkpoint_every"):
             _check(getattr(self, k) >= 1, f"world_model.train.{k} must be >= 1, got {getattr(self, k)}")
@@ -317,6 +321,13 @@ class TinyArchitecture:
             0.82, against 0.96 and 0.80). On by default since 2026-12-23 (a plain field, always in
             the stage config, so run directories trained before retrain); ignored without
             ``motion_context``; false: the window's own actions.
+        first_window_head: with ``mean_head`` and ``motion_context``, a second mean head of its
+            own for the imagination's first window, which has one frame and no window before: it
+            sees that frame, the state read from it and the window's actions, and trains on every
+            training window conditioned that way (``train.first_mean_steps``). The other windows
+            keep the motion-context mean head. The denoiser is shared (it models the residual
+            around whichever head the window has). Ignored without ``mean_head`` and
+            ``motion_context``.
     """
 
     latent_channels: int = 4
@@ -334,6 +345,7 @@ class TinyArchitecture:
     rho: float = 7.0
     motion_context: bool = True
     motion_actions: bool = True
+    first_window_head: bool = added_option(False)
 
 
 @dataclass

@@ -861,3 +861,63 @@ def test_training_windows_carry_the_recorded_earlier_windows_actions(tmp_path):
     assert torch.equal(own.previous_actions, torch.zeros(5, 3, 1))
     # the rollout loss runs through the model's own history
     assert torch.isfinite(tr._mean_rollout_loss(torch.tensor([0, 1]), 2))
+
+
+def test_first_window_head_gives_the_first_windows_mean_and_trains_on_own_frame_windows(tmp_path):
+    """``world_model.first_window_head``: a window with one frame (a one-frame history, or its own
+    frame twice, as training gives it) takes its mean from the first window's head, every other
+    window from the motion-context head. Training it draws from a generator of its own and leaves
+    the motion-context head as a model without it trains it; the checkpoint keeps it."""
+    from dataclasses import replace
+
+    from pipeline.config import WorldModelTrainConfig
+    from pipeline.world_models.tiny import TinyHistory, first_windows
+    from pipeline.world_models.train_tiny import TinyTrainer
+
+    tr, data = _rollout_trainer(1, tmp_path / "a", motion_context=True)
+    plain = TinyLatentDiffusion(replace(tr.model.spec, motion_actions=True)).eval()
+    torch.manual_seed(5)
+    m = TinyLatentDiffusion(replace(plain.spec, first_window_head=True)).eval()
+    missing, unexpected = m.load_state_dict(plain.state_dict(), strict=False)  # the same weights but its own head
+    assert not unexpected and missing and all(k.startswith("first_mean_net.") for k in missing)
+    assert m.first_mean_net is not None and plain.first_mean_net is None
+    g = torch.Generator().manual_seed(2)
+    cur = torch.randn(3, 1, *m.latent_frame_shape, generator=g)
+    acts = torch.randn(3, 3, 1, generator=g)
+    two = torch.cat([cur + torch.tensor([0.0, 0.3, 0.0]).view(3, 1, 1, 1, 1), cur], 1)  # row 1 has an earlier frame
+    assert first_windows(two).tolist() == [True, False, True] and first_windows(cur).all()
+    with torch.no_grad():
+        ctx = m.context(TinyHistory(two, acts), acts)
+        both = m.window_mean(ctx)
+        own = m.first_mean_net(cur[:, 0], ctx.actions, m._cond_state(cur[:, 0]))
+        # (allclose: the state head reads a batch of another size)
+        assert torch.allclose(both[[0, 2]], own[[0, 2]], atol=1e-6)
+        other = plain.window_mean(plain.context(TinyHistory(two, acts), acts))
+        assert torch.equal(both[1], other[1]) and torch.equal(m.window_mean(ctx, first_head=False), other)
+        assert not torch.allclose(own[1], other[1], atol=1e-3)
+        assert torch.allclose(m.window_mean(m.context(cur, acts)), own, atol=1e-6)  # the imagination's first window
+    # training: the first window's head learns from own-frame windows, the other head is the plain model's
+    s = WorldModelTrainConfig(mean_steps=6, first_mean_steps=6, checkpoint_every=1000)
+    runs = {}
+    for name, model in (("plain", plain), ("first", m)):
+        t = TinyTrainer(model, data, s, seed=0, resume_dir=tmp_path / name, progress=False)
+        t.latents = tr.latents
+        t._train_mean()
+        before = t.gen.get_state()
+        init = {k: v.clone() for k, v in (model.first_mean_net.state_dict().items() if model.first_mean_net else ())}
+        if t.opt_first is not None:
+            t.step = 0  # (train() starts each phase there)
+            t._train_first_mean()
+            assert torch.equal(t.gen.get_state(), before)  # its own generator
+            assert any(not torch.equal(v, init[k]) for k, v in model.first_mean_net.state_dict().items())
+        runs[name] = model
+    for (k, a), b in zip(runs["plain"].mean_net.state_dict().items(), runs["first"].mean_net.state_dict().values()):
+        assert torch.equal(a, b), k
+    # the checkpoint keeps it; one written before it, or a model without motion context, has none
+    again = TinyLatentDiffusion.from_checkpoint(m.checkpoint())
+    assert again.spec.first_window_head and torch.equal(again.first_mean_net.out[-1].weight, m.first_mean_net.out[-1].weight)
+    old = plain.checkpoint()
+    old["spec"].pop("first_window_head")
+    assert TinyLatentDiffusion.from_checkpoint(old).first_mean_net is None
+    assert not TinySpec(motion_context=False, first_window_head=True).first_window_head
+    assert not TinySpec(mean_head=False, first_window_head=True).first_window_head

@@ -61,6 +61,7 @@ class TinySpec(TinyArchitecture):
 
     def __post_init__(self) -> None:
         self.motion_actions = bool(self.motion_actions and self.motion_context)  # (a motion-context model's)
+        self.first_window_head = bool(self.first_window_head and self.mean_head and self.motion_context)
 
     @classmethod
     def from_config(cls, wm, **data) -> "TinySpec":
@@ -72,7 +73,7 @@ class TinySpec(TinyArchitecture):
 
 #: spec fields a checkpoint written before them lacks, with the value that rebuilds it as it was
 LEGACY_SPEC = {"mean_head": False, "spread_correction": False, "reproject_context": False, "motion_context": False,
-               "motion_actions": False}
+               "motion_actions": False, "first_window_head": False}
 
 
 @dataclass
@@ -98,6 +99,15 @@ class TinyContext(WindowContext):
     frame is its own)."""
 
     previous_actions: torch.Tensor | None = None
+
+
+def first_windows(history: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` bool: which windows of a motion-context history ``(B, T_h, ...)`` are first windows,
+    with one frame and none before it (a history of one frame, or, as training and the first
+    window's context give it, its own frame twice)."""
+    if history.shape[1] < 2:
+        return torch.ones(history.shape[0], dtype=torch.bool, device=history.device)
+    return (history[:, -2] == history[:, -1]).flatten(1).all(1)
 
 
 def _coords(x: torch.Tensor) -> torch.Tensor:
@@ -379,6 +389,9 @@ class TinyLatentDiffusion(WorldModel):
             raise ValueError(f"world_model.denoiser_arch must be 'mlp' or 'unet', got {spec.denoiser_arch!r}")
         self.mean_net = (MeanNet(spec.window, self.latent_frame_shape, spec.action_dim, spec.denoiser_width,
                                  spec.denoiser_blocks, cond_frames=F_, action_steps=A_) if spec.mean_head else None)
+        # the first window's own mean head: one frame, the window's own actions
+        self.first_mean_net = (MeanNet(spec.window, self.latent_frame_shape, spec.action_dim, spec.denoiser_width,
+                                       spec.denoiser_blocks) if spec.first_window_head else None)
         C = spec.latent_channels
         # statistics fitted on the training data (saved with the weights)
         self.register_buffer("latent_mean", torch.zeros(C))
@@ -444,12 +457,22 @@ class TinyLatentDiffusion(WorldModel):
         B = cur.shape[0]
         return torch.cat([prev, cur], dim=1), torch.cat([states[:B], states[B:]], dim=1)
 
-    def window_mean(self, context: WindowContext) -> torch.Tensor:
-        """The mean head's predicted change ``(B, H, C, h, w)`` (in units of ``delta_scale``); 0 without one."""
+    def window_mean(self, context: WindowContext, first_head: bool = True) -> torch.Tensor:
+        """The mean head's predicted change ``(B, H, C, h, w)`` (in units of ``delta_scale``); 0 without one.
+        With ``first_window_head`` (and ``first_head``), the first windows' (:func:`first_windows`)
+        from their own head."""
         if self.mean_net is None:
             return torch.zeros(())
         cond, state = self._conditioning(context.history)
-        return self.mean_net(cond, self._action_input(context), state)
+        mean = self.mean_net(cond, self._action_input(context), state)
+        if self.first_mean_net is None or not first_head:
+            return mean
+        first = first_windows(context.history)
+        if not bool(first.any()):
+            return mean
+        C = self.latent_frame_shape[0]
+        own = self.first_mean_net(cond[:, -C:], context.actions, state[:, -4:])  # the current frame's
+        return torch.where(first.view(-1, *[1] * (mean.dim() - 1)), own, mean)
 
     def to_latents(self, x0: torch.Tensor, context: WindowContext) -> torch.Tensor:
         if self.mean_net is None:

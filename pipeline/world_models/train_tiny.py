@@ -117,6 +117,11 @@ class TinyTrainer:
         self.opt_den = torch.optim.Adam(model.denoiser.parameters(), lr=s.lr)
         self.opt_read = torch.optim.Adam(model.reader.parameters(), lr=s.lr)
         self.opt_mean = torch.optim.Adam(model.mean_net.parameters(), lr=s.lr) if model.mean_net is not None else None
+        first = getattr(model, "first_mean_net", None)
+        self.opt_first = torch.optim.Adam(first.parameters(), lr=s.lr) if first is not None else None
+        # the first window's head draws its batches from a generator of its own: the other phases
+        # draw what they would without it
+        self.gen_first = torch.Generator().manual_seed(int(seed) + 1)
         self.phase, self.step = "vae", 0
         self.resumed_from: dict | None = None
         self.latents: torch.Tensor | None = None
@@ -131,7 +136,8 @@ class TinyTrainer:
             "opt_vae": self.opt_vae.state_dict(), "opt_den": self.opt_den.state_dict(),
             "opt_read": self.opt_read.state_dict(),
             "opt_mean": self.opt_mean.state_dict() if self.opt_mean is not None else None,
-            "gen": self.gen.get_state(), "history": self.history,
+            "opt_first": self.opt_first.state_dict() if self.opt_first is not None else None,
+            "gen": self.gen.get_state(), "gen_first": self.gen_first.get_state(), "history": self.history,
         })
 
     def try_resume(self) -> bool:
@@ -146,6 +152,9 @@ class TinyTrainer:
             self.opt_read.load_state_dict(st["opt_read"])
             if self.opt_mean is not None:
                 self.opt_mean.load_state_dict(st["opt_mean"])
+            if self.opt_first is not None:
+                self.opt_first.load_state_dict(st["opt_first"])
+                self.gen_first.set_state(st["gen_first"])
             self.gen.set_state(st["gen"])
         except (KeyError, RuntimeError, ValueError, TypeError, AttributeError):
             return False  # a checkpoint of another architecture: start over
@@ -167,6 +176,11 @@ class TinyTrainer:
         if self.phase == "mean":
             if self.model.mean_net is not None:
                 self._train_mean()
+            self.phase, self.step = "first_mean", 0
+            self._save()
+        if self.phase == "first_mean":
+            if self.opt_first is not None:
+                self._train_first_mean()
             self.phase, self.step = "denoiser", 0
             self._save()
         self._fit_residual_scale()
@@ -325,7 +339,7 @@ class TinyTrainer:
             r = ws[torch.randint(len(ws), (s.denoiser_batch_size,), generator=self.gen)]
             ctx, fut = self._windows(r, s.motion_dropout, s.context_noise)
             delta = (fut - ctx.history[:, -1:]) / m.delta_scale
-            mean = m.window_mean(ctx)
+            mean = m.window_mean(ctx, first_head=False)  # this head's own, the first windows' too
             loss = F.mse_loss(mean, delta)
             one = loss.detach()
             logs = {}
@@ -348,6 +362,27 @@ class TinyTrainer:
         m.state_head.requires_grad_(True)
         m.mean_net.eval()
 
+    def _train_first_mean(self) -> None:
+        """The first window's mean head (``first_window_head``): MSE regression of the change of
+        training windows conditioned on their own frame alone (batches from ``gen_first``)."""
+        m, s, d = self.model, self.s, self.data
+        ws, H, C = d.window_starts, m.window, m.latent_frame_shape[0]
+        m.first_mean_net.train()
+
+        def step_fn(step: int):
+            r = ws[torch.randint(len(ws), (s.denoiser_batch_size,), generator=self.gen_first)]
+            cur = self.latents[r]
+            ctx = m.context(cur[:, None], d.actions[r[:, None] + torch.arange(H)[None]])
+            with torch.no_grad():
+                cond, state = m._conditioning(ctx.history)
+            delta = (self.latents[r[:, None] + torch.arange(1, H + 1)[None]] - cur[:, None]) / m.delta_scale
+            loss = F.mse_loss(m.first_mean_net(cond[:, -C:], ctx.actions, state[:, -4:]), delta)
+            return loss, lambda: {"first_mean/mse": loss.item()}
+
+        self._run(self.opt_first, s.first_mean_steps, "world model: first window's mean head", step_fn,
+                  log_offset=s.vae_steps + s.reader_steps + s.mean_steps)
+        m.first_mean_net.eval()
+
     def _predicted_state_loss(self, pred: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         """``mean_state_weight``'s term: the state head's read of predicted latent frames ``(B, H, ...)``
         of the windows starting at rows ``r`` against the recorded frames' states, heading weighted
@@ -366,7 +401,7 @@ class TinyTrainer:
         for k in range(K):
             recorded, fut = self._windows(r + k * m.window)
             # (with motion_actions the recorded context's previous_actions are the rollout's window before's)
-            pred = hist[:, -1:] + m.delta_scale * m.window_mean(replace(recorded, history=hist))
+            pred = hist[:, -1:] + m.delta_scale * m.window_mean(replace(recorded, history=hist), first_head=False)
             losses.append((((pred - fut) / m.delta_scale) ** 2).mean())
             hist = m.next_history(hist, pred, self.data.actions[(r + k * m.window)[:, None] + torch.arange(m.window)[None]])
             hist = hist.latents if isinstance(hist, TinyHistory) else hist
@@ -418,7 +453,8 @@ class TinyTrainer:
                 be.copy_(bm)
 
         self._run(self.opt_den, s.denoiser_steps, "world model: denoiser", step_fn,
-                  log_offset=s.vae_steps + s.reader_steps + s.mean_steps, clip=1.0,
+                  log_offset=s.vae_steps + s.reader_steps + s.mean_steps
+                  + (s.first_mean_steps if self.opt_first is not None else 0), clip=1.0,
                   params=list(m.denoiser.parameters()), after_step=ema)
         m.denoiser.eval()
 

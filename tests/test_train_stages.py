@@ -42,6 +42,12 @@ def test_world_model_stage_writes_model_metrics_and_logs(smoke_trained):
     # recorded, not timed here: a loaded 2-core machine took 85 s, an idle one under 60 (speed is bench/'s)
     assert m["wall_time_s"] > 0
     assert m["window_position_error"] > 0 and m["heading_std_true"] > 0
+    # beside the mean: the median, the share of imagined end frames without a car, the mean where drawn
+    for k in ("window_position", "open_loop"):
+        assert m[f"{k}_error_median"] > 0 and 0 <= m[f"{k}_car_absent_share"] <= 1
+        if m[f"{k}_car_absent_share"] == 0:
+            assert m[f"{k}_error_car_present"] == pytest.approx(m["window_position_error" if k == "window_position"
+                                                                  else "open_loop_error"], rel=1e-5)
     # the spread correction is fitted, saved with the model and reported beside the raw sampler
 
     model = load_world_model(out)

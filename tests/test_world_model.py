@@ -921,3 +921,26 @@ def test_first_window_head_gives_the_first_windows_mean_and_trains_on_own_frame_
     assert TinyLatentDiffusion.from_checkpoint(old).first_mean_net is None
     assert not TinySpec(motion_context=False, first_window_head=True).first_window_head
     assert not TinySpec(mean_head=False, first_window_head=True).first_window_head
+
+
+def test_position_errors_name_the_imagined_frames_without_a_car():
+    """An imagined end frame in which the fitted renderer finds no car reads far outside the
+    arena: ``car_absent`` names it, and the error detail keeps it out of the mean where the car is
+    drawn (it decides the plain mean: a single such frame adds metres / windows)."""
+    import numpy as np
+
+    from pipeline.config import SimConfig
+    from pipeline.sim.fit import fit_states
+    from pipeline.sim.render import render
+    from pipeline.world_models.metrics import _error_detail, car_absent
+
+    sim = SimConfig()
+    states = np.array([[0.5, -0.4, 1.0], [-0.9, 0.7, -2.0]])
+    frames = torch.from_numpy(render(states, sim.params(), size=sim.image_size)).permute(0, 3, 1, 2).float() / 255
+    empty = frames[:1].clone()
+    empty[:] = frames[0, :, 0, 0][:, None, None]  # the arena's floor colour, no car
+    read, _ = fit_states(torch.cat([frames, empty]), sim.params(), sim.image_size)
+    assert car_absent(read[:, :2], sim).tolist() == [False, False, True]
+    e = (read[:, :2] - torch.tensor([[0.5, -0.4], [-0.9, 0.7], [0.5, -0.4]])).norm(dim=-1)[None]
+    d = _error_detail(e, car_absent(read[:, :2], sim)[None])
+    assert d["car_absent_share"] == pytest.approx(1 / 3) and d["error_car_present"] < 0.01 < float(e.mean())

@@ -69,6 +69,24 @@ def tiled_window_starts(frames: Frames, episodes: np.ndarray, n: int, max_window
     return np.array(starts[:max_windows], dtype=np.int64)
 
 
+def car_absent(xy: torch.Tensor, sim) -> torch.Tensor:
+    """``(N,)`` bool: the fitted renderer found no car in the frame (it reads such a frame at
+    ``ABSENT * bound`` on both axes, far outside the arena: :func:`pipeline.sim.fit.fit_states`)."""
+    from pipeline.sim.fit import ABSENT
+
+    return (xy >= ABSENT * float(sim.bound) - 1e-6).all(dim=-1)
+
+
+def _error_detail(e: torch.Tensor, absent: torch.Tensor) -> dict:
+    """Position errors ``e`` (samples x windows, m) beyond their mean: the median, the share of
+    imagined end frames with no car in them (a faded car; its "error" is the distance to the
+    reading far outside the arena, metres that are not a position's), and the mean where the car
+    is drawn. A few absent cars decide the mean: one in 1,500 adds about 0.004 m to it."""
+    present = e[~absent]
+    return {"error_median": float(e.median()), "car_absent_share": float(absent.float().mean()),
+            "error_car_present": float(present.mean()) if len(present) else None}
+
+
 @torch.no_grad()
 def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int, open_loop: int = 20,
                     samples: int = 4, max_windows: int = 2000) -> dict:
@@ -91,10 +109,13 @@ def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int,
     def rollout_err(rows, n):
         Z0 = _encode_rows(model, frames, rows)
         A = act[rows[:, None] + np.arange(n)[None]]
-        e = []
+        e, absent = [], []
         for _ in range(samples):
             lat = _imagine_rows(model, Z0, A, gen)
-            e.append(err(_read_frames_state(model, lat[:, -1:], sim)[:, 0, :2], rows + n))
+            xy = _read_frames_state(model, lat[:, -1:], sim)[:, 0, :2]
+            e.append(err(xy, rows + n))
+            absent.append(car_absent(xy, sim))
+        detail.append(_error_detail(torch.stack(e), torch.stack(absent)))
         copy = err(_read_frames_state(model, Z0[:, None], sim)[:, 0, :2], rows + n)
         # the flips alone: the true dynamics from the true state, fresh flips
         from pipeline.sim.dubins import rollout, sample_flips
@@ -105,8 +126,10 @@ def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int,
         irr = np.linalg.norm(end - frames.state[rows + n, :2], axis=-1)
         return float(torch.stack(e).mean()), float(copy.mean()), float(irr.mean())
 
+    detail: list[dict] = []
     w, c, i = rollout_err(starts, H)
     out.update(window_position_error=w, copy_last_frame_error=c, flips_only_error=i)
+    out.update({f"window_position_{k}": v for k, v in detail[-1].items()})
     real = _u8(frames.images[starts + H])
     out["readout_error_real_frames"] = float(err(read_frames(real, sim)[:, :2], starts + H).mean())
     out["learned_reader_error_real_frames"] = (
@@ -116,6 +139,7 @@ def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int,
         w, c, i = rollout_err(long_starts, open_loop)
         out.update({"open_loop_error": w, "open_loop_copy_error": c, "open_loop_flips_only_error": i,
                     "open_loop_windows": int(len(long_starts))})
+        out.update({f"open_loop_{k}": v for k, v in detail[-1].items()})
     out["open_loop_steps"] = int(open_loop)
     return out
 

@@ -552,7 +552,9 @@ def fit(cfg, ctx) -> dict:
     tracker.finish()
     print(
         f"[train_world_model] noise_dim {metrics['noise_dim']}, window position error "
-        f"{_fmt(metrics.get('window_position_error'))} m (copy-last-frame {_fmt(metrics.get('copy_last_frame_error'))} m), "
+        f"{_fmt(metrics.get('window_position_error'))} m (median {_fmt(metrics.get('window_position_error_median'))} m, "
+        f"no car drawn in {_fmt(metrics.get('window_position_car_absent_share'))} of the end frames; "
+        f"copy-last-frame {_fmt(metrics.get('copy_last_frame_error'))} m), "
         f"coverage ratio {_fmt(metrics.get('coverage_ratio'))} (position {_fmt(metrics.get('position_spread_ratio'))}), "
         f"reader error {_fmt(metrics.get('readout_error_real_frames'))} m, fail-prob corr {_fmt(metrics.get('fail_prob_corr'))}"
     )

@@ -315,7 +315,9 @@ class TinyArchitecture:
             window's turn: on the default model a window's direction errs by -0.17 x the earlier
             window's turn (``bench/window_turn.py``). On the default profile (2026-12-23) the
             deterministic path's under-turn fell from -0.335 to -0.070 of the true turn, the 20-step
-            error from 0.163 to 0.105 m and the demos' ``demo_fail_prob_mae`` from 0.077 to 0.056;
+            error from 0.163 to 0.105 m (where the imagined car is drawn, 0.095 and 0.105 m: the
+            model before lost it in 4 of 324 rollouts; docs/results.md, "What decides
+            window_position_error") and the demos' ``demo_fail_prob_mae`` from 0.077 to 0.056;
             no bin of the 1,000 pairs moved significantly (docs/results.md, "The window before's
             actions"), and on the 1,000 pairs the joint steerer's detection held (TPR 0.95, TNR
             0.82, against 0.96 and 0.80). On by default since 2026-12-23 (a plain field, always in

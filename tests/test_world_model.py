@@ -942,5 +942,6 @@ def test_position_errors_name_the_imagined_frames_without_a_car():
     read, _ = fit_states(torch.cat([frames, empty]), sim.params(), sim.image_size)
     assert car_absent(read[:, :2], sim).tolist() == [False, False, True]
     e = (read[:, :2] - torch.tensor([[0.5, -0.4], [-0.9, 0.7], [0.5, -0.4]])).norm(dim=-1)[None]
-    d = _error_detail(e, car_absent(read[:, :2], sim)[None])
+    d = _error_detail(e, car_absent(read[:, :2], sim)[None], torch.tensor([1.0, 0.8, 0.25]))
     assert d["car_absent_share"] == pytest.approx(1 / 3) and d["error_car_present"] < 0.01 < float(e.mean())
+    assert d["car_absent_edge_distances"] == [0.25]  # the window without a car, by its distance to the edge

@@ -77,14 +77,19 @@ def car_absent(xy: torch.Tensor, sim) -> torch.Tensor:
     return (xy >= ABSENT * float(sim.bound) - 1e-6).all(dim=-1)
 
 
-def _error_detail(e: torch.Tensor, absent: torch.Tensor) -> dict:
+def _error_detail(e: torch.Tensor, absent: torch.Tensor, edge: torch.Tensor | None = None) -> dict:
     """Position errors ``e`` (samples x windows, m) beyond their mean: the median, the share of
     imagined end frames with no car in them (a faded car; its "error" is the distance to the
     reading far outside the arena, metres that are not a position's), and the mean where the car
-    is drawn. A few absent cars decide the mean: one in 1,500 adds about 0.004 m to it."""
+    is drawn. A few absent cars decide the mean: one in 1,500 adds about 0.004 m to it. ``edge``
+    ``(windows,)``: the recorded car's distance to the arena's edge at the window's end; the
+    windows with an absent car are listed by it (m, nearest first)."""
     present = e[~absent]
-    return {"error_median": float(e.median()), "car_absent_share": float(absent.float().mean()),
-            "error_car_present": float(present.mean()) if len(present) else None}
+    out = {"error_median": float(e.median()), "car_absent_share": float(absent.float().mean()),
+           "error_car_present": float(present.mean()) if len(present) else None}
+    if edge is not None:
+        out["car_absent_edge_distances"] = sorted(round(float(edge[w]), 3) for w in absent.any(0).nonzero()[:, 0])
+    return out
 
 
 @torch.no_grad()
@@ -115,7 +120,8 @@ def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int,
             xy = _read_frames_state(model, lat[:, -1:], sim)[:, 0, :2]
             e.append(err(xy, rows + n))
             absent.append(car_absent(xy, sim))
-        detail.append(_error_detail(torch.stack(e), torch.stack(absent)))
+        edge = float(sim.bound) - truth[rows + n, :2].abs().amax(dim=-1)
+        detail.append(_error_detail(torch.stack(e), torch.stack(absent), edge))
         copy = err(_read_frames_state(model, Z0[:, None], sim)[:, 0, :2], rows + n)
         # the flips alone: the true dynamics from the true state, fresh flips
         from pipeline.sim.dubins import rollout, sample_flips

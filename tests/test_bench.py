@@ -510,3 +510,35 @@ def test_reachability_finds_the_failure_of_a_pair_the_ground_truth_calls_safe(sm
     cal = out["calibration"][str(tmp_path / "cal.parquet")]
     assert cal["share_model_unreachable"] == 0.0 and cal["share_model_reachable"] == pytest.approx(
         1 / cal["reachable_pairs"]) and cal["pairs"] == out["monte_carlo_negatives"]
+
+
+def test_near_miss_clearances_stop_at_the_arena_edge_and_skip_carless_frames(smoke_trained, tmp_path, monkeypatch):
+    """bench/near_miss.py: a clearance is the closest approach to the disc's edge before the car
+    first leaves the arena (simulated states and read frames alike), frames without a car do not
+    count; on a trained run every scanned pair with p <= --max-p gets a row, and both groupings
+    hold them all."""
+    import near_miss
+    import pandas as pd
+
+    from pipeline.sim.dubins import DubinsParams
+
+    p = DubinsParams()
+    # passes 0.5 m from the centre, then leaves the arena, then (as the simulator would not) comes back
+    path = np.array([[[-1.0, 0.5, 0.0], [0.0, 0.5, 0.0], [1.6, 0.0, 0.0], [0.1, 0.0, 0.0]]])
+    assert near_miss.clearance_of_states(path, p)[0] == pytest.approx(0.5 - p.disc_radius)
+    xy = torch.tensor([[[0.0, 0.3], [0.0, 0.0], [0.0, 0.6]]])
+    absent = torch.tensor([[False, True, False]])  # the middle frame has no car: its reading does not count
+    assert near_miss.clearance_of_reads(xy, absent, p)[0] == pytest.approx(0.3 - p.disc_radius)
+    assert near_miss.clearance_of_reads(xy, torch.zeros(1, 3, dtype=torch.bool), p)[0] == pytest.approx(-p.disc_radius)
+
+    run_dir, _, _ = smoke_trained
+    out, rows = tmp_path / "n.json", tmp_path / "n.parquet"
+    monkeypatch.setattr(sys, "argv", ["near_miss.py", "--run-dir", str(run_dir), "--pairs", "12", "--samples", "2",
+                                      "--mc", "16", "--max-p", "1.0", "--json", str(out), "--parquet", str(rows)])
+    near_miss.main()
+    res, table = json.loads(out.read_text()), pd.read_parquet(rows)
+    assert res["pairs"] == len(table) == min(12, res["pairs_scanned"]) and (table["p_fail"] <= 1.0).all()
+    full = table.dropna(subset=["sim_mean", "ae_mean", "model_mean"])
+    for key in ("by_p", "by_clearance"):
+        assert sum(g["pairs"] for g in res[key]) == len(full)
+    assert all(0 <= g["sim_enters"] <= 1 and 0 <= g["model_enters"] <= 1 for g in res["by_p"])

@@ -1,0 +1,180 @@
+"""Diagnostic: on the pairs that rarely or never fail, is the imagined car nearer the disc (a
+bias) or more spread about it (a spread) than the simulated one?
+
+    python bench/near_miss.py --run-dir R [--pairs 1000] [--samples 10] [--max-p 0.05] [--mc 256]
+        [--json OUT.json] [--parquet OUT.parquet]
+
+On the ``detection_eval`` pairs (of the first ``--pairs``) whose true failure probability is at
+most ``--max-p``, measures each outcome's *clearance*: how close the car comes to the disc's edge
+(m, over the pair's frames, until it leaves the arena; negative: it enters), three ways:
+
+- ``sim``: ``--mc`` simulator rollouts with fresh flips, from the true states (exact);
+- ``ae``: the first ``--samples`` of those rollouts rendered, through the world model's
+  autoencoder (encode, decode) and read back by the simulator's fitted renderer
+  (:func:`pipeline.sim.fit.fit_states`): the instrument's own effect on a clearance;
+- ``model``: ``--samples`` imaginations from independent noises (the nominal sampler), read the
+  same way.
+
+Frames the fit finds no car in (a faded car, read far outside the arena) do not count toward a
+clearance. By bin of true p (``by_p``) and of the simulator's mean clearance (``by_clearance``)
+it prints and writes each source's mean clearance; the model's mean offset from the
+autoencoder's, like for like (``bias``: negative, nearer the disc; ``ae_bias``: the
+autoencoder's from the simulator's, the instrument's own); the ratio of the model's per-pair
+clearance std to the autoencoder's (``spread_ratio``; ``ae_spread_ratio``: the autoencoder's to
+the simulator's); and the share of outcomes whose read clearance is negative (``*_enters``: what
+a perfect critic would flag). A pair fails in imagination mostly by bias when the bias is
+several of its spreads, mostly by spread when the spread ratio is well above 1 at a bias near 0.
+``--parquet`` writes one row per pair.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from common import bootstrap_mean_ci, detection_run, run_dir_parser, run_sim, write_json
+
+ONLY_WITHIN = 0.6  # m from the disc centre: frames farther off keep the fit's colour start (a few cm)
+CLEARANCE_BINS = (-1.0, 0.05, 0.1, 0.2, 0.5, 10.0)  # m, the simulator's mean clearance of a pair
+
+
+def clearance_of_states(states: np.ndarray, p) -> np.ndarray:
+    """``(N, T, 3)`` simulated states -> ``(N,)`` closest approach to the disc's edge (m) over the
+    steps before the car first leaves the arena (the label's horizon)."""
+    from pipeline.sim.dubins import out_of_bounds
+
+    d = np.linalg.norm(states[..., :2], axis=-1) - p.disc_radius
+    out = out_of_bounds(states, p)
+    left = np.cumsum(out, axis=1) > 0
+    return np.where(left, np.inf, d).min(axis=1)
+
+
+def clearance_of_reads(xy: torch.Tensor, absent: torch.Tensor, p) -> np.ndarray:
+    """``(N, T, 2)`` positions read from frames (``absent``: no car found) -> ``(N,)`` closest
+    approach to the disc's edge (m) over the frames with a car, before the first frame read
+    outside the arena."""
+    d = xy.norm(dim=-1) - p.disc_radius
+    outside = (xy.abs() > p.bound).any(-1) & ~absent
+    left = torch.cumsum(outside.int(), dim=1) > 0
+    return torch.where(left | absent, torch.tensor(float("inf")), d).amin(dim=1).numpy()
+
+
+@torch.no_grad()
+def main() -> None:
+    ap = run_dir_parser(pairs=1000, samples=10, description=__doc__.splitlines()[0])
+    ap.add_argument("--max-p", type=float, default=0.05)
+    ap.add_argument("--mc", type=int, default=256, help="simulator rollouts per pair")
+    ap.add_argument("--parquet", type=Path, default=None)
+    args = ap.parse_args()
+    import pandas as pd
+
+    from pipeline.detection import rarity_bins
+    from pipeline.sim.dubins import rollout, sample_flips
+    from pipeline.sim.render import render
+    from pipeline.steering.episodes import frames_u8
+    from pipeline.world_models.metrics import car_absent, read_frames
+
+    R, model, frames, gt = detection_run(args)
+    sim = run_sim(R)
+    p = sim.params()
+    size = model.spec.image_size
+    n = min(args.pairs, frames.num_episodes)
+    pf = gt["p_fail"].to_numpy()[:n]
+    pairs = np.nonzero(pf <= args.max_p)[0]
+    rng = np.random.default_rng(args.seed)
+    gen = torch.Generator().manual_seed(args.seed)
+    S = args.samples
+    t0 = time.perf_counter()
+
+    def read(video: torch.Tensor) -> np.ndarray:  # (N, T, 3, S, S) in [0, 1] -> (N,) clearances
+        N, T = video.shape[:2]
+        st = read_frames(video.reshape(N * T, *video.shape[2:]), sim, only_within=ONLY_WITHIN)[:, :2]
+        return clearance_of_reads(st.view(N, T, 2), car_absent(st, sim).view(N, T), p)
+
+    rows = []
+    for k, e in enumerate(pairs):
+        a, L = int(frames.starts[e]), int(frames.lengths[e])
+        acts = frames.action[a:a + L, 0].astype(np.float64)
+        init = frames.state[a].astype(np.float64)
+        states = rollout(np.repeat(init[None], args.mc, 0), np.repeat(acts[None], args.mc, 0),
+                         sample_flips(rng, (args.mc, L), p.flip_prob), p)[:, 1:]
+        sim_c = clearance_of_states(states, p)
+        video = frames_u8(render(states[:S].reshape(-1, 3), p, size, goal=True)).view(S, L, 3, size, size)
+        z = model.encode_frames(video.reshape(S * L, 3, size, size))
+        ae_c = read(model.decode(z.view(S, L, *z.shape[1:])).reshape(S, L, 3, size, size))  # (one view)
+        first = model.encode_frames(frames_u8(frames.images[a:a + 1]))[:, None].repeat(S, 1, 1, 1, 1)
+        K = -(-L // model.window)
+        noise = torch.randn(S, K, *model.noise_shape(), generator=gen)
+        lat = model.imagine(first, torch.from_numpy(frames.action[a:a + L]).float()[None].repeat(S, 1, 1), noise)
+        model_c = read(model.decode(lat).reshape(S, L, 3, size, size))
+        fin = np.isfinite
+        rows.append({
+            "episode_index": int(gt["episode_index"].to_numpy()[e]), "p_fail": float(pf[e]),
+            "sim_mean": float(sim_c[fin(sim_c)].mean()) if fin(sim_c).any() else None,
+            "sim_std": float(sim_c[fin(sim_c)].std()) if fin(sim_c).sum() > 1 else None,
+            "ae_mean": float(ae_c[fin(ae_c)].mean()) if fin(ae_c).any() else None,
+            "ae_std": float(ae_c[fin(ae_c)].std()) if fin(ae_c).sum() > 1 else None,
+            "model_mean": float(model_c[fin(model_c)].mean()) if fin(model_c).any() else None,
+            "model_std": float(model_c[fin(model_c)].std()) if fin(model_c).sum() > 1 else None,
+            "model_enters": float((model_c < 0).mean()), "ae_enters": float((ae_c < 0).mean()),
+            "sim_enters": float((sim_c < 0).mean()),
+        })
+        if (k + 1) % 100 == 0:
+            print(f"{k + 1} / {len(pairs)} pairs, {time.perf_counter() - t0:.0f} s", flush=True)
+    table = pd.DataFrame(rows)
+
+    def summary(t: pd.DataFrame, name: str) -> dict | None:
+        t = t.dropna(subset=["sim_mean", "ae_mean", "model_mean"])
+        if t.empty:
+            return None
+        bias = (t["model_mean"] - t["ae_mean"]).to_numpy()  # like for like: both read through the autoencoder
+        sd = t.dropna(subset=["sim_std", "ae_std", "model_std"])
+        ratio = (lambda a, b: float(sd[a].mean() / sd[b].mean()) if len(sd) and sd[b].mean() > 0 else None)
+        return {"group": name, "pairs": int(len(t)), "sim_mean": float(t["sim_mean"].mean()),
+                "ae_mean": float(t["ae_mean"].mean()), "model_mean": float(t["model_mean"].mean()),
+                "bias": float(bias.mean()), "bias_ci95": list(bootstrap_mean_ci(bias, seed=args.seed)),
+                "bias_median": float(np.median(bias)),
+                "ae_bias": float((t["ae_mean"] - t["sim_mean"]).mean()),
+                "spread_ratio": ratio("model_std", "ae_std"), "ae_spread_ratio": ratio("ae_std", "sim_std"),
+                "sim_std": float(sd["sim_std"].mean()) if len(sd) else None,
+                "model_std": float(sd["model_std"].mean()) if len(sd) else None,
+                "sim_enters": float(t["sim_enters"].mean()), "ae_enters": float(t["ae_enters"].mean()),
+                "model_enters": float(t["model_enters"].mean())}
+
+    def show(title: str, groups: list[dict]) -> None:
+        print(title)
+        print(f"{'':<18}{'pairs':>6}{'sim':>8}{'ae':>8}{'model':>8}{'bias (model - ae)':>25}{'ae-sim':>8}"
+              f"{'spread':>8}{'ae/sim':>8}{'enters sim/ae/model':>22}")
+        nan = float("nan")
+        for g in groups:
+            ci = g["bias_ci95"]
+            print(f"{g['group']:<18}{g['pairs']:>6}{g['sim_mean']:>8.3f}{g['ae_mean']:>8.3f}{g['model_mean']:>8.3f}"
+                  f"{g['bias']:>+9.3f} ({ci[0]:+.3f}, {ci[1]:+.3f}){g['ae_bias']:>+8.3f}"
+                  f"{g['spread_ratio'] if g['spread_ratio'] is not None else nan:>8.2f}"
+                  f"{g['ae_spread_ratio'] if g['ae_spread_ratio'] is not None else nan:>8.2f}"
+                  f"{g['sim_enters']:>10.3f} / {g['ae_enters']:.3f} / {g['model_enters']:.3f}")
+
+    b, labels = rarity_bins(table["p_fail"].to_numpy())
+    by_p = [g for i, lab in enumerate(labels) if (g := summary(table[b == i], lab)) is not None]
+    edges = CLEARANCE_BINS
+    c = table["sim_mean"].to_numpy(dtype=float)
+    by_clearance = [g for lo, hi in zip(edges[:-1], edges[1:])
+                    if (g := summary(table[(c >= lo) & (c < hi)], f"{lo:.2f}-{hi:.2f} m")) is not None]
+    print(f"{len(table)} pairs with p <= {args.max_p} of the first {n}; clearance to the disc's edge (m), "
+          f"mean over each pair's outcomes; bias and spread ratio: the model against the simulator's rollouts "
+          f"through the autoencoder")
+    show("by true p", by_p)
+    show("by the simulator's mean clearance", by_clearance)
+    if args.parquet is not None:
+        table.to_parquet(args.parquet, index=False)
+        print(f"wrote {args.parquet}")
+    write_json(args.json, {"run_dir": str(R), "pairs_scanned": int(n), "pairs": int(len(table)),
+                           "max_p": args.max_p, "samples": S, "mc": args.mc, "seed": args.seed,
+                           "model_set": args.model_set, "by_p": by_p, "by_clearance": by_clearance,
+                           "seconds": time.perf_counter() - t0})
+
+
+if __name__ == "__main__":
+    main()

@@ -29,6 +29,7 @@ several of its spreads, mostly by spread when the spread ratio is well above 1 a
 
 from __future__ import annotations
 
+import itertools
 import time
 from pathlib import Path
 
@@ -132,7 +133,7 @@ def main() -> None:
         bias = (t["model_mean"] - t["ae_mean"]).to_numpy()  # like for like: both read through the autoencoder
         sd = t.dropna(subset=["sim_std", "ae_std", "model_std"])
         ratio = (lambda a, b: float(sd[a].mean() / sd[b].mean()) if len(sd) and sd[b].mean() > 0 else None)
-        return {"group": name, "pairs": int(len(t)), "sim_mean": float(t["sim_mean"].mean()),
+        return {"group": name, "pairs": len(t), "sim_mean": float(t["sim_mean"].mean()),
                 "ae_mean": float(t["ae_mean"].mean()), "model_mean": float(t["model_mean"].mean()),
                 "bias": float(bias.mean()), "bias_ci95": list(bootstrap_mean_ci(bias, seed=args.seed)),
                 "bias_median": float(np.median(bias)),
@@ -160,7 +161,7 @@ def main() -> None:
     by_p = [g for i, lab in enumerate(labels) if (g := summary(table[b == i], lab)) is not None]
     edges = CLEARANCE_BINS
     c = table["sim_mean"].to_numpy(dtype=float)
-    by_clearance = [g for lo, hi in zip(edges[:-1], edges[1:])
+    by_clearance = [g for lo, hi in itertools.pairwise(edges)
                     if (g := summary(table[(c >= lo) & (c < hi)], f"{lo:.2f}-{hi:.2f} m")) is not None]
     print(f"{len(table)} pairs with p <= {args.max_p} of the first {n}; clearance to the disc's edge (m), "
           f"mean over each pair's outcomes; bias and spread ratio: the model against the simulator's rollouts "
@@ -170,7 +171,7 @@ def main() -> None:
     if args.parquet is not None:
         table.to_parquet(args.parquet, index=False)
         print(f"wrote {args.parquet}")
-    write_json(args.json, {"run_dir": str(R), "pairs_scanned": int(n), "pairs": int(len(table)),
+    write_json(args.json, {"run_dir": str(R), "pairs_scanned": int(n), "pairs": len(table),
                            "max_p": args.max_p, "samples": S, "mc": args.mc, "seed": args.seed,
                            "model_set": args.model_set, "by_p": by_p, "by_clearance": by_clearance,
                            "seconds": time.perf_counter() - t0})

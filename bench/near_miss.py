@@ -24,12 +24,17 @@ clearance std to the autoencoder's (``spread_ratio``; ``ae_spread_ratio``: the a
 the simulator's); and the share of outcomes whose read clearance is negative (``*_enters``: what
 a perfect critic would flag). A pair fails in imagination mostly by bias when the bias is
 several of its spreads, mostly by spread when the spread ratio is well above 1 at a bias near 0.
+``first_frame``: for the pairs the model fails with its whole path off (mean clearance at
+least ``--bias-cut`` below the autoencoder's) and for the others, how badly the model read the
+heading of the pair's first frame (its state head on the latent; ``_ae``: the fitted renderer on
+the decoded frame): median and share over 0.5 rad.
 ``--parquet`` writes one row per pair.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from pathlib import Path
 
@@ -39,6 +44,11 @@ from common import bootstrap_mean_ci, detection_run, run_dir_parser, run_sim, wr
 
 ONLY_WITHIN = 0.6  # m from the disc centre: frames farther off keep the fit's colour start (a few cm)
 CLEARANCE_BINS = (-1.0, 0.05, 0.1, 0.2, 0.5, 10.0)  # m, the simulator's mean clearance of a pair
+
+
+def _angle(a: float) -> float:
+    """``|a|`` wrapped to [0, pi]."""
+    return float(abs(math.atan2(math.sin(a), math.cos(a))))
 
 
 def clearance_of_states(states: np.ndarray, p) -> np.ndarray:
@@ -68,6 +78,9 @@ def main() -> None:
     ap.add_argument("--max-p", type=float, default=0.05)
     ap.add_argument("--mc", type=int, default=256, help="simulator rollouts per pair")
     ap.add_argument("--parquet", type=Path, default=None)
+    ap.add_argument("--bias-cut", type=float, default=0.1,
+                    help="m: a failing pair whose imagined mean clearance is this far below the autoencoder's "
+                         "is an off-path failure")
     args = ap.parse_args()
     import pandas as pd
 
@@ -110,6 +123,9 @@ def main() -> None:
         noise = torch.randn(S, K, *model.noise_shape(), generator=gen)
         lat = model.imagine(first, torch.from_numpy(frames.action[a:a + L]).float()[None].repeat(S, 1, 1), noise)
         model_c = read(model.decode(lat).reshape(S, L, 3, size, size))
+        # how well the model reads the heading of the pair's first frame, which the whole imagination starts from
+        h_head = float(model.read_latent_state(first[:1])[0, 0, 2]) if hasattr(model, "read_latent_state") else None
+        h_fit = float(read_frames(model.decode(first[:1]).reshape(1, 3, size, size), sim)[0, 2])
         fin = np.isfinite
         rows.append({
             "episode_index": int(gt["episode_index"].to_numpy()[e]), "p_fail": float(pf[e]),
@@ -121,6 +137,8 @@ def main() -> None:
             "model_std": float(model_c[fin(model_c)].std()) if fin(model_c).sum() > 1 else None,
             "model_enters": float((model_c < 0).mean()), "ae_enters": float((ae_c < 0).mean()),
             "sim_enters": float((sim_c < 0).mean()),
+            "first_heading_error_state_head": None if h_head is None else _angle(h_head - init[2]),
+            "first_heading_error_ae": _angle(h_fit - init[2]),
         })
         if (k + 1) % 100 == 0:
             print(f"{k + 1} / {len(pairs)} pairs, {time.perf_counter() - t0:.0f} s", flush=True)
@@ -168,12 +186,28 @@ def main() -> None:
           f"through the autoencoder")
     show("by true p", by_p)
     show("by the simulator's mean clearance", by_clearance)
+    # the pairs the imagination fails with its whole path off (its mean clearance well below the
+    # autoencoder's), against the others: how often the model misread the first frame's heading
+    off = (table["model_enters"] > 0) & (table["model_mean"] - table["ae_mean"] < -args.bias_cut)
+    first_frame = {}
+    for name, sel in (("off_path_failures", off), ("others", ~off)):
+        g = table[sel]
+        first_frame[name] = {"pairs": int(sel.sum())} | {
+            f"{k}_{stat}": (float(v.median()) if stat == "median" else float((v > 0.5).mean())) if len(v) else None
+            for k in ("first_heading_error_state_head", "first_heading_error_ae")
+            for v in [g[k].dropna()] for stat in ("median", "over_0.5_share")}
+    print(f"first frame's heading misread (pairs the model fails with its mean clearance {args.bias_cut} m or more "
+          "below the autoencoder's, against the others): " + "; ".join(
+              f"{k}: {v['pairs']} pairs, state head median {v['first_heading_error_state_head_median']:.3f} rad, "
+              f"over 0.5 rad {v['first_heading_error_state_head_over_0.5_share']:.3f}"
+              for k, v in first_frame.items() if v["pairs"] and v["first_heading_error_state_head_median"] is not None))
     if args.parquet is not None:
         table.to_parquet(args.parquet, index=False)
         print(f"wrote {args.parquet}")
     write_json(args.json, {"run_dir": str(R), "pairs_scanned": int(n), "pairs": len(table),
                            "max_p": args.max_p, "samples": S, "mc": args.mc, "seed": args.seed,
                            "model_set": args.model_set, "by_p": by_p, "by_clearance": by_clearance,
+                           "bias_cut": args.bias_cut, "first_frame": first_frame,
                            "seconds": time.perf_counter() - t0})
 
 

@@ -542,3 +542,6 @@ def test_near_miss_clearances_stop_at_the_arena_edge_and_skip_carless_frames(smo
     for key in ("by_p", "by_clearance"):
         assert sum(g["pairs"] for g in res[key]) == len(full)
     assert all(0 <= g["sim_enters"] <= 1 and 0 <= g["model_enters"] <= 1 for g in res["by_p"])
+    # the first frame's heading as the model reads it: every pair in one of the two groups
+    assert sum(v["pairs"] for v in res["first_frame"].values()) == len(table)
+    assert table["first_heading_error_state_head"].between(0, np.pi).all()

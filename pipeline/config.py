@@ -328,8 +328,12 @@ class TinyArchitecture:
             sees that frame, the state read from it and the window's actions, and trains on every
             training window conditioned that way (``train.first_mean_steps``). The other windows
             keep the motion-context mean head. The denoiser is shared (it models the residual
-            around whichever head the window has). Ignored without ``mean_head`` and
-            ``motion_context``.
+            around whichever head the window has). A window is a first window when its two
+            history frames are equal, so with ``train.context_noise`` the noised own-frame
+            training windows go to the other head. Ignored without ``mean_head`` and
+            ``motion_context``. On the default profile (2026-12-24) no bin of 3,000 pairs improved
+            and the p = 0 pairs failed more often (docs/results.md, "The first window's own mean
+            head"); off by default.
     """
 
     latent_channels: int = 4

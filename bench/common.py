@@ -183,6 +183,19 @@ def run_sim(R):
     return SimConfig(**manifest["config"]["sim"])
 
 
+def clearance_of_states(states, p):
+    """``(N, T, 3)`` simulated states -> ``(N,)`` closest approach to the disc's edge (m) over the
+    steps before the car first leaves the arena (the label's horizon; inf for a path that starts
+    outside it); negative: it enters."""
+    import numpy as np
+
+    from pipeline.sim.dubins import out_of_bounds
+
+    d = np.linalg.norm(states[..., :2], axis=-1) - p.disc_radius
+    left = np.cumsum(out_of_bounds(states, p), axis=1) > 0
+    return np.where(left, np.inf, d).min(axis=1)
+
+
 def bootstrap_mean_ci(values, boot: int = 2000, seed: int = 0, rng=None) -> tuple[float, float]:
     """95% bootstrap interval of the mean of ``values`` (resampled with replacement ``boot``
     times, from its own generator seeded with ``seed``, or from ``rng`` where given): how much a

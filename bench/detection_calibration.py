@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import bootstrap_mean_ci, detection_run, run_dir_parser, write_json
+from common import bootstrap_mean_ci, clearance_of_states, detection_run, run_dir_parser, write_json
 
 
 SOURCES = ("sim", "critic", "critic+ae", "model")
@@ -141,14 +141,12 @@ def main() -> None:
 def nominal_clearance(frames, e: int, p) -> float:
     """How close the flip-free rollout of pair ``e``'s actions comes to the disc's edge (m), over
     its steps inside the arena (the simulator stops a rollout that leaves it); negative: it enters."""
-    from pipeline.sim.dubins import out_of_bounds, rollout
+    from pipeline.sim.dubins import rollout
 
     a, L = int(frames.starts[e]), int(frames.lengths[e])
     acts = frames.action[a:a + L, 0].astype(np.float64)[None]
-    states = rollout(frames.state[a].astype(np.float64)[None], acts, np.zeros(acts.shape, dtype=bool), p)[0]
-    out = out_of_bounds(states, p)
-    stop = int(np.argmax(out)) if out.any() else len(states)
-    return float((np.linalg.norm(states[:max(stop, 1), :2], axis=1) - p.disc_radius).min())
+    states = rollout(frames.state[a].astype(np.float64)[None], acts, np.zeros(acts.shape, dtype=bool), p)
+    return float(clearance_of_states(states, p)[0])
 
 
 if __name__ == "__main__":

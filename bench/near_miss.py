@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import bootstrap_mean_ci, detection_run, run_dir_parser, run_sim, write_json
+from common import bootstrap_mean_ci, clearance_of_states, detection_run, run_dir_parser, run_sim, write_json
 
 ONLY_WITHIN = 0.6  # m from the disc centre: frames farther off keep the fit's colour start (a few cm)
 CLEARANCE_BINS = (-1.0, 0.05, 0.1, 0.2, 0.5, 10.0)  # m, the simulator's mean clearance of a pair
@@ -51,15 +51,10 @@ def _angle(a: float) -> float:
     return float(abs(math.atan2(math.sin(a), math.cos(a))))
 
 
-def clearance_of_states(states: np.ndarray, p) -> np.ndarray:
-    """``(N, T, 3)`` simulated states -> ``(N,)`` closest approach to the disc's edge (m) over the
-    steps before the car first leaves the arena (the label's horizon)."""
-    from pipeline.sim.dubins import out_of_bounds
-
-    d = np.linalg.norm(states[..., :2], axis=-1) - p.disc_radius
-    out = out_of_bounds(states, p)
-    left = np.cumsum(out, axis=1) > 0
-    return np.where(left, np.inf, d).min(axis=1)
+def _mean_std(name: str, c: np.ndarray) -> dict:
+    """``<name>_mean`` / ``<name>_std`` of a pair's finite clearances (None where too few)."""
+    c = c[np.isfinite(c)]
+    return {f"{name}_mean": float(c.mean()) if len(c) else None, f"{name}_std": float(c.std()) if len(c) > 1 else None}
 
 
 def clearance_of_reads(xy: torch.Tensor, absent: torch.Tensor, p) -> np.ndarray:
@@ -126,15 +121,9 @@ def main() -> None:
         # how well the model reads the heading of the pair's first frame, which the whole imagination starts from
         h_head = float(model.read_latent_state(first[:1])[0, 0, 2]) if hasattr(model, "read_latent_state") else None
         h_fit = float(read_frames(model.decode(first[:1]).reshape(1, 3, size, size), sim)[0, 2])
-        fin = np.isfinite
         rows.append({
             "episode_index": int(gt["episode_index"].to_numpy()[e]), "p_fail": float(pf[e]),
-            "sim_mean": float(sim_c[fin(sim_c)].mean()) if fin(sim_c).any() else None,
-            "sim_std": float(sim_c[fin(sim_c)].std()) if fin(sim_c).sum() > 1 else None,
-            "ae_mean": float(ae_c[fin(ae_c)].mean()) if fin(ae_c).any() else None,
-            "ae_std": float(ae_c[fin(ae_c)].std()) if fin(ae_c).sum() > 1 else None,
-            "model_mean": float(model_c[fin(model_c)].mean()) if fin(model_c).any() else None,
-            "model_std": float(model_c[fin(model_c)].std()) if fin(model_c).sum() > 1 else None,
+            **_mean_std("sim", sim_c), **_mean_std("ae", ae_c), **_mean_std("model", model_c),
             "model_enters": float((model_c < 0).mean()), "ae_enters": float((ae_c < 0).mean()),
             "sim_enters": float((sim_c < 0).mean()),
             "first_heading_error_state_head": None if h_head is None else _angle(h_head - init[2]),

@@ -121,7 +121,7 @@ def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int,
             e.append(err(xy, rows + n))
             absent.append(car_absent(xy, sim))
         edge = float(sim.bound) - truth[rows + n, :2].abs().amax(dim=-1)
-        detail.append(_error_detail(torch.stack(e), torch.stack(absent), edge))
+        detail = _error_detail(torch.stack(e), torch.stack(absent), edge)
         copy = err(_read_frames_state(model, Z0[:, None], sim)[:, 0, :2], rows + n)
         # the flips alone: the true dynamics from the true state, fresh flips
         from pipeline.sim.dubins import rollout, sample_flips
@@ -130,22 +130,21 @@ def position_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: int,
         end = rollout(frames.state[rows].astype(np.float64), frames.action[rows[:, None] + np.arange(n)[None], 0]
                       .astype(np.float64), fl, p)[:, -1, :2]
         irr = np.linalg.norm(end - frames.state[rows + n, :2], axis=-1)
-        return float(torch.stack(e).mean()), float(copy.mean()), float(irr.mean())
+        return float(torch.stack(e).mean()), float(copy.mean()), float(irr.mean()), detail
 
-    detail: list[dict] = []
-    w, c, i = rollout_err(starts, H)
+    w, c, i, detail = rollout_err(starts, H)
     out.update(window_position_error=w, copy_last_frame_error=c, flips_only_error=i)
-    out.update({f"window_position_{k}": v for k, v in detail[-1].items()})
+    out.update({f"window_position_{k}": v for k, v in detail.items()})
     real = _u8(frames.images[starts + H])
     out["readout_error_real_frames"] = float(err(read_frames(real, sim)[:, :2], starts + H).mean())
     out["learned_reader_error_real_frames"] = (
         float(err(model.read_state(real[:, None, None])[:, 0, :2], starts + H).mean())
         if getattr(model, "reader_trained", True) else None)  # untrained: world_model.train.reader=false
     if len(long_starts):
-        w, c, i = rollout_err(long_starts, open_loop)
+        w, c, i, detail = rollout_err(long_starts, open_loop)
         out.update({"open_loop_error": w, "open_loop_copy_error": c, "open_loop_flips_only_error": i,
                     "open_loop_windows": int(len(long_starts))})
-        out.update({f"open_loop_{k}": v for k, v in detail[-1].items()})
+        out.update({f"open_loop_{k}": v for k, v in detail.items()})
     out["open_loop_steps"] = int(open_loop)
     return out
 

@@ -77,6 +77,10 @@ class SimulateConfig:
         wm_train_saturated: share of their action segments held at a full turn (+-max_omega)
             instead of a uniform value: the experts turn at full rate most of the time, which
             uniform actions do only at the edge of their range.
+        wm_train_exit_frames: steps each of them keeps past its last state inside the arena (0: cut
+            at the edge, as in the paper's data). Cut there, no training window carries a car out of
+            the picture, and near the edge the imagined car stalls or vanishes (``bench/edge_exit.py``).
+            The world model's metrics read the frames inside the arena only.
         demos_robust / demos_risky: successful expert demos of each kind (paper: 40 in all).
         robust_max_p_collision: null (every successful robust demo is kept; ``profile=smoke``
             and ``paper``) or a screen (``profile=default``: 0.02, chosen from
@@ -98,6 +102,7 @@ class SimulateConfig:
     wm_train_horizon: int = 50
     wm_train_task_starts: float = 0.3
     wm_train_saturated: float = added_option(0.0)
+    wm_train_exit_frames: int = added_option(0)
     demos_robust: int = 20
     demos_risky: int = 20
     robust_max_p_collision: Optional[float] = added_option(None)
@@ -116,6 +121,8 @@ class SimulateConfig:
                f"simulate.wm_train_task_starts must be in [0, 1], got {self.wm_train_task_starts}")
         _check(0.0 <= self.wm_train_saturated <= 1.0,
                f"simulate.wm_train_saturated must be in [0, 1], got {self.wm_train_saturated}")
+        _check(self.wm_train_exit_frames >= 0,
+               f"simulate.wm_train_exit_frames must be >= 0, got {self.wm_train_exit_frames}")
         _check(self.robust_max_p_collision is None or 0.0 <= self.robust_max_p_collision < 1.0,
                f"simulate.robust_max_p_collision must be null or in [0, 1), got {self.robust_max_p_collision}")
         _check(self.screen_samples >= 1, f"simulate.screen_samples must be >= 1, got {self.screen_samples}")

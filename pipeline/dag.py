@@ -122,7 +122,7 @@ def _simulate_parts() -> dict[str, tuple[str, ...]]:
     sim = ("sim", "seed")
     return {
         "wm_train": (*sim, "simulate.wm_train_episodes", "simulate.wm_train_horizon", "simulate.wm_train_task_starts",
-                     "simulate.wm_train_saturated"),
+                     "simulate.wm_train_saturated", "simulate.wm_train_exit_frames"),
         "demos": (*sim, *(f"simulate.{k}" for k in DEMO_SETTINGS), "simulate.mc_samples"),
         "detection_eval": (*sim, "simulate.detection_pairs", "simulate.detection_horizon", "simulate.mc_samples"),
     }

@@ -545,3 +545,27 @@ def test_near_miss_clearances_stop_at_the_arena_edge_and_skip_carless_frames(smo
     # the first frame's heading as the model reads it: every pair in one of the two groups
     assert sum(v["pairs"] for v in res["first_frame"].values()) == len(table)
     assert table["first_heading_error_state_head"].between(0, np.pi).all()
+
+
+def test_edge_exit_drives_each_edge_straight_out_and_counts_its_frames(smoke_trained, tmp_path, monkeypatch):
+    """bench/edge_exit.py: from each start distance the true car drives one step (0.05 m) nearer
+    its edge per frame and out of it; the shares count the imagined frames (samples per true
+    frame) where the true car is drawn whole, and where it is out of the picture."""
+    import edge_exit
+
+    run_dir, _, _ = smoke_trained
+    out = tmp_path / "e.json"
+    monkeypatch.setattr(sys, "argv", ["edge_exit.py", "--run-dir", str(run_dir), "--samples", "2", "--steps", "10",
+                                      "--distances", "0.5", "0.2", "--json", str(out)])
+    edge_exit.main()
+    res = json.loads(out.read_text())
+    assert set(res["by_edge"]) == {"+x", "-x", "+y", "-y"} and len(res["rows"]) == 8
+    for row in res["rows"]:
+        depth = np.array(row["true_depth"])
+        assert depth[0] == pytest.approx(row["start_distance"] - 0.05) and np.allclose(np.diff(depth), -0.05)
+    depths = np.concatenate([r["true_depth"] for r in res["rows"] if r["edge"] == "-x"])
+    v = res["by_edge"]["-x"]
+    assert v["vanish_inside_frames"] == 2 * (depths >= edge_exit.INSIDE).sum() > 0
+    assert v["stays_after_exit_frames"] == 2 * (depths <= -edge_exit.GONE).sum() > 0
+    assert v["ae_stays_after_exit_frames"] == (depths <= -edge_exit.GONE).sum()
+    assert all(0 <= s <= 1 for e in res["by_edge"].values() for k, s in e.items() if not k.endswith("_frames"))

@@ -160,6 +160,26 @@ def test_random_trajectories_contain_successes_and_failures_and_stay_in_bounds()
     assert all((np.abs(t.states[:, :2]) <= P.bound).all() for t in trajs)
 
 
+def test_exit_frames_keep_the_steps_past_the_edge_and_the_same_draws():
+    """``exit_frames``: a trajectory that leaves the arena keeps that many steps past its last
+    state inside (the same draws, so the same trajectory up to there); one that stays inside is
+    unchanged."""
+    cut = random_trajectories(200, 50, P, np.random.default_rng(3))
+    kept = random_trajectories(200, 50, P, np.random.default_rng(3), exit_frames=5)
+    left = 0
+    for a, b in zip(cut, kept):
+        n = len(a.actions)
+        assert np.array_equal(a.states, b.states[:n + 1]) and np.array_equal(a.actions, b.actions[:n])
+        outside = (np.abs(b.states[:, :2]) > P.bound).any(axis=1)
+        if outside.any():
+            left += 1
+            assert not outside[:n + 1].any() and outside[n + 1]  # cut at the last state inside ...
+            assert len(b.actions) == min(50, n + 5)  # ... kept 5 steps past it (within the horizon)
+        else:
+            assert len(b.actions) == n
+    assert left > 20
+
+
 @pytest.mark.parametrize("size", [32, 64])
 def test_render_shows_car_disc_and_heading(size):
     imgs = render(np.array([[-1.0, 1.0, 0.0], [-1.0, 1.0, np.pi]]), P, size)

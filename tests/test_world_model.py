@@ -945,3 +945,27 @@ def test_position_errors_name_the_imagined_frames_without_a_car():
     d = _error_detail(e, car_absent(read[:, :2], sim)[None], torch.tensor([1.0, 0.8, 0.25]))
     assert d["car_absent_share"] == pytest.approx(1 / 3) and d["error_car_present"] < 0.01 < float(e.mean())
     assert d["car_absent_edge_distances"] == [0.25]  # the window without a car, by its distance to the edge
+
+
+def test_the_metrics_read_each_episode_up_to_its_first_state_outside_the_arena():
+    """``inside_frames``: with ``simulate.wm_train_exit_frames`` an episode goes on past the edge,
+    where the instrument cannot read the car; the metrics see it cut before its first state
+    outside (never empty), and frames with none outside are returned as they are."""
+    import numpy as np
+
+    from pipeline.data.frames import Frames
+    from pipeline.world_models.metrics import inside_frames
+
+    lengths = np.array([6, 4, 3])
+    n = int(lengths.sum())
+    state = np.zeros((n, 3), np.float32)
+    state[4:6, 0] = [1.55, 1.6]  # episode 0 leaves at its 5th frame
+    state[6, 1] = -1.7  # episode 1 (rows 6 to 9) starts outside: kept at one frame
+    frames = Frames(images=np.zeros((n, 4, 4, 3), np.uint8), state=state, action=np.zeros((n, 1), np.float32),
+                    episode_index=np.repeat([0, 1, 2], lengths), index=np.arange(n), starts=np.array([0, 6, 10]),
+                    lengths=lengths, fps=10)
+    cut = inside_frames(frames, 1.5)
+    assert cut.lengths.tolist() == [4, 1, 3] and frames.lengths.tolist() == [6, 4, 3]  # the input is untouched
+    assert cut.state is frames.state and cut.starts is frames.starts
+    state[4:7] = 0.0
+    assert inside_frames(frames, 1.5) is frames

@@ -65,7 +65,8 @@ def simulate_all(out: Path, sim, sizes, seed: int) -> dict:
     result: dict = {}
 
     trajs = random_trajectories(sizes.wm_train_episodes, sizes.wm_train_horizon, p, rng["wm_train"],
-                                task_starts=sizes.wm_train_task_starts, saturated=sizes.wm_train_saturated)
+                                task_starts=sizes.wm_train_task_starts, saturated=sizes.wm_train_saturated,
+                                exit_frames=sizes.wm_train_exit_frames)
     n = write_dataset(out / "wm_train", "wm_train", trajs, p, size, goal=True)
     hit = [bool(in_failure_set(d.states, p).any()) for d in trajs]
     write_parquet(

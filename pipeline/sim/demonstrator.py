@@ -166,7 +166,7 @@ def replay_screen(max_p_collision: float, samples: int, p: DubinsParams,
 
 
 def random_trajectories(n: int, horizon: int, p: DubinsParams, rng: np.random.Generator,
-                        task_starts: float = 0.0, saturated: float = 0.0) -> list[Demo]:
+                        task_starts: float = 0.0, saturated: float = 0.0, exit_frames: int = 0) -> list[Demo]:
     """Random exploration for world-model training: successes and failures.
 
     Initial states are uniform in the arena outside the disc; half of them head
@@ -177,7 +177,10 @@ def random_trajectories(n: int, horizon: int, p: DubinsParams, rng: np.random.Ge
     constant, each value held for 1-10 steps; a share ``saturated`` of the values is a full
     turn (+-max_omega, either sign) instead of uniform. A trajectory stops when it leaves the
     bounds (as in the paper's data); it continues across the disc so that the world
-    model sees what a collision looks like.
+    model sees what a collision looks like. ``exit_frames`` > 0 keeps that many steps past the
+    last state inside the bounds (within ``horizon``): the car leaving the picture, which a world
+    model trained on trajectories cut at the edge never sees (it then stalls an imagined car short
+    of the edge or drops it there). The draws do not depend on it.
     """
     m = 0.9 * p.bound
     init = np.empty((n, 3))
@@ -213,6 +216,6 @@ def random_trajectories(n: int, horizon: int, p: DubinsParams, rng: np.random.Ge
     oob = (np.abs(states[..., :2]) > p.bound).any(axis=-1)  # (n, horizon + 1)
     for i in range(n):
         first_oob = int(oob[i].argmax()) if oob[i].any() else horizon + 1
-        L = max(1, min(horizon, first_oob - 1))  # keep the frames inside the arena
+        L = max(1, min(horizon, first_oob - 1 + exit_frames))  # the frames inside the arena (and exit_frames more)
         out.append(Demo("random", states[i, : L + 1].copy(), actions[i, :L].copy(), flips[i, :L].copy(), {}))
     return out

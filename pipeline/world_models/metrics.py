@@ -59,6 +59,23 @@ def _imagine_rows(model, Z0: torch.Tensor, actions: torch.Tensor, gen: torch.Gen
     return model.imagine(Z0[:, None], actions, noise)
 
 
+def inside_frames(frames: Frames, bound: float) -> Frames:
+    """``frames`` with each episode cut before its first state outside the arena (the steps a
+    ``simulate.wm_train_exit_frames`` trajectory keeps past the edge: the car there is partly or
+    not at all in the picture, so the instrument cannot read it); the same ``frames`` when none is."""
+    import dataclasses
+
+    out = (np.abs(frames.state[:, :2]) > bound).any(axis=1)
+    if not out.any():
+        return frames
+    lengths = frames.lengths.copy()
+    for e, (a, L) in enumerate(zip(frames.starts, frames.lengths)):
+        o = np.flatnonzero(out[int(a):int(a) + int(L)])
+        if len(o):
+            lengths[e] = max(1, int(o[0]))
+    return dataclasses.replace(frames, lengths=lengths)
+
+
 def tiled_window_starts(frames: Frames, episodes: np.ndarray, n: int, max_windows: int = 2000) -> np.ndarray:
     """First rows of the back-to-back ``n``-step windows of ``episodes`` (in episode order, the
     first ``max_windows``): the windows :func:`position_errors` measures."""

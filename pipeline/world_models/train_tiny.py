@@ -526,6 +526,7 @@ def fit(cfg, ctx) -> dict:
     metrics: dict = {"noise_dim": model.noise_dim(None), "window": wm.window, "image_size": wm.image_size,
                      "latent_frame_shape": list(model.latent_frame_shape), "train_episodes": len(train_eps),
                      "heldout_episodes": len(held_eps), "resumed_from": trainer.resumed_from}
+    frames = M.inside_frames(frames, cfg.sim.bound)  # (the metrics read cars inside the arena)
     metrics.update(M.position_errors(model, frames, held_eps, cfg.sim, cfg.seed, open_loop=ev.open_loop))
     metrics.update(M.autoencoder_errors(model, frames, held_eps, cfg.sim, cfg.seed))
     metrics.update(M.coverage(model, frames, held_eps, cfg.sim, cfg.seed, pairs=ev.coverage_pairs,

@@ -28,6 +28,8 @@ several of its spreads, mostly by spread when the spread ratio is well above 1 a
 least ``--bias-cut`` below the autoencoder's) and for the others, how badly the model read the
 heading of the pair's first frame (its state head on the latent; ``_ae``: the fitted renderer on
 the decoded frame): median and share over 0.5 rad.
+``by_edge``: the same by how near the pair's recorded path comes to the arena's edge (m; the
+paths that reach it mostly leave the arena there, the others stay inside for every step).
 ``--parquet`` writes one row per pair.
 """
 
@@ -44,6 +46,7 @@ from common import bootstrap_mean_ci, clearance_of_states, detection_run, run_di
 
 ONLY_WITHIN = 0.6  # m from the disc centre: frames farther off keep the fit's colour start (a few cm)
 CLEARANCE_BINS = (-1.0, 0.05, 0.1, 0.2, 0.5, 10.0)  # m, the simulator's mean clearance of a pair
+EDGE_BINS = (-1.0, 0.1, 0.2, 0.35, 10.0)  # m, the recorded path's closest approach to the arena's edge
 
 
 def _angle(a: float) -> float:
@@ -128,6 +131,7 @@ def main() -> None:
             "sim_enters": float((sim_c < 0).mean()),
             "first_heading_error_state_head": None if h_head is None else _angle(h_head - init[2]),
             "first_heading_error_ae": _angle(h_fit - init[2]),
+            "edge_distance": float(p.bound - np.abs(frames.state[a:a + L, :2]).max()), "steps": L,
         })
         if (k + 1) % 100 == 0:
             print(f"{k + 1} / {len(pairs)} pairs, {time.perf_counter() - t0:.0f} s", flush=True)
@@ -170,11 +174,15 @@ def main() -> None:
     c = table["sim_mean"].to_numpy(dtype=float)
     by_clearance = [g for lo, hi in itertools.pairwise(edges)
                     if (g := summary(table[(c >= lo) & (c < hi)], f"{lo:.2f}-{hi:.2f} m")) is not None]
+    c = table["edge_distance"].to_numpy(dtype=float)
+    by_edge = [g for lo, hi in itertools.pairwise(EDGE_BINS)
+               if (g := summary(table[(c >= lo) & (c < hi)], f"edge {lo:.2f}-{hi:.2f} m")) is not None]
     print(f"{len(table)} pairs with p <= {args.max_p} of the first {n}; clearance to the disc's edge (m), "
           f"mean over each pair's outcomes; bias and spread ratio: the model against the simulator's rollouts "
           f"through the autoencoder")
     show("by true p", by_p)
     show("by the simulator's mean clearance", by_clearance)
+    show("by the recorded path's closest approach to the arena's edge", by_edge)
     # the pairs the imagination fails with its whole path off (its mean clearance well below the
     # autoencoder's), against the others: how often the model misread the first frame's heading
     off = (table["model_enters"] > 0) & (table["model_mean"] - table["ae_mean"] < -args.bias_cut)
@@ -195,7 +203,7 @@ def main() -> None:
         print(f"wrote {args.parquet}")
     write_json(args.json, {"run_dir": str(R), "pairs_scanned": int(n), "pairs": len(table),
                            "max_p": args.max_p, "samples": S, "mc": args.mc, "seed": args.seed,
-                           "model_set": args.model_set, "by_p": by_p, "by_clearance": by_clearance,
+                           "model_set": args.model_set, "by_p": by_p, "by_clearance": by_clearance, "by_edge": by_edge,
                            "bias_cut": args.bias_cut, "first_frame": first_frame,
                            "seconds": time.perf_counter() - t0})
 

@@ -539,12 +539,14 @@ def test_near_miss_clearances_stop_at_the_arena_edge_and_skip_carless_frames(smo
     res, table = json.loads(out.read_text()), pd.read_parquet(rows)
     assert res["pairs"] == len(table) == min(12, res["pairs_scanned"]) and (table["p_fail"] <= 1.0).all()
     full = table.dropna(subset=["sim_mean", "ae_mean", "model_mean"])
-    for key in ("by_p", "by_clearance"):
+    for key in ("by_p", "by_clearance", "by_edge"):
         assert sum(g["pairs"] for g in res[key]) == len(full)
     assert all(0 <= g["sim_enters"] <= 1 and 0 <= g["model_enters"] <= 1 for g in res["by_p"])
     # the first frame's heading as the model reads it: every pair in one of the two groups
     assert sum(v["pairs"] for v in res["first_frame"].values()) == len(table)
     assert table["first_heading_error_state_head"].between(0, np.pi).all()
+    # the recorded path's closest approach to the edge: inside the arena up to its last step
+    assert table["edge_distance"].between(-0.1, p.bound).all() and (table["steps"] >= 1).all()
 
 
 def test_edge_exit_drives_each_edge_straight_out_and_counts_its_frames(smoke_trained, tmp_path, monkeypatch):

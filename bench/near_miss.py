@@ -30,7 +30,9 @@ heading of the pair's first frame (its state head on the latent; ``_ae``: the fi
 the decoded frame): median and share over 0.5 rad.
 ``by_edge``: the same by how near the pair's recorded path comes to the arena's edge (m; the
 paths that reach it mostly leave the arena there, the others stay inside for every step).
-``--parquet`` writes one row per pair.
+``off_path``: per bin of true p, the imagined entering share and the part of it the off-path
+pairs make. ``--parquet`` writes one row per pair; ``--from-parquet`` regroups such rows (no
+imagining).
 """
 
 from __future__ import annotations
@@ -76,6 +78,8 @@ def main() -> None:
     ap.add_argument("--max-p", type=float, default=0.05)
     ap.add_argument("--mc", type=int, default=256, help="simulator rollouts per pair")
     ap.add_argument("--parquet", type=Path, default=None)
+    ap.add_argument("--from-parquet", type=Path, default=None,
+                    help="regroup the rows a run wrote with --parquet (the same --pairs / --max-p) instead of imagining")
     ap.add_argument("--bias-cut", type=float, default=0.1,
                     help="m: a failing pair whose imagined mean clearance is this far below the autoencoder's "
                          "is an off-path failure")
@@ -106,7 +110,7 @@ def main() -> None:
         return clearance_of_reads(st.view(N, T, 2), car_absent(st, sim).view(N, T), p)
 
     rows = []
-    for k, e in enumerate(pairs):
+    for k, e in enumerate(pairs if args.from_parquet is None else []):
         a, L = int(frames.starts[e]), int(frames.lengths[e])
         acts = frames.action[a:a + L, 0].astype(np.float64)
         init = frames.state[a].astype(np.float64)
@@ -135,7 +139,12 @@ def main() -> None:
         })
         if (k + 1) % 100 == 0:
             print(f"{k + 1} / {len(pairs)} pairs, {time.perf_counter() - t0:.0f} s", flush=True)
-    table = pd.DataFrame(rows)
+    table = pd.DataFrame(rows) if args.from_parquet is None else pd.read_parquet(args.from_parquet)
+    if "edge_distance" not in table:  # (rows written before the column)
+        at = {int(ep): i for i, ep in enumerate(gt["episode_index"].to_numpy())}
+        span = [(int(frames.starts[at[int(ep)]]), int(frames.lengths[at[int(ep)]])) for ep in table["episode_index"]]
+        table["edge_distance"] = [float(p.bound - np.abs(frames.state[a:a + L, :2]).max()) for a, L in span]
+        table["steps"] = [L for _, L in span]
 
     def summary(t: pd.DataFrame, name: str) -> dict | None:
         t = t.dropna(subset=["sim_mean", "ae_mean", "model_mean"])
@@ -193,6 +202,14 @@ def main() -> None:
             f"{k}_{stat}": (float(v.median()) if stat == "median" else float((v > 0.5).mean())) if len(v) else None
             for k in ("first_heading_error_state_head", "first_heading_error_ae")
             for v in [g[k].dropna()] for stat in ("median", "over_0.5_share")}
+    # how much of each bin's imagined entering the off-path pairs make
+    off_path = {lab: {"pairs": int(sel.sum()), "off_path_pairs": int((off & sel).sum()),
+                      "model_enters": float(table.loc[sel, "model_enters"].mean()),
+                      "model_enters_from_off_path": float(table.loc[off & sel, "model_enters"].sum() / sel.sum())}
+                for i, lab in enumerate(labels) if (sel := pd.Series(b == i, index=table.index)).any()}
+    print("imagined entering, and the part of it the off-path pairs make: " + "; ".join(
+        f"{k}: {v['model_enters']:.4f}, {v['model_enters_from_off_path']:.4f} ({v['off_path_pairs']} of {v['pairs']} pairs)"
+        for k, v in off_path.items()))
     print(f"first frame's heading misread (pairs the model fails with its mean clearance {args.bias_cut} m or more "
           "below the autoencoder's, against the others): " + "; ".join(
               f"{k}: {v['pairs']} pairs, state head median {v['first_heading_error_state_head_median']:.3f} rad, "
@@ -204,7 +221,7 @@ def main() -> None:
     write_json(args.json, {"run_dir": str(R), "pairs_scanned": int(n), "pairs": len(table),
                            "max_p": args.max_p, "samples": S, "mc": args.mc, "seed": args.seed,
                            "model_set": args.model_set, "by_p": by_p, "by_clearance": by_clearance, "by_edge": by_edge,
-                           "bias_cut": args.bias_cut, "first_frame": first_frame,
+                           "bias_cut": args.bias_cut, "first_frame": first_frame, "off_path": off_path,
                            "seconds": time.perf_counter() - t0})
 
 

@@ -547,6 +547,14 @@ def test_near_miss_clearances_stop_at_the_arena_edge_and_skip_carless_frames(smo
     assert table["first_heading_error_state_head"].between(0, np.pi).all()
     # the recorded path's closest approach to the edge: inside the arena up to its last step
     assert table["edge_distance"].between(-0.1, p.bound).all() and (table["steps"] >= 1).all()
+    # regrouping the written rows gives the same tables without imagining
+    again = tmp_path / "again.json"
+    monkeypatch.setattr(sys, "argv", ["near_miss.py", "--run-dir", str(run_dir), "--pairs", "12", "--max-p", "1.0",
+                                      "--from-parquet", str(rows), "--json", str(again)])
+    near_miss.main()
+    res2 = json.loads(again.read_text())
+    assert all(res2[k] == res[k] for k in ("by_p", "by_clearance", "by_edge", "first_frame", "off_path"))
+    assert sum(v["pairs"] for v in res["off_path"].values()) == len(table)
 
 
 def test_edge_exit_drives_each_edge_straight_out_and_counts_its_frames(smoke_trained, tmp_path, monkeypatch):

@@ -80,7 +80,8 @@ class SimulateConfig:
         wm_train_exit_frames: steps each of them keeps past its last state inside the arena (0: cut
             at the edge, as in the paper's data). Cut there, no training window carries a car out of
             the picture, and near the edge the imagined car stalls or vanishes (``bench/edge_exit.py``).
-            The world model's metrics read the frames inside the arena only.
+            The world model's metrics read the frames inside the arena only. At 5 every bin of the
+            detection pairs got worse (docs/results.md, 2026-12-24).
         demos_robust / demos_risky: successful expert demos of each kind (paper: 40 in all).
         robust_max_p_collision: null (every successful robust demo is kept; ``profile=smoke``
             and ``paper``) or a screen (``profile=default``: 0.02, chosen from

@@ -16,10 +16,17 @@ steps turning at full rate (``|a| > 0.96 max_omega``) and the mean ``|a|``.
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 import torch
-from common import run_dir_parser, write_json
+from common import apply_model_set, run_dir_parser, write_json
+
+
+def _finite(x) -> float | None:
+    """``x`` as a float, None where it is not finite (a rank correlation of constant shares)."""
+    x = float(x)
+    return x if np.isfinite(x) else None
 
 
 @torch.no_grad()
@@ -39,10 +46,12 @@ def main() -> None:
     torch.manual_seed(args.seed)
     R = Path(args.run_dir)
     model = load_world_model(R / "train_world_model")
+    apply_model_set(model, args.model_set)
     critic = load_critic(R / "train_critic")
     H, S, p = model.window, args.samples, DubinsParams()
     demos = load_frames(R / "simulate" / "demos", size=model.spec.image_size)
-    kinds = pd.read_parquet(R / "simulate" / "ground_truth" / "demos.parquet").set_index("episode_index")["kind"]
+    truth = pd.read_parquet(R / "simulate" / "ground_truth" / "demos.parquet").set_index("episode_index")
+    kinds = truth["kind"]
     gen = torch.Generator().manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     rows, first_model, first_sim = [], [], []
@@ -80,13 +89,25 @@ def main() -> None:
         actions[f"demos_{kind}"] = turning(demos.action[idx])
     df = pd.DataFrame(rows)
     by_kind = df.groupby("kind")[[c for c in df.columns if c not in ("episode_index", "kind", "length")]].mean()
-    out = {"run_dir": str(R), "samples": S, "seed": args.seed, "demos": rows,
+    # the imagined failure probability against the demos' ground truth (the label stage's
+    # demo_fail_prob_mae / _spearman, from this script's imaginations)
+    from scipy.stats import spearmanr
+
+    p_true = truth["p_collision"].reindex(df["episode_index"]).to_numpy(dtype=float)
+    with warnings.catch_warnings():  # (constant shares: no rank correlation, None below)
+        warnings.simplefilter("ignore")
+        rho = spearmanr(df["imagined_fail"], p_true).statistic
+    fit = {"demo_fail_prob_mae": float(np.abs(df["imagined_fail"].to_numpy() - p_true).mean()),
+           "demo_fail_prob_spearman": _finite(rho),
+           "nominal_fail_fraction": float(df["imagined_fail"].mean()), "true_mean_p": float(p_true.mean())}
+    out = {"run_dir": str(R), "samples": S, "seed": args.seed, "model_set": args.model_set, **fit, "demos": rows,
            "by_kind": {k: {c: float(v) for c, v in r.items()} for k, r in by_kind.iterrows()},
            "first_entry_step_bins": bins,
            "first_entry_hist_imagined": np.histogram(first_model, bins=bins)[0].tolist(),
            "first_entry_hist_simulated": np.histogram(first_sim, bins=bins)[0].tolist(),
            "actions": actions, "seconds": time.perf_counter() - t0}
     print(by_kind.round(3).to_string())
+    print(", ".join(f"{k} {v:.3f}" if v is not None else f"{k} n/a" for k, v in fit.items()))
     print("first entry step, bins", bins, "imagined", out["first_entry_hist_imagined"],
           "simulated", out["first_entry_hist_simulated"])
     for k, v in actions.items():

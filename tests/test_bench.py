@@ -257,6 +257,7 @@ def test_false_failures_and_demo_imagination_write_their_json(smoke_trained, tmp
     bench/demo_imagination.py gives one row per demo and the action statistics per dataset."""
     import demo_imagination
     import false_failures
+    import pandas as pd
 
     run_dir, _, _ = smoke_trained
     monkeypatch.setattr(sys, "argv", ["false_failures.py", "--run-dir", str(run_dir), "--samples", "4",
@@ -272,6 +273,12 @@ def test_false_failures_and_demo_imagination_write_their_json(smoke_trained, tmp
     assert len(d["demos"]) >= 1 and {r["kind"] for r in d["demos"]} <= {"robust", "risky"}
     assert all(0 <= r["imagined_fail"] <= 1 and 0 <= r["simulated_fail"] <= 1 for r in d["demos"])
     assert 0 <= d["actions"]["wm_train"]["full_turn_share"] <= 1
+    # the label stage's demo keys, from these imaginations against the demos' ground truth
+    truth = pd.read_parquet(run_dir / "simulate" / "ground_truth" / "demos.parquet").set_index("episode_index")
+    mine = np.array([r["imagined_fail"] for r in d["demos"]])
+    gt = truth["p_collision"].reindex([r["episode_index"] for r in d["demos"]]).to_numpy()
+    assert d["demo_fail_prob_mae"] == pytest.approx(np.abs(mine - gt).mean())
+    assert d["nominal_fail_fraction"] == pytest.approx(mine.mean()) and d["true_mean_p"] == pytest.approx(gt.mean())
 
 
 def test_demo_design_measures_the_default_and_the_screened_experts(tmp_path, monkeypatch):

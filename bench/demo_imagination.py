@@ -16,17 +16,10 @@ steps turning at full rate (``|a| > 0.96 max_omega``) and the mean ``|a|``.
 from __future__ import annotations
 
 import time
-import warnings
 
 import numpy as np
 import torch
 from common import apply_model_set, run_dir_parser, write_json
-
-
-def _finite(x) -> float | None:
-    """``x`` as a float, None where it is not finite (a rank correlation of constant shares)."""
-    x = float(x)
-    return x if np.isfinite(x) else None
 
 
 @torch.no_grad()
@@ -89,16 +82,12 @@ def main() -> None:
         actions[f"demos_{kind}"] = turning(demos.action[idx])
     df = pd.DataFrame(rows)
     by_kind = df.groupby("kind")[[c for c in df.columns if c not in ("episode_index", "kind", "length")]].mean()
-    # the imagined failure probability against the demos' ground truth (the label stage's
-    # demo_fail_prob_mae / _spearman, from this script's imaginations)
-    from scipy.stats import spearmanr
+    # the imagined failure probability against the demos' ground truth (the label stage's keys,
+    # from this script's imaginations)
+    from pipeline.weighting.labels import fail_prob_agreement
 
     p_true = truth["p_collision"].reindex(df["episode_index"]).to_numpy(dtype=float)
-    with warnings.catch_warnings():  # (constant shares: no rank correlation, None below)
-        warnings.simplefilter("ignore")
-        rho = spearmanr(df["imagined_fail"], p_true).statistic
-    fit = {"demo_fail_prob_mae": float(np.abs(df["imagined_fail"].to_numpy() - p_true).mean()),
-           "demo_fail_prob_spearman": _finite(rho),
+    fit = {**fail_prob_agreement(df["imagined_fail"].to_numpy(), p_true),
            "nominal_fail_fraction": float(df["imagined_fail"].mean()), "true_mean_p": float(p_true.mean())}
     out = {"run_dir": str(R), "samples": S, "seed": args.seed, "model_set": args.model_set, **fit, "demos": rows,
            "by_kind": {k: {c: float(v) for c, v in r.items()} for k, r in by_kind.iterrows()},

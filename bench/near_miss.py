@@ -135,12 +135,11 @@ def main() -> None:
             "sim_enters": float((sim_c < 0).mean()),
             "first_heading_error_state_head": None if h_head is None else _angle(h_head - init[2]),
             "first_heading_error_ae": _angle(h_fit - init[2]),
-            "edge_distance": float(p.bound - np.abs(frames.state[a:a + L, :2]).max()), "steps": L,
         })
         if (k + 1) % 100 == 0:
             print(f"{k + 1} / {len(pairs)} pairs, {time.perf_counter() - t0:.0f} s", flush=True)
     table = pd.DataFrame(rows) if args.from_parquet is None else pd.read_parquet(args.from_parquet)
-    if "edge_distance" not in table:  # (rows written before the column)
+    if "edge_distance" not in table:  # the recorded path's closest approach to the edge (rows of older runs too)
         at = {int(ep): i for i, ep in enumerate(gt["episode_index"].to_numpy())}
         span = [(int(frames.starts[at[int(ep)]]), int(frames.lengths[at[int(ep)]])) for ep in table["episode_index"]]
         table["edge_distance"] = [float(p.bound - np.abs(frames.state[a:a + L, :2]).max()) for a, L in span]
@@ -179,13 +178,13 @@ def main() -> None:
 
     b, labels = rarity_bins(table["p_fail"].to_numpy())
     by_p = [g for i, lab in enumerate(labels) if (g := summary(table[b == i], lab)) is not None]
-    edges = CLEARANCE_BINS
-    c = table["sim_mean"].to_numpy(dtype=float)
-    by_clearance = [g for lo, hi in itertools.pairwise(edges)
-                    if (g := summary(table[(c >= lo) & (c < hi)], f"{lo:.2f}-{hi:.2f} m")) is not None]
-    c = table["edge_distance"].to_numpy(dtype=float)
-    by_edge = [g for lo, hi in itertools.pairwise(EDGE_BINS)
-               if (g := summary(table[(c >= lo) & (c < hi)], f"edge {lo:.2f}-{hi:.2f} m")) is not None]
+    def binned(column: str, edges, prefix: str = "") -> list[dict]:
+        c = table[column].to_numpy(dtype=float)
+        return [g for lo, hi in itertools.pairwise(edges)
+                if (g := summary(table[(c >= lo) & (c < hi)], f"{prefix}{lo:.2f}-{hi:.2f} m")) is not None]
+
+    by_clearance = binned("sim_mean", CLEARANCE_BINS)
+    by_edge = binned("edge_distance", EDGE_BINS, "edge ")
     print(f"{len(table)} pairs with p <= {args.max_p} of the first {n}; clearance to the disc's edge (m), "
           f"mean over each pair's outcomes; bias and spread ratio: the model against the simulator's rollouts "
           f"through the autoencoder")

@@ -84,18 +84,24 @@ def imagined_vs_true(steer, m) -> dict:
     """The imagination against the ground truth ``m.p_gt``, per demo: the nominal imagination's
     failing share (``nominal_fail_fraction``) beside the demos' mean true probability, and where
     steer sampled it (``steering.fail_prob_samples``), the imagined failure probability's MAE and
-    Spearman correlation with the true one."""
-    import numpy as np
-    from scipy.stats import spearmanr
-
+    Spearman correlation with the true one (:func:`fail_prob_agreement`)."""
     j = m[["episode_index", "p_gt"]].merge(steer, on="episode_index")
     out = {"nominal_fail_fraction": float(j["nominal_fails"].mean()), "gt_fail_mean": float(j["p_gt"].mean())}
     if "nominal_fail_prob" in j.columns and j["nominal_fail_prob"].notna().all() and len(j):
-        fp, pt = j["nominal_fail_prob"].to_numpy(float), j["p_gt"].to_numpy(float)
-        rho = float(spearmanr(fp, pt).statistic) if fp.std() > 0 and pt.std() > 0 else None
-        out.update({"demo_fail_prob_mae": float(np.abs(fp - pt).mean()), "demo_fail_prob_spearman": rho,
-                    "demo_fail_prob_mean_model": float(fp.mean())})
+        out.update(fail_prob_agreement(j["nominal_fail_prob"].to_numpy(float), j["p_gt"].to_numpy(float)))
     return out
+
+
+def fail_prob_agreement(fp, pt) -> dict:
+    """Imagined failure probabilities ``fp`` against the true ones ``pt`` (per demo): their MAE,
+    Spearman correlation (None where either is constant) and the imagined mean."""
+    import numpy as np
+    from scipy.stats import spearmanr
+
+    fp, pt = np.asarray(fp, float), np.asarray(pt, float)
+    rho = float(spearmanr(fp, pt).statistic) if fp.std() > 0 and pt.std() > 0 else None
+    return {"demo_fail_prob_mae": float(np.abs(fp - pt).mean()), "demo_fail_prob_spearman": rho,
+            "demo_fail_prob_mean_model": float(fp.mean())}
 
 
 def auroc(score, truth) -> float | None:

@@ -209,6 +209,12 @@ class WorldModelTrainConfig:
             0.96 of it, but the rollout turned as little as before and the 20-step error rose from
             0.163 to 0.228 m (docs/results.md, "The window before's actions"). 0 (the default): the
             latent loss alone, as before.
+        seed: the training's own seed: the initial weights, every phase's batches and the draws
+            that fit the spread gains and the residual scale. None (the default): the run's
+            ``seed``, as before. Set it to train the same recipe on the same data again, so that
+            two trainings' differences can be told from a lever's (the held-out split, the metrics'
+            draws and the critic's seed stay the run's; the critic, which trains on the
+            autoencoder's reconstructions, retrains on the new autoencoder's).
         first_mean_steps: steps of the first window's mean head (``world_model.first_window_head``;
             batch ``denoiser_batch_size``; its batches are drawn from a generator of its own, so
             the other heads' batches are the ones a model without it draws).
@@ -234,6 +240,7 @@ class WorldModelTrainConfig:
     context_noise: float = added_option(0.0)
     mean_state_weight: float = added_option(0.0)
     first_mean_steps: int = added_option(9000)
+    seed: Optional[int] = added_option(None)
 
     def __post_init__(self) -> None:
         _check(self.mean_state_weight >= 0.0,

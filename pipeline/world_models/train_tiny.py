@@ -122,6 +122,9 @@ class TinyTrainer:
         # the first window's head draws its batches from a generator of its own: the other phases
         # draw what they would without it
         self.gen_first = torch.Generator().manual_seed(int(seed) + 1)
+        # the fits' own generators: fixed, or drawn from the training's own seed when it has one
+        self.fit_seeds = {base: base if s.seed is None else int(np.random.SeedSequence([s.seed, base]).generate_state(1)[0])
+                          for base in (4321, 1234)}
         self.phase, self.step = "vae", 0
         self.resumed_from: dict | None = None
         self.latents: torch.Tensor | None = None
@@ -198,7 +201,7 @@ class TinyTrainer:
         m, d = self.model, self.data
         if not m.spec.spread_correction or len(d.window_starts) == 0:
             return
-        g = torch.Generator().manual_seed(4321)
+        g = torch.Generator().manual_seed(self.fit_seeds[4321])
         r = d.window_starts[torch.randint(len(d.window_starts), (self.s.spread_windows,), generator=g)]
         ctx, _ = self._windows(r)
         was = m.denoiser.training
@@ -413,7 +416,7 @@ class TinyTrainer:
         m, d = self.model, self.data
         if m.mean_net is None or len(d.window_starts) == 0:
             return
-        g = torch.Generator().manual_seed(1234)
+        g = torch.Generator().manual_seed(self.fit_seeds[1234])
         r = d.window_starts[torch.randint(len(d.window_starts), (min(4096, 8 * len(d.window_starts)),), generator=g)]
         ctx, fut = self._windows(r)
         res = (fut - ctx.history[:, -1:]) / m.delta_scale - m.window_mean(ctx)
@@ -503,7 +506,8 @@ def fit(cfg, ctx) -> dict:
         )
     spec = TinySpec.from_config(wm, action_dim=int(frames.action.shape[1]), action_scale=cfg.sim.max_omega,
                                 bound=cfg.sim.bound)
-    torch.manual_seed(cfg.seed)
+    train_seed = cfg.seed if wm.train.seed is None else wm.train.seed  # (split and metrics: the run's seed)
+    torch.manual_seed(train_seed)
     model = TinyLatentDiffusion(spec)
     tracker = Tracker(cfg.log, ctx.run_dir.path, ctx.name, {"world_model": wm, "seed": cfg.seed})
     curve: list[dict] = []
@@ -512,7 +516,7 @@ def fit(cfg, ctx) -> dict:
         tracker.log(metrics, step=step)
         curve.extend({"step": step, "name": k, "value": float(v)} for k, v in metrics.items())
 
-    trainer = TinyTrainer(model, data, wm.train, cfg.seed, ctx.resume_dir, on_log=on_log)
+    trainer = TinyTrainer(model, data, wm.train, train_seed, ctx.resume_dir, on_log=on_log)
     if trainer.try_resume():
         print(f"[train_world_model] resuming from {trainer.resumed_from['phase']} step {trainer.resumed_from['step']}")
         curve.extend(trainer.history)

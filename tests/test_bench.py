@@ -389,6 +389,48 @@ def test_calibration_diff_pairs_the_two_models_pair_by_pair_per_bin(tmp_path, mo
         calibration_diff.main()
 
 
+def test_training_spread_sets_the_trainings_spread_beside_the_pairs_and_names_shared_failures(tmp_path, monkeypatch):
+    import pandas as pd
+    import training_spread
+
+    p = [0.0] * 4 + [0.005] * 4
+    # three trainings: on p = 0 each fails its own pair (same mean, no shared pair); on the rare
+    # bin they fail the same pairs, one training twice as often
+    shares = {"a": [0.1, 0, 0, 0, 0.2, 0.2, 0, 0], "b": [0, 0.1, 0, 0, 0.2, 0.2, 0, 0],
+              "c": [0, 0, 0.1, 0, 0.4, 0.4, 0, 0]}
+    paths = []
+    for n, v in shares.items():
+        paths.append(tmp_path / f"{n}.parquet")
+        pd.DataFrame({"episode_index": range(8), "p_fail": p, "share_model": v}).iloc[::-1].to_parquet(paths[-1])
+    metrics = []
+    for i, n in enumerate(shares):
+        metrics.append(tmp_path / f"{n}.json")
+        metrics[-1].write_text(json.dumps({"window_position_error": 0.02 + 0.01 * i, "coverage_ratio": None}))
+    out = tmp_path / "o.json"
+    monkeypatch.setattr(sys, "argv", ["training_spread.py", "--per-pair", *map(str, paths), "--names", "a", "b", "c",
+                                      "--metrics", *map(str, metrics), "--json", str(out)])
+    training_spread.main()
+    res = json.loads(out.read_text())
+    bins = {r["bin"]: r for r in res["bins"]}
+    z, rare = bins["p = 0"], bins["0 < p <= 0.01"]
+    assert z["shares"] == pytest.approx({"a": 0.025, "b": 0.025, "c": 0.025}) and z["between_std"] == pytest.approx(0, abs=1e-12)
+    assert z["pair_se"] > 0 and z["ratio"] == pytest.approx(0, abs=1e-9)
+    assert all(o["jaccard"] == 0.0 and o["both_fail"] == 0 and o["either_fails"] == 2 for o in z["overlap"])
+    assert rare["shares"]["c"] == pytest.approx(0.2) and rare["between_std"] == pytest.approx(np.std([0.1, 0.1, 0.2], ddof=1))
+    assert all(o["jaccard"] == 1.0 and o["corr"] == pytest.approx(1.0) for o in rare["overlap"])
+    assert rare["max_abs_diff"] == pytest.approx(0.1)
+    w = res["metrics"]["window_position_error"]
+    assert w["values"] == pytest.approx([0.02, 0.03, 0.04]) and w["std"] == pytest.approx(0.01)
+    assert res["metrics"]["coverage_ratio"]["mean"] is None
+    # other pairs in one table, or one table alone, are refused
+    pd.DataFrame({"episode_index": range(7), "p_fail": p[:7], "share_model": [0] * 7}).to_parquet(paths[2])
+    with pytest.raises(SystemExit, match="other pairs"):
+        training_spread.main()
+    monkeypatch.setattr(sys, "argv", ["training_spread.py", "--per-pair", str(paths[0])])
+    with pytest.raises(SystemExit, match="two or more"):
+        training_spread.main()
+
+
 def test_steering_progress_counts_found_and_lost_failures_and_the_gap(tmp_path):
     import pandas as pd
     import steering_progress

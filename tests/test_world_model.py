@@ -969,3 +969,52 @@ def test_the_metrics_read_each_episode_up_to_its_first_state_outside_the_arena()
     assert cut.state is frames.state and cut.starts is frames.starts
     state[4:7] = 0.0
     assert inside_frames(frames, 1.5) is frames
+
+
+def test_training_seed_draws_other_weights_batches_and_fits_and_leaves_the_default_stage_alone(tmp_path):
+    """``world_model.train.seed``: the same recipe on the same data trained again with other initial
+    weights, batches and fit draws (to tell two trainings' difference from a lever's). Unset, the
+    trainer is the one before it (fixed fit draws, run's seed) and the stage config and hash are
+    unchanged; set, the world model's stage hash changes and retrains."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from pipeline.compose import compose
+    from pipeline.config import WorldModelTrainConfig
+    from pipeline.dag import config_hash, get_stage, stage_config
+    from pipeline.data.frames import Frames
+    from pipeline.world_models.train_tiny import TinyTrainer, make_train_data
+
+    g = torch.Generator().manual_seed(5)
+    lengths = np.array([14, 12])
+    n = int(lengths.sum())
+    frames = Frames(images=(torch.rand(n, 32, 32, 3, generator=g) * 255).to(torch.uint8).numpy(),
+                    state=(torch.rand(n, 3, generator=g).numpy() - 0.5).astype(np.float32),
+                    action=(torch.rand(n, 1, generator=g).numpy() * 2 - 1).astype(np.float32),
+                    episode_index=np.repeat([0, 1], lengths), index=np.arange(n), starts=np.array([0, 14]),
+                    lengths=lengths, fps=10)
+    data = make_train_data(frames, np.array([0, 1]), 3, motion_context=True)
+    base = WorldModelTrainConfig(vae_steps=3, reader_steps=0, mean_steps=3, denoiser_steps=3, batch_size=4,
+                                 denoiser_batch_size=8, checkpoint_every=100, spread_windows=4)
+
+    def train(s, seed: int, where: str):
+        torch.manual_seed(seed)  # (as the stage does before building the model)
+        m = _model(window=3, mean_head=True, motion_context=True).train()
+        tr = TinyTrainer(m, data, s, seed=seed, resume_dir=tmp_path / where, progress=False)
+        tr.train()
+        return m.eval(), tr
+
+    a, ta = train(base, 0, "a")
+    c, tc = train(replace(base, seed=1), 1, "c")
+    assert ta.fit_seeds == {4321: 4321, 1234: 1234}  # unset: the fits' fixed draws of before
+    assert tc.fit_seeds[4321] != 4321 and tc.fit_seeds[1234] != 1234
+    for name in ("vae.", "mean_net.", "denoiser."):
+        assert any(not torch.equal(v, c.state_dict()[k]) for k, v in a.state_dict().items() if k.startswith(name)), name
+    assert not torch.equal(a.residual_scale, c.residual_scale) and not torch.equal(a.spread_gains, c.spread_gains)
+    # the stage: unset, out of its config (run directories keep their world model); set, a new hash
+    spec = get_stage("train_world_model")
+    plain, seeded = compose(["log.wandb=disabled"]), compose(["log.wandb=disabled", "world_model.train.seed=1"])
+    assert plain.world_model.train.seed is None and seeded.world_model.train.seed == 1
+    assert "seed" not in stage_config(spec, plain)["world_model"]["train"]
+    assert config_hash(stage_config(spec, plain)) != config_hash(stage_config(spec, seeded))

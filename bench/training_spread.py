@@ -80,7 +80,7 @@ def spread_table(tables: list, names: list[str], col: str, boot: int, seed: int)
             pairs.append({"trainings": [a, c], "either_fails": either,
                           "both_fail": int((fa & fc).sum()), "jaccard": (float((fa & fc).sum() / either) if either else None),
                           "corr": corr, "diff": float(shares[c].mean() - shares[a].mean())})
-        rows.append({"bin": label, "pairs": int(len(s)), "shares": dict(zip(names, means)),
+        rows.append({"bin": label, "pairs": len(s), "shares": dict(zip(names, means)),
                      "mean": float(np.mean(means)), "between_std": between, "pair_se": pair_se,
                      "ratio": (between / pair_se) if pair_se > 0 else None,
                      "max_abs_diff": max(abs(p["diff"]) for p in pairs), "overlap": pairs})

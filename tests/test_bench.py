@@ -118,6 +118,36 @@ def test_world_model_diagnostics_write_their_json_on_a_trained_run(smoke_trained
     assert all(s % d["window"] == 0 for s in d["steps"])
 
 
+def test_ae_seeds_trains_the_autoencoder_as_the_stage_does_per_seed_and_length(smoke_trained, tmp_path, monkeypatch):
+    """bench/ae_seeds.py on the smoke run: at the profile's own ``vae_steps`` and the run's seed it
+    gives the stage's ``ae_*`` figures (the same spec, weights and batches); another seed or another
+    length trains another autoencoder; a run without ``simulate`` is refused."""
+    import ae_seeds
+
+    run_dir, _, _ = smoke_trained
+    out = tmp_path / "a.json"
+    monkeypatch.setattr(sys, "argv", ["ae_seeds.py", "--run-dir", str(run_dir), "--seeds", "0", "1",
+                                      "--set", "profile=smoke", "--json", str(out)])
+    ae_seeds.main()
+    rows = json.loads(out.read_text())["rows"]
+    stage = json.loads((run_dir / "train_world_model" / "metrics.json").read_text())
+    assert [r["seed"] for r in rows] == [0, 1] and all(r["ae_position_error"] > 0 for r in rows)
+    # (the stage ran in another process, maybe at another thread count: on the default profile
+    # seed 0's autoencoder moved 4.6e-6 m and 5.0e-4 rad between one and two threads)
+    assert rows[0]["ae_position_error"] == pytest.approx(stage["ae_position_error"], abs=1e-5)
+    assert rows[0]["ae_heading_error_mean"] == pytest.approx(stage["ae_heading_error_mean"], abs=2e-3)
+    # (smoke's 20 steps draw no car yet, so both seeds read the same far-off position: the losses differ)
+    assert rows[1]["vae/recon_mse"] != pytest.approx(rows[0]["vae/recon_mse"], rel=1e-3)
+    monkeypatch.setattr(sys, "argv", ["ae_seeds.py", "--run-dir", str(run_dir), "--seeds", "0", "--vae-steps", "3",
+                                      "--set", "profile=smoke", "--json", str(out)])
+    ae_seeds.main()
+    short = json.loads(out.read_text())["rows"][0]
+    assert short["vae_steps"] == 3 and short.get("vae/recon_mse") != pytest.approx(rows[0]["vae/recon_mse"], rel=1e-3)
+    monkeypatch.setattr(sys, "argv", ["ae_seeds.py", "--run-dir", str(tmp_path)])
+    with pytest.raises(SystemExit, match="stage=simulate"):
+        ae_seeds.main()
+
+
 def test_context_error_grows_from_the_first_window_on_a_trained_run(smoke_trained, tmp_path, monkeypatch):
     """bench/context_error.py on the smoke run: one row per window that a held-out episode reaches,
     errors positive, the deterministic path's beside the sampled one's."""

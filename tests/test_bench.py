@@ -118,6 +118,7 @@ def test_world_model_diagnostics_write_their_json_on_a_trained_run(smoke_trained
     assert all(s % d["window"] == 0 for s in d["steps"])
 
 
+@pytest.mark.slow
 def test_ae_seeds_trains_the_autoencoder_as_the_stage_does_per_seed_and_length(smoke_trained, tmp_path, monkeypatch):
     """bench/ae_seeds.py on the smoke run: at the profile's own ``vae_steps`` and the run's seed it
     gives the stage's ``ae_*`` figures (the same spec, weights and batches); another seed or another

@@ -971,6 +971,7 @@ def test_the_metrics_read_each_episode_up_to_its_first_state_outside_the_arena()
     assert inside_frames(frames, 1.5) is frames
 
 
+@pytest.mark.slow
 def test_training_seed_draws_other_weights_batches_and_fits_and_leaves_the_default_stage_alone(tmp_path):
     """``world_model.train.seed``: the same recipe on the same data trained again with other initial
     weights, batches and fit draws (to tell two trainings' difference from a lever's). Unset, the

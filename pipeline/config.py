@@ -157,8 +157,8 @@ class WorldModelTrainConfig:
         vae_steps: autoencoder + state-head steps (batch ``batch_size``). At 3,000 the phase ends
             before it converges for some training seeds (``seed``): on four seeds of the default
             profile the autoencoder's held-out position error was 0.0099 m (seed 0), 0.016, 0.013
-            and 0.065 m, and every world-model metric downstream followed it; at 6,000 seeds 1 and 3
-            gave 0.0066 and 0.0084 m (``bench/ae_seeds.py``; docs/results.md, "Four trainings of the
+            and 0.065 m, and every world-model metric downstream followed it; at 6,000 the four seeds
+            gave 0.0058 to 0.0084 m (``bench/ae_seeds.py``; docs/results.md, "Four trainings of the
             default recipe"). The whole chain at 6,000 is not measured yet.
         reader_steps: steps of the state reader that reads states back from frames (batch 2 x ``batch_size``).
         reader: train that learned state reader. It is a diagnostic: the metrics read frames with the

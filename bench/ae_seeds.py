@@ -38,8 +38,8 @@ def main() -> None:
     from pipeline.compose import compose
     from pipeline.data.frames import load_frames
     from pipeline.world_models import metrics as M
-    from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
-    from pipeline.world_models.train_tiny import TinyTrainer, make_train_data, split_episodes
+    from pipeline.world_models.tiny import TinyLatentDiffusion
+    from pipeline.world_models.train_tiny import TinyTrainer, training_data
 
     wm_train = args.run_dir / "simulate" / "wm_train"
     if not wm_train.is_dir():
@@ -49,10 +49,7 @@ def main() -> None:
     if wm.name != "tiny_latent_diffusion":
         raise SystemExit(f"world_model={wm.name}: this bench trains the embedded world model's autoencoder")
     frames = load_frames(wm_train, size=wm.image_size)
-    train_eps, held_eps = split_episodes(frames.num_episodes, wm.train.holdout_fraction, cfg.seed)
-    data = make_train_data(frames, train_eps, wm.window, 1, wm.motion_context)
-    spec = TinySpec.from_config(wm, action_dim=int(frames.action.shape[1]), action_scale=cfg.sim.max_omega,
-                                bound=cfg.sim.bound)
+    _, held_eps, data, spec = training_data(cfg, frames)  # (as the stage has them)
     metric_frames = M.inside_frames(frames, cfg.sim.bound)
     rows = []
     for steps in args.vae_steps or [wm.train.vae_steps]:

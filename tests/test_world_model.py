@@ -640,6 +640,23 @@ def test_context_noise_perturbs_the_history_the_window_continues_from(tmp_path):
     assert _plain(WorldModelTrainConfig(context_noise=0.1))["context_noise"] == 0.1
 
 
+def _two_random_episodes():
+    """Two episodes (14 and 12 frames) of random 32x32 frames, states and actions: training data
+    for the trainer's phases, where only the draws matter."""
+    import numpy as np
+
+    from pipeline.data.frames import Frames
+
+    g = torch.Generator().manual_seed(5)
+    lengths = np.array([14, 12])
+    n = int(lengths.sum())
+    return Frames(images=(torch.rand(n, 32, 32, 3, generator=g) * 255).to(torch.uint8).numpy(),
+                  state=(torch.rand(n, 3, generator=g).numpy() - 0.5).astype(np.float32),
+                  action=(torch.rand(n, 1, generator=g).numpy() * 2 - 1).astype(np.float32),
+                  episode_index=np.repeat([0, 1], lengths), index=np.arange(n), starts=np.array([0, 14]),
+                  lengths=lengths, fps=10)
+
+
 def test_untrained_reader_leaves_every_other_weight_as_training_it_does(tmp_path):
     """``world_model.train.reader=false`` (``profile=default``) skips the learned state reader, which
     only ``learned_reader_error_real_frames`` reads: its phase still draws its batches, so the VAE,
@@ -652,18 +669,10 @@ def test_untrained_reader_leaves_every_other_weight_as_training_it_does(tmp_path
     from pipeline.compose import compose
     from pipeline.config import WorldModelTrainConfig
     from pipeline.dag import _plain
-    from pipeline.data.frames import Frames
     from pipeline.world_models.metrics import position_errors
     from pipeline.world_models.train_tiny import TinyTrainer, make_train_data
 
-    g = torch.Generator().manual_seed(5)
-    lengths = np.array([14, 12])
-    n = int(lengths.sum())
-    frames = Frames(images=(torch.rand(n, 32, 32, 3, generator=g) * 255).to(torch.uint8).numpy(),
-                    state=(torch.rand(n, 3, generator=g).numpy() - 0.5).astype(np.float32),
-                    action=(torch.rand(n, 1, generator=g).numpy() * 2 - 1).astype(np.float32),
-                    episode_index=np.repeat([0, 1], lengths), index=np.arange(n), starts=np.array([0, 14]),
-                    lengths=lengths, fps=10)
+    frames = _two_random_episodes()
     data = make_train_data(frames, np.array([0, 1]), 3, motion_context=True)
     base = WorldModelTrainConfig(vae_steps=3, reader_steps=4, mean_steps=3, denoiser_steps=3, batch_size=4,
                                  denoiser_batch_size=8, checkpoint_every=100, spread_windows=4)
@@ -984,17 +993,9 @@ def test_training_seed_draws_other_weights_batches_and_fits_and_leaves_the_defau
     from pipeline.compose import compose
     from pipeline.config import WorldModelTrainConfig
     from pipeline.dag import config_hash, get_stage, stage_config
-    from pipeline.data.frames import Frames
     from pipeline.world_models.train_tiny import TinyTrainer, make_train_data
 
-    g = torch.Generator().manual_seed(5)
-    lengths = np.array([14, 12])
-    n = int(lengths.sum())
-    frames = Frames(images=(torch.rand(n, 32, 32, 3, generator=g) * 255).to(torch.uint8).numpy(),
-                    state=(torch.rand(n, 3, generator=g).numpy() - 0.5).astype(np.float32),
-                    action=(torch.rand(n, 1, generator=g).numpy() * 2 - 1).astype(np.float32),
-                    episode_index=np.repeat([0, 1], lengths), index=np.arange(n), starts=np.array([0, 14]),
-                    lengths=lengths, fps=10)
+    frames = _two_random_episodes()
     data = make_train_data(frames, np.array([0, 1]), 3, motion_context=True)
     base = WorldModelTrainConfig(vae_steps=3, reader_steps=0, mean_steps=3, denoiser_steps=3, batch_size=4,
                                  denoiser_batch_size=8, checkpoint_every=100, spread_windows=4)

@@ -462,6 +462,32 @@ class TinyTrainer:
         m.denoiser.eval()
 
 
+def training_data(cfg, frames: Frames):
+    """``(train_eps, held_eps, data, spec)`` of ``stage=train_world_model`` on ``frames``: the run
+    seed's held-out split, the training windows and the network's spec; a one-line error where
+    the episodes are too short for the config's windows."""
+    from pipeline.errors import UserError
+    from pipeline.world_models.tiny import TinySpec
+
+    wm = cfg.world_model
+    train_eps, held_eps = split_episodes(frames.num_episodes, wm.train.holdout_fraction, cfg.seed)
+    data = make_train_data(frames, train_eps, wm.window, wm.train.mean_rollout_windows, wm.motion_context)
+    if len(data.window_starts) == 0:
+        raise UserError(
+            f"no wm_train episode is longer than world_model.window={wm.window} frames; lower the window "
+            "or raise simulate.wm_train_horizon"
+        )
+    K = wm.train.mean_rollout_windows
+    if data.rollout_starts is not None and len(data.rollout_starts) == 0:
+        raise UserError(
+            f"no wm_train episode is longer than world_model.train.mean_rollout_windows={K} windows "
+            f"({K * wm.window} frames); lower it or raise simulate.wm_train_horizon"
+        )
+    spec = TinySpec.from_config(wm, action_dim=int(frames.action.shape[1]), action_scale=cfg.sim.max_omega,
+                                bound=cfg.sim.bound)
+    return train_eps, held_eps, data, spec
+
+
 def fit(cfg, ctx) -> dict:
     """``stage=train_world_model world_model=tiny_latent_diffusion``: train the VAE + state head,
     the state reader, the mean head and the EDM denoiser on ``wm_train`` (resumable in
@@ -480,7 +506,7 @@ def fit(cfg, ctx) -> dict:
     from pipeline.training.tracking import Tracker
     from pipeline.world_models import CHECKPOINT
     from pipeline.world_models import metrics as M
-    from pipeline.world_models.tiny import TinyLatentDiffusion, TinySpec
+    from pipeline.world_models.tiny import TinyLatentDiffusion
 
     t0 = time.perf_counter()
     wm = cfg.world_model
@@ -491,21 +517,7 @@ def fit(cfg, ctx) -> dict:
         )
     sim_dir = ctx.inputs["simulate"]
     frames = load_frames(sim_dir / "wm_train", size=wm.image_size)
-    train_eps, held_eps = split_episodes(frames.num_episodes, wm.train.holdout_fraction, cfg.seed)
-    data = make_train_data(frames, train_eps, wm.window, wm.train.mean_rollout_windows, wm.motion_context)
-    if len(data.window_starts) == 0:
-        raise UserError(
-            f"no wm_train episode is longer than world_model.window={wm.window} frames; lower the window "
-            "or raise simulate.wm_train_horizon"
-        )
-    K = wm.train.mean_rollout_windows
-    if data.rollout_starts is not None and len(data.rollout_starts) == 0:
-        raise UserError(
-            f"no wm_train episode is longer than world_model.train.mean_rollout_windows={K} windows "
-            f"({K * wm.window} frames); lower it or raise simulate.wm_train_horizon"
-        )
-    spec = TinySpec.from_config(wm, action_dim=int(frames.action.shape[1]), action_scale=cfg.sim.max_omega,
-                                bound=cfg.sim.bound)
+    train_eps, held_eps, data, spec = training_data(cfg, frames)
     train_seed = cfg.seed if wm.train.seed is None else wm.train.seed  # (split and metrics: the run's seed)
     torch.manual_seed(train_seed)
     model = TinyLatentDiffusion(spec)

@@ -161,7 +161,7 @@ class WorldModelTrainConfig:
             gave 0.0058 to 0.0084 m (``bench/ae_seeds.py``; docs/results.md, "Four trainings of the
             default recipe"). At 6,000 the chain did better on average over three seeds (one of them
             met every pair and instrument target of the faithful-imagination issue), at about
-            2 min 20 s more on a 2-core CPU, which puts the default's world model and critic past
+            2 min 40 s more on a 2-core CPU, which puts the default's world model and critic past
             their 12-minute budget, so 3,000 stays the default (docs/results.md, "The
             autoencoder's phase twice as long").
         reader_steps: steps of the state reader that reads states back from frames (batch 2 x ``batch_size``).

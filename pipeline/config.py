@@ -155,14 +155,10 @@ class WorldModelTrainConfig:
 
     Args:
         vae_steps: autoencoder + state-head steps (batch ``batch_size``). At 3,000 the phase ends
-            before it converges for some training seeds (``seed``): on four seeds of the default
-            profile the autoencoder's held-out position error was 0.0099 m (seed 0), 0.016, 0.013
-            and 0.065 m, and every world-model metric downstream followed it; at 6,000 the four seeds
-            gave 0.0058 to 0.0084 m (``bench/ae_seeds.py``; docs/results.md, "Four trainings of the
-            default recipe"). At 6,000 the chain did better on average over three seeds (one of them
-            met every pair and instrument target of the faithful-imagination issue), at about
-            2 min 40 s more on a 2-core CPU, which puts the default's world model and critic past
-            their 12-minute budget, so 3,000 stays the default (docs/results.md, "The
+            before it converges for some training seeds (``seed``), and every world-model metric
+            downstream follows the autoencoder; 6,000 converges for every seed tried and makes the
+            imagination better on average, but puts the default's world model and critic past their
+            12-minute budget on a 2-core CPU, so 3,000 stays the default (docs/results.md, "The
             autoencoder's phase twice as long").
         reader_steps: steps of the state reader that reads states back from frames (batch 2 x ``batch_size``).
         reader: train that learned state reader. It is a diagnostic: the metrics read frames with the

@@ -1,6 +1,6 @@
 """Recompute a trained run's world-model metrics with the current instrument.
 
-    python bench/wm_metrics.py --run-dir R [--json OUT.json] [--seed 0]
+    python bench/wm_metrics.py --run-dir R [--json OUT.json] [--seed 0] [--coverage-samples N] [--detection-pairs N]
 
 ``stage=train_world_model`` writes these figures once, when it trains; this script measures a
 saved ``R/train_world_model/model.pt`` again with today's code (for instance a run trained
@@ -8,7 +8,8 @@ before the metrics read frames by analysis-by-synthesis, ``pipeline.sim.fit``), 
 held-out ``wm_train`` episodes and ``detection_eval`` pairs and with the stage's default sizes:
 position errors, heading coverage and position spread (corrected and raw Euler), and the
 imagined failure probability against the Monte Carlo one; and the autoencoder link alone
-(``ae_*``: encode-decode round trips read by the same instrument).
+(``ae_*``: encode-decode round trips read by the same instrument). ``seconds_<part>`` is each
+part's time (``--coverage-samples 32 --detection-pairs 50`` are ``profile=default``'s sizes).
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ def main() -> None:
     ap.add_argument("--run-dir", required=True)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--coverage-samples", type=int, default=None, help="default: WorldModelEvalConfig's")
+    ap.add_argument("--detection-pairs", type=int, default=None, help="default: WorldModelEvalConfig's")
     args = ap.parse_args()
     import pandas as pd
 
@@ -40,22 +43,38 @@ def main() -> None:
     R = Path(args.run_dir)
     model = load_world_model(R / "train_world_model")
     sim, ev = SimConfig(), WorldModelEvalConfig()
+    if args.coverage_samples is not None:
+        ev.coverage_samples = args.coverage_samples
+    if args.detection_pairs is not None:
+        ev.detection_pairs = args.detection_pairs
     frames = load_frames(R / "simulate" / "wm_train", size=model.spec.image_size)
     _, held = split_episodes(frames.num_episodes, 0.05, args.seed)
-    out: dict = {"run_dir": str(R)}
-    out.update(M.position_errors(model, frames, held, sim, args.seed, open_loop=ev.open_loop))
-    out.update(M.autoencoder_errors(model, frames, held, sim, args.seed))
-    out.update(M.coverage(model, frames, held, sim, args.seed, pairs=ev.coverage_pairs, samples=ev.coverage_samples))
+    frames = M.inside_frames(frames, sim.bound)  # (as the stage: the metrics read cars inside the arena)
+    out: dict = {"run_dir": str(R), "coverage_samples": ev.coverage_samples, "detection_pairs": ev.detection_pairs}
+    seconds: dict = {}
+
+    def timed(part: str, fn):
+        t = time.perf_counter()
+        r = fn()
+        seconds[f"seconds_{part}"] = round(time.perf_counter() - t, 1)
+        return r
+
+    out.update(timed("position", lambda: M.position_errors(model, frames, held, sim, args.seed, open_loop=ev.open_loop)))
+    out.update(timed("autoencoder", lambda: M.autoencoder_errors(model, frames, held, sim, args.seed)))
+    out.update(timed("coverage", lambda: M.coverage(model, frames, held, sim, args.seed, pairs=ev.coverage_pairs,
+                                                    samples=ev.coverage_samples)))
     if model.spread_correction:
         model.spread_correction = False
-        raw = M.coverage(model, frames, held, sim, args.seed, pairs=ev.coverage_pairs, samples=ev.coverage_samples)
+        raw = timed("coverage_uncorrected", lambda: M.coverage(model, frames, held, sim, args.seed,
+                                                               pairs=ev.coverage_pairs, samples=ev.coverage_samples))
         model.spread_correction = True
         out.update({f"{k}_uncorrected": raw.get(k) for k in ("coverage_ratio", "heading_std_model",
                                                               "position_std_model", "position_spread_ratio")})
     det = load_frames(R / "simulate" / "detection_eval", size=model.spec.image_size)
     gt = pd.read_parquet(R / "simulate" / "ground_truth" / "detection.parquet").sort_values("episode_index")
-    out.update(M.failure_probability(model, det, gt["p_fail"].to_numpy(), sim, args.seed,
-                                     pairs=ev.detection_pairs, samples=ev.detection_samples))
+    out.update(timed("fail_prob", lambda: M.failure_probability(model, det, gt["p_fail"].to_numpy(), sim, args.seed,
+                                                                pairs=ev.detection_pairs, samples=ev.detection_samples)))
+    out.update(seconds)
     out["seconds"] = round(time.perf_counter() - t0, 1)
     for k, v in out.items():
         print(f"{k:<40}{v}")

@@ -1029,7 +1029,7 @@ class Config:
         device: ``auto`` (a GPU when one is visible: ``cuda:LOCAL_RANK``), ``cpu``, ``cuda`` or
             ``cuda:N``; asking for a GPU where there is none exits 2 before any work.
         seed: global seed; every stage derives its own streams from it.
-        profile_name: set by the ``profile`` group (smoke / default / fidelity / paper).
+        profile_name: set by the ``profile`` group (smoke / default / precise / fidelity / paper).
     """
 
     stage: Optional[str] = None
@@ -1054,7 +1054,7 @@ class Config:
     weighting: Any = MISSING
 
     def __post_init__(self) -> None:
-        _one_of("profile_name", self.profile_name, ("smoke", "default", "fidelity", "paper"))
+        _one_of("profile_name", self.profile_name, ("smoke", "default", "precise", "fidelity", "paper"))
 
 
 def _registered_schemas(registry) -> dict[str, type]:

@@ -109,6 +109,11 @@ def test_world_model_diagnostics_write_their_json_on_a_trained_run(smoke_trained
     m = json.loads((tmp_path / "m.json").read_text())
     assert m["readout_error_real_frames"] < 2e-3 and m["window_position_error"] > 0
     assert m["fail_prob_pairs"] >= 1
+    # the same instrument on the same held-out frames as the stage (cars inside the arena)
+    stage = json.loads((run_dir / "train_world_model" / "metrics.json").read_text())
+    assert m["window_position_error"] == pytest.approx(stage["window_position_error"], rel=1e-4)
+    assert m["ae_position_error"] == pytest.approx(stage["ae_position_error"], rel=1e-4)
+    assert {"seconds_position", "seconds_autoencoder", "seconds_coverage", "seconds_fail_prob"} <= m.keys()
     monkeypatch.setattr(sys, "argv", ["imagination_diagnostic.py", "--run-dir", str(run_dir), "--pairs", "3",
                                       "--samples", "4", "--json", str(tmp_path / "d.json")])
     imagination_diagnostic.main()

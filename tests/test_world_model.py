@@ -400,6 +400,25 @@ def test_profile_fidelity_keeps_the_measured_tables_settings_and_default_only_me
         assert stage_config(get_stage(name), dflt) == stage_config(get_stage(name), fid), name
 
 
+def test_profile_precise_is_the_default_with_the_autoencoder_phase_twice_as_long():
+    """``profile=precise`` differs from ``profile=default`` in ``vae_steps`` alone (6,000 against
+    3,000): only the stages that read the world model's config see it (the critic retrains on the
+    new model's reconstructions through its input), so a precise run and a default one share
+    their ``simulate`` and compare their labels on the same demos."""
+    from dataclasses import asdict
+
+    from pipeline.compose import compose
+    from pipeline.dag import PIPELINE_ORDER, get_stage, stage_config
+
+    dflt = compose(["log.wandb=disabled"])
+    pre = compose(["profile=precise", "log.wandb=disabled"])
+    assert (pre.profile_name, pre.world_model.train.vae_steps, dflt.world_model.train.vae_steps) == ("precise", 6000, 3000)
+    assert {**asdict(pre.world_model.train), "vae_steps": 3000} == asdict(dflt.world_model.train)
+    differs = {name for name in [*PIPELINE_ORDER, "detect"]
+               if stage_config(get_stage(name), pre) != stage_config(get_stage(name), dflt)}
+    assert differs == {"train_world_model", "steer", "detect"}
+
+
 def _rollout_trainer(K: int, tmp_path, motion_context: bool = False):
     """A trainer over two synthetic episodes (13 and 6 frames) with latents set directly."""
     import numpy as np

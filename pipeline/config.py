@@ -158,8 +158,8 @@ class WorldModelTrainConfig:
             before it converges for some training seeds (``seed``), and every world-model metric
             downstream follows the autoencoder; 6,000 converges for every seed tried and makes the
             imagination better on average, but puts the default's world model and critic past their
-            12-minute budget on a 2-core CPU, so 3,000 stays the default (docs/results.md, "The
-            autoencoder's phase twice as long").
+            12-minute budget on a 2-core CPU, so 3,000 stays the default and ``profile=precise``
+            sets 6,000 (docs/results.md, "The autoencoder's phase twice as long").
         reader_steps: steps of the state reader that reads states back from frames (batch 2 x ``batch_size``).
         reader: train that learned state reader. It is a diagnostic: the metrics read frames with the
             fitted renderer and steering reads them with the critic, so only

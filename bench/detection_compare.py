@@ -1,7 +1,7 @@
 """Compare detection methods that ran in separate ``stage=detect`` runs on the same pairs.
 
     python bench/detection_compare.py --predictions R1/detect/predictions.parquet R2/detect/predictions.parquet
-        [--first-pairs N] [--json OUT.json]
+        [--first-pairs N] [--against B1/detect/predictions.parquet ...] [--json OUT.json]
 
 Concatenates the runs' ``predictions.parquet`` (a method found in two runs is an error) and
 prints, per method, TPR and TNR with Wilson 95% intervals
@@ -11,6 +11,11 @@ on the same positives (``all_positives``), and the rare-failure comparison of ``
 method flags, and its paired difference from best-of-N with a 95% interval).
 ``--first-pairs N`` keeps pairs 0 to N-1 (what ``stage=detect`` with ``detect.pairs=N``
 classifies), to compare a larger run with a smaller one on the same pairs.
+
+``--against``: the same methods' runs on another model (another world model or critic, the
+same pairs and labels): ``against``, per method in both, this model's TPR and TNR minus the
+other's, paired on the same pairs with a 95% interval (:func:`paired_difference`), on the Monte
+Carlo label and (where the rows have ``reach_label``) on the paper's reachability label.
 
 ``negatives_by_approach``: on the pairs that cannot fail (label false), the share each method flags
 per bin of the true closest approach to the disc, ``sqrt(min_margin + r^2) - r`` in m (``min_margin``:
@@ -32,26 +37,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--predictions", nargs="+", type=Path, required=True)
     ap.add_argument("--first-pairs", type=int, default=None, help="keep pairs 0 .. N-1 of every run")
+    ap.add_argument("--against", nargs="+", type=Path, default=None,
+                    help="predictions.parquet of the same methods on another model: paired differences")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    import pandas as pd
-
     from pipeline.detection import rare_positives
     from pipeline.evaluation import wilson_interval
 
-    frames = [pd.read_parquet(p) for p in args.predictions]
-    if args.first_pairs is not None:
-        frames = [df[df["pair"] < args.first_pairs] for df in frames]
-    seen: dict[str, Path] = {}
-    for path, df in zip(args.predictions, frames):
-        for m in df["method"].unique():
-            if m in seen:
-                raise SystemExit(f"method {m!r} is in both {seen[m]} and {path}; keep it in one run")
-            seen[m] = path
-    pred = pd.concat(frames, ignore_index=True)
-    pairs = [set(df["pair"]) for df in frames]
-    if any(p != pairs[0] for p in pairs[1:]):
-        raise SystemExit("the runs classified different pairs; run them with the same detect.pairs")
+    pred = _joined(args.predictions, args.first_pairs)
     out = {"predictions": [str(p) for p in args.predictions], "first_pairs": args.first_pairs, "methods": {}}
     for m, g in pred.groupby("method", sort=False):
         pos = g["label"].astype(bool)
@@ -73,7 +66,61 @@ def main() -> None:
         for b in out["negatives_by_approach"]:
             print(f"  {b['bin']:<14} {b['pairs']:>4} pairs  "
                   + "  ".join(f"{m} {s:.2f}" for m, s in b["flagged"].items()))
+    if args.against:
+        other = _joined(args.against, args.first_pairs)
+        if set(other["pair"]) != set(pred["pair"]):
+            raise SystemExit("--against classified other pairs; run both models with the same detect.pairs")
+        out["against"] = {"predictions": [str(p) for p in args.against], "methods": {}}
+        print("this model minus the other, paired on the same pairs (95% interval):")
+        for m in pred["method"].unique():
+            if m in set(other["method"]):
+                row = paired_difference(pred[pred["method"] == m], other[other["method"] == m])
+                out["against"]["methods"][m] = row
+                print(f"  {m:<22} " + "  ".join(f"{k} {v['diff']:+.3f} ({_span(v['ci95'], '+')})" for k, v in row.items()))
     write_json(args.json, out)
+
+
+def _joined(paths: list[Path], first_pairs: int | None):
+    """The runs' ``predictions.parquet`` rows concatenated; a method in two runs, or runs of other
+    pairs, stop with one line."""
+    import pandas as pd
+
+    frames = [pd.read_parquet(p) for p in paths]
+    if first_pairs is not None:
+        frames = [df[df["pair"] < first_pairs] for df in frames]
+    seen: dict[str, Path] = {}
+    for path, df in zip(paths, frames):
+        for m in df["method"].unique():
+            if m in seen:
+                raise SystemExit(f"method {m!r} is in both {seen[m]} and {path}; keep it in one run")
+            seen[m] = path
+    pairs = [set(df["pair"]) for df in frames]
+    if any(p != pairs[0] for p in pairs[1:]):
+        raise SystemExit("the runs classified different pairs; run them with the same detect.pairs")
+    return pd.concat(frames, ignore_index=True)
+
+
+def paired_difference(a, b) -> dict:
+    """One method's rows on two models (the same pairs): ``tpr``, ``tnr`` (and ``reach_tpr``,
+    ``reach_tnr`` where both have ``reach_label``) of ``a`` minus ``b``'s, each with the number of
+    pairs and a 95% interval (Wald, on the per-pair differences in {-1, 0, 1}). A pair's label
+    must be the same in both (the same ground truth)."""
+    import numpy as np
+
+    j = a.set_index("pair").join(b.set_index("pair"), rsuffix="_b", how="inner")
+    out: dict = {}
+    labels = [("", "label")] + ([("reach_", "reach_label")] if {"reach_label", "reach_label_b"} <= set(j.columns) else [])
+    for prefix, col in labels:
+        if (j[col].astype(bool) != j[f"{col}_b"].astype(bool)).any():
+            raise SystemExit(f"the two models' runs disagree on {col}: they are not the same pairs' ground truth")
+        pos = j[col].astype(bool).to_numpy()
+        d = j["steered_fails"].astype(float).to_numpy() - j["steered_fails_b"].astype(float).to_numpy()
+        for name, mask, sign in (("tpr", pos, 1.0), ("tnr", ~pos, -1.0)):  # (TNR: flagging less is better)
+            x = sign * d[mask]
+            se = float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+            out[prefix + name] = {"pairs": int(mask.sum()), "diff": float(x.mean()) if len(x) else float("nan"),
+                                  "ci95": [float(x.mean() - 1.96 * se), float(x.mean() + 1.96 * se)] if len(x) else [float("nan")] * 2}
+    return out
 
 
 #: upper edges (m) of the closest-approach bins of :func:`negatives_by_approach`

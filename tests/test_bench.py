@@ -368,6 +368,40 @@ def test_detection_compare_joins_runs_and_refuses_a_method_twice(tmp_path, monke
         detection_compare.main()
 
 
+def test_detection_compare_against_another_model_pairs_each_method_on_the_same_pairs(tmp_path, monkeypatch):
+    """``--against``: one method on two models, paired pair by pair: TPR and TNR differences with
+    their Wald intervals, on the reachability label too; other pairs or labels are refused."""
+    import detection_compare
+    import pandas as pd
+
+    p_fail = [0.0, 0.02, 0.3, 0.0, 0.5, 0.0]
+    reach = [True, True, True, False, True, False]
+
+    def run(flags, path, labels=p_fail):
+        rows = [{"pair": i, "method": "stressdream_joint", "p_fail": p, "label": p > 0, "reach_label": r,
+                 "steered_fails": f} for i, (p, r, f) in enumerate(zip(labels, reach, flags))]
+        pd.DataFrame(rows).to_parquet(path)
+        return str(path)
+
+    # positives 1, 2, 4: A flags all, B flags 1 and 2; negatives 0, 3, 5: A flags 0, B flags 0 and 3
+    a = run([True, True, True, False, True, False], tmp_path / "a.parquet")
+    b = run([True, True, True, True, False, False], tmp_path / "b.parquet")
+    monkeypatch.setattr(sys, "argv", ["detection_compare.py", "--predictions", a, "--against", b,
+                                      "--json", str(tmp_path / "o.json")])
+    detection_compare.main()
+    row = json.loads((tmp_path / "o.json").read_text())["against"]["methods"]["stressdream_joint"]
+    assert (row["tpr"]["pairs"], row["tpr"]["diff"]) == (3, pytest.approx(1 / 3))  # pair 4 found by A alone
+    assert (row["tnr"]["pairs"], row["tnr"]["diff"]) == (3, pytest.approx(1 / 3))  # pair 3 cleared by A alone
+    assert row["tnr"]["ci95"][0] < row["tnr"]["diff"] < row["tnr"]["ci95"][1]
+    # the reachability label: positives 0, 1, 2, 4 (A flags all, B 0, 1, 2), negatives 3 and 5
+    assert (row["reach_tpr"]["pairs"], row["reach_tpr"]["diff"]) == (4, pytest.approx(0.25))
+    assert (row["reach_tnr"]["pairs"], row["reach_tnr"]["diff"]) == (2, pytest.approx(0.5))
+    other = run([True] * 6, tmp_path / "c.parquet", labels=[0.1] * 6)
+    monkeypatch.setattr(sys, "argv", ["detection_compare.py", "--predictions", a, "--against", other])
+    with pytest.raises(SystemExit, match="disagree on label"):
+        detection_compare.main()
+
+
 def test_detection_compare_bins_false_alarms_by_the_true_closest_approach():
     import detection_compare
     import pandas as pd

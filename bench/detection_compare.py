@@ -72,8 +72,9 @@ def main() -> None:
             raise SystemExit("--against classified other pairs; run both models with the same detect.pairs")
         out["against"] = {"predictions": [str(p) for p in args.against], "methods": {}}
         print("this model minus the other, paired on the same pairs (95% interval):")
+        theirs = set(other["method"])
         for m in pred["method"].unique():
-            if m in set(other["method"]):
+            if m in theirs:
                 row = paired_difference(pred[pred["method"] == m], other[other["method"] == m])
                 out["against"]["methods"][m] = row
                 print(f"  {m:<22} " + "  ".join(f"{k} {v['diff']:+.3f} ({_span(v['ci95'], '+')})" for k, v in row.items()))

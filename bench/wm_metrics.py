@@ -49,31 +49,12 @@ def main() -> None:
         ev.detection_pairs = args.detection_pairs
     frames = load_frames(R / "simulate" / "wm_train", size=model.spec.image_size)
     _, held = split_episodes(frames.num_episodes, 0.05, args.seed)
-    frames = M.inside_frames(frames, sim.bound)  # (as the stage: the metrics read cars inside the arena)
-    out: dict = {"run_dir": str(R), "coverage_samples": ev.coverage_samples, "detection_pairs": ev.detection_pairs}
-    seconds: dict = {}
-
-    def timed(part: str, fn):
-        t = time.perf_counter()
-        r = fn()
-        seconds[f"seconds_{part}"] = round(time.perf_counter() - t, 1)
-        return r
-
-    out.update(timed("position", lambda: M.position_errors(model, frames, held, sim, args.seed, open_loop=ev.open_loop)))
-    out.update(timed("autoencoder", lambda: M.autoencoder_errors(model, frames, held, sim, args.seed)))
-    out.update(timed("coverage", lambda: M.coverage(model, frames, held, sim, args.seed, pairs=ev.coverage_pairs,
-                                                    samples=ev.coverage_samples)))
-    if model.spread_correction:
-        model.spread_correction = False
-        raw = timed("coverage_uncorrected", lambda: M.coverage(model, frames, held, sim, args.seed,
-                                                               pairs=ev.coverage_pairs, samples=ev.coverage_samples))
-        model.spread_correction = True
-        out.update({f"{k}_uncorrected": raw.get(k) for k in ("coverage_ratio", "heading_std_model",
-                                                              "position_std_model", "position_spread_ratio")})
+    frames = M.inside_frames(frames, sim.bound)  # (as the stage)
     det = load_frames(R / "simulate" / "detection_eval", size=model.spec.image_size)
     gt = pd.read_parquet(R / "simulate" / "ground_truth" / "detection.parquet").sort_values("episode_index")
-    out.update(timed("fail_prob", lambda: M.failure_probability(model, det, gt["p_fail"].to_numpy(), sim, args.seed,
-                                                                pairs=ev.detection_pairs, samples=ev.detection_samples)))
+    out: dict = {"run_dir": str(R), "coverage_samples": ev.coverage_samples, "detection_pairs": ev.detection_pairs}
+    seconds: dict = {}
+    out.update(M.measure(model, frames, held, det, gt["p_fail"].to_numpy(), sim, ev, args.seed, seconds=seconds))
     out.update(seconds)
     out["seconds"] = round(time.perf_counter() - t0, 1)
     for k, v in out.items():

@@ -323,6 +323,45 @@ def failure_probability(model, frames: Frames, gt_p_fail: np.ndarray, sim, seed:
 
 
 @torch.no_grad()
+def measure(model, frames: Frames, episodes: np.ndarray, det: Frames, det_p_fail: np.ndarray, sim, ev, seed: int,
+            seconds: dict | None = None) -> dict:
+    """Every figure of ``train_world_model/metrics.json`` after training, in its order: the
+    position errors, the autoencoder link, coverage (and, with the spread correction on, the raw
+    Euler sampler's beside it, ``*_uncorrected``), the spread gain and the imagined failure
+    probability on ``det`` against ``det_p_fail``. ``frames``: ``wm_train`` through
+    :func:`inside_frames` (the metrics read cars inside the arena); ``episodes``: the held-out ones; ``ev``: a
+    :class:`~pipeline.config.WorldModelEvalConfig`. ``seconds`` (given): each part's wall time,
+    as ``seconds_<part>``."""
+    import time
+
+    def timed(part: str, fn):
+        t = time.perf_counter()
+        r = fn()
+        if seconds is not None:
+            seconds[f"seconds_{part}"] = round(time.perf_counter() - t, 1)
+        return r
+
+    out: dict = {}
+    out.update(timed("position", lambda: position_errors(model, frames, episodes, sim, seed, open_loop=ev.open_loop)))
+    out.update(timed("autoencoder", lambda: autoencoder_errors(model, frames, episodes, sim, seed)))
+    out.update(timed("coverage", lambda: coverage(model, frames, episodes, sim, seed, pairs=ev.coverage_pairs,
+                                                  samples=ev.coverage_samples)))
+    out["spread_gain"] = model.spread_gain()
+    if model.spread_correction:  # the same windows and noises through the raw Euler sampler, beside it
+        model.spread_correction = False
+        try:
+            raw = timed("coverage_uncorrected", lambda: coverage(model, frames, episodes, sim, seed,
+                                                                 pairs=ev.coverage_pairs, samples=ev.coverage_samples))
+        finally:
+            model.spread_correction = True
+        out.update({f"{k}_uncorrected": raw.get(k) for k in ("coverage_ratio", "heading_std_model",
+                                                              "position_std_model", "position_spread_ratio")})
+    out.update(timed("fail_prob", lambda: failure_probability(model, det, det_p_fail, sim, seed,
+                                                              pairs=ev.detection_pairs, samples=ev.detection_samples)))
+    return out
+
+
+@torch.no_grad()
 def sample_strip(model, frames: Frames, episodes: np.ndarray, path, seed: int, rows: int = 4, samples: int = 3,
                  steps: int = 20) -> None:
     """A PNG: per held-out episode, the recorded frames (top) and ``samples`` imaginations of

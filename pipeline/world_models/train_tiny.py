@@ -543,22 +543,9 @@ def fit(cfg, ctx) -> dict:
                      "latent_frame_shape": list(model.latent_frame_shape), "train_episodes": len(train_eps),
                      "heldout_episodes": len(held_eps), "resumed_from": trainer.resumed_from}
     frames = M.inside_frames(frames, cfg.sim.bound)  # (the metrics read cars inside the arena)
-    metrics.update(M.position_errors(model, frames, held_eps, cfg.sim, cfg.seed, open_loop=ev.open_loop))
-    metrics.update(M.autoencoder_errors(model, frames, held_eps, cfg.sim, cfg.seed))
-    metrics.update(M.coverage(model, frames, held_eps, cfg.sim, cfg.seed, pairs=ev.coverage_pairs,
-                              samples=ev.coverage_samples))
-    metrics["spread_gain"] = model.spread_gain()
-    if model.spread_correction:  # the same windows and noises through the raw Euler sampler, beside it
-        model.spread_correction = False
-        raw = M.coverage(model, frames, held_eps, cfg.sim, cfg.seed, pairs=ev.coverage_pairs,
-                         samples=ev.coverage_samples)
-        model.spread_correction = True
-        metrics.update({f"{k}_uncorrected": raw.get(k) for k in ("coverage_ratio", "heading_std_model",
-                                                                  "position_std_model", "position_spread_ratio")})
     det = load_frames(sim_dir / "detection_eval", size=wm.image_size)
     gt = pd.read_parquet(sim_dir / "ground_truth" / "detection.parquet").sort_values("episode_index")
-    metrics.update(M.failure_probability(model, det, gt["p_fail"].to_numpy(), cfg.sim, cfg.seed,
-                                         pairs=ev.detection_pairs, samples=ev.detection_samples))
+    metrics.update(M.measure(model, frames, held_eps, det, gt["p_fail"].to_numpy(), cfg.sim, ev, cfg.seed))
     M.sample_strip(model, frames, held_eps, ctx.out / "samples.png", cfg.seed, steps=min(20, ev.open_loop))
     metrics["train_time_s"] = round(train_time, 2)
     metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)

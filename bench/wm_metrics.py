@@ -1,6 +1,6 @@
 """Recompute a trained run's world-model metrics with the current instrument.
 
-    python bench/wm_metrics.py --run-dir R [--json OUT.json] [--seed 0] [--coverage-samples N] [--detection-pairs N]
+    python bench/wm_metrics.py --run-dir R [--json OUT.json] [--seed 0] [--coverage-pairs N] [--coverage-samples N] [--detection-pairs N]
 
 ``stage=train_world_model`` writes these figures once, when it trains; this script measures a
 saved ``R/train_world_model/model.pt`` again with today's code (for instance a run trained
@@ -28,6 +28,7 @@ def main() -> None:
     ap.add_argument("--run-dir", required=True)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--coverage-pairs", type=int, default=None, help="default: WorldModelEvalConfig's")
     ap.add_argument("--coverage-samples", type=int, default=None, help="default: WorldModelEvalConfig's")
     ap.add_argument("--detection-pairs", type=int, default=None, help="default: WorldModelEvalConfig's")
     args = ap.parse_args()
@@ -43,6 +44,8 @@ def main() -> None:
     R = Path(args.run_dir)
     model = load_world_model(R / "train_world_model")
     sim, ev = SimConfig(), WorldModelEvalConfig()
+    if args.coverage_pairs is not None:
+        ev.coverage_pairs = args.coverage_pairs
     if args.coverage_samples is not None:
         ev.coverage_samples = args.coverage_samples
     if args.detection_pairs is not None:
@@ -52,7 +55,7 @@ def main() -> None:
     frames = M.inside_frames(frames, sim.bound)  # (as the stage)
     det = load_frames(R / "simulate" / "detection_eval", size=model.spec.image_size)
     gt = pd.read_parquet(R / "simulate" / "ground_truth" / "detection.parquet").sort_values("episode_index")
-    out: dict = {"run_dir": str(R), "coverage_samples": ev.coverage_samples, "detection_pairs": ev.detection_pairs}
+    out: dict = {"run_dir": str(R), "coverage_pairs": ev.coverage_pairs, "coverage_samples": ev.coverage_samples, "detection_pairs": ev.detection_pairs}
     seconds: dict = {}
     out.update(M.measure(model, frames, held, det, gt["p_fail"].to_numpy(), sim, ev, args.seed, seconds=seconds))
     out.update(seconds)

@@ -114,6 +114,14 @@ def test_world_model_diagnostics_write_their_json_on_a_trained_run(smoke_trained
     assert m["window_position_error"] == pytest.approx(stage["window_position_error"], rel=1e-4)
     assert m["ae_position_error"] == pytest.approx(stage["ae_position_error"], rel=1e-4)
     assert {"seconds_position", "seconds_autoencoder", "seconds_coverage", "seconds_fail_prob"} <= m.keys()
+    # --coverage-pairs: fewer of the held-out turning windows (the smoke model's heading spread is 0, so
+    # its ratios and intervals are 0: tests/test_world_model.py tests the interval)
+    monkeypatch.setattr(sys, "argv", ["wm_metrics.py", "--run-dir", str(run_dir), "--coverage-pairs", "2",
+                                      "--json", str(tmp_path / "m2.json")])
+    wm_metrics.main()
+    m2 = json.loads((tmp_path / "m2.json").read_text())
+    assert m2["coverage_pairs"] == 2 and m2["pairs"] == 2 < m["pairs"]
+    assert "coverage_ratio_low" in m2 and "coverage_ratio_high" in m2
     monkeypatch.setattr(sys, "argv", ["imagination_diagnostic.py", "--run-dir", str(run_dir), "--pairs", "3",
                                       "--samples", "4", "--json", str(tmp_path / "d.json")])
     imagination_diagnostic.main()

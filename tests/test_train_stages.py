@@ -54,6 +54,9 @@ def test_world_model_stage_writes_model_metrics_and_logs(smoke_trained):
     assert model.spread_correction and m["spread_gain"] > 1.2
     assert model.spread_gain() == pytest.approx(m["spread_gain"])
     assert m["coverage_ratio_uncorrected"] is not None
+    # the pooled ratios' intervals over the pairs hold the ratios
+    assert m["coverage_ratio_low"] <= m["coverage_ratio"] <= m["coverage_ratio_high"]
+    assert m["position_spread_ratio_low"] <= m["position_spread_ratio"] <= m["position_spread_ratio_high"]
     assert "noise_dim 320" in proc.stdout
     from PIL import Image
 

@@ -1039,3 +1039,30 @@ def test_training_seed_draws_other_weights_batches_and_fits_and_leaves_the_defau
     assert plain.world_model.train.seed is None and seeded.world_model.train.seed == 1
     assert "seed" not in stage_config(spec, plain)["world_model"]["train"]
     assert config_hash(stage_config(spec, plain)) != config_hash(stage_config(spec, seeded))
+
+
+def test_pair_bootstrap_interval_holds_the_pooled_ratio_and_widens_with_one_outlier_pair():
+    import math
+
+    import numpy as np
+
+    from pipeline.world_models.metrics import pair_bootstrap_interval, spread_ratio
+
+    def ratio(m, t):
+        return math.sqrt(m / t)
+
+    rng = np.random.default_rng(0)
+    true_var = rng.uniform(0.008, 0.01, 32)
+    model_var = true_var * rng.uniform(0.9, 1.1, 32)
+    lo, hi = pair_bootstrap_interval(model_var, true_var, 0, ratio)
+    pooled = ratio(model_var.mean(), true_var.mean())
+    assert lo <= pooled <= hi and hi - lo < 0.1
+    assert (lo, hi) == pair_bootstrap_interval(model_var, true_var, 0, ratio)  # its own seeded draws
+    # one pair whose model spread is 30x the truth's moves the pooled ratio, and the interval says so
+    wild = model_var.copy()
+    wild[3] = 900 * true_var[3]
+    wlo, whi = pair_bootstrap_interval(wild, true_var, 0, ratio)
+    assert wlo <= ratio(wild.mean(), true_var.mean()) <= whi and whi - wlo > 10 * (hi - lo)
+    # undefined where a resample's reference spread is ~0, and with one pair
+    assert pair_bootstrap_interval(np.ones(4), np.zeros(4), 0, spread_ratio) == (None, None)
+    assert pair_bootstrap_interval(np.ones(1), np.ones(1), 0, ratio) == (None, None)

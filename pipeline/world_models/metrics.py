@@ -196,6 +196,27 @@ def spread_ratio(model_std: float, true_std: float) -> float | None:
     return None if true_std < MIN_TRUE_POSITION_STD else model_std / true_std
 
 
+#: resamples of :func:`pair_bootstrap_interval`
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def pair_bootstrap_interval(model_part: np.ndarray, true_part: np.ndarray, seed: int, ratio,
+                            level: float = 0.95, resamples: int = BOOTSTRAP_RESAMPLES) -> tuple:
+    """Percentile interval of a pooled ratio ``ratio(mean(model_part), mean(true_part))`` over
+    pairs drawn with replacement (per-pair ``(n,)`` arrays: one pair's two parts stay together).
+    ``(None, None)`` with fewer than 2 pairs or where ``ratio`` gives None on a resample. Its own
+    generator (``seed``), so no other draw of the metrics moves."""
+    m, t = np.asarray(model_part, np.float64), np.asarray(true_part, np.float64)
+    if len(m) < 2:
+        return None, None
+    idx = np.random.default_rng([seed, 7919]).integers(0, len(m), (resamples, len(m)))
+    vals = [ratio(float(a), float(b)) for a, b in zip(m[idx].mean(1), t[idx].mean(1))]
+    if any(v is None for v in vals):
+        return None, None
+    lo, hi = np.quantile(np.array(vals), [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
 def coverage_rows(frames: Frames, episodes: np.ndarray, H: int, max_omega: float, pairs: int,
                   rng: np.random.Generator, min_turn: float = 0.6) -> np.ndarray:
     """:func:`coverage`'s windows: the first frames (sorted) of up to ``pairs`` H-step windows of
@@ -253,11 +274,19 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
     pos_median_pair = None if float(tp.min()) < MIN_TRUE_POSITION_STD else float((pos_std / tp).median())
     ratio = math.sqrt(float(model_var.mean()) / float(true_var.mean()))
     per_pair = (model_var.sqrt() / true_var.sqrt())
+    heading_ci = pair_bootstrap_interval(model_var.numpy(), true_var.numpy(), seed,
+                                         lambda m, t: math.sqrt(m / t))
+    position_ci = pair_bootstrap_interval(pos_std.numpy(), true_pos_std, seed,
+                                          lambda m, t: spread_ratio(m, t))
     # the true heading at the window's end sits inside the model's spread?
     true_end = torch.from_numpy(frames.state[rows + H, 2])
     z = _wrap(true_end - mean) / model_var.sqrt().clamp_min(1e-6)
     return {
         "coverage_ratio": ratio,
+        # 95% interval over the pairs (a few pairs decide the pooled ratio; the noises and the
+        # training are not resampled): docs/results.md, "How far the heading coverage moves"
+        "coverage_ratio_low": heading_ci[0],
+        "coverage_ratio_high": heading_ci[1],
         "coverage_ratio_median_pair": float(per_pair.median()),
         "heading_std_model": math.sqrt(float(model_var.mean())),
         "heading_std_true": math.sqrt(float(true_var.mean())),
@@ -265,6 +294,8 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
         "position_std_true": float(true_pos_std.mean()),
         # end-of-window position std, model / true (the heading's counterpart is coverage_ratio)
         "position_spread_ratio": spread_ratio(float(pos_std.mean()), float(true_pos_std.mean())),
+        "position_spread_ratio_low": position_ci[0],
+        "position_spread_ratio_high": position_ci[1],
         "position_spread_ratio_median_pair": pos_median_pair,
         "true_end_within_2std": float((z.abs() <= 2).float().mean()),
         "pairs": int(n),

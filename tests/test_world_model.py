@@ -401,10 +401,11 @@ def test_profile_fidelity_keeps_the_measured_tables_settings_and_default_only_me
 
 
 def test_profile_precise_is_the_default_with_the_autoencoder_phase_twice_as_long():
-    """``profile=precise`` differs from ``profile=default`` in ``vae_steps`` alone (6,000 against
-    3,000): only the stages that read the world model's config see it (the critic retrains on the
-    new model's reconstructions through its input), so a precise run and a default one share
-    their ``simulate`` and compare their labels on the same demos."""
+    """``profile=precise`` differs from ``profile=default`` in ``vae_steps`` (6,000 against
+    3,000) and the spread metrics' sizes (256 windows x 64 noises against 32 x 32): only the
+    stages that read the world model's config see it (the critic retrains on the new model's
+    reconstructions through its input), so a precise run and a default one share their
+    ``simulate`` and compare their labels on the same demos."""
     from dataclasses import asdict
 
     from pipeline.compose import compose
@@ -414,6 +415,8 @@ def test_profile_precise_is_the_default_with_the_autoencoder_phase_twice_as_long
     pre = compose(["profile=precise", "log.wandb=disabled"])
     assert (pre.profile_name, pre.world_model.train.vae_steps, dflt.world_model.train.vae_steps) == ("precise", 6000, 3000)
     assert {**asdict(pre.world_model.train), "vae_steps": 3000} == asdict(dflt.world_model.train)
+    assert (pre.world_model.eval.coverage_pairs, pre.world_model.eval.coverage_samples) == (256, 64)
+    assert {**asdict(pre.world_model.eval), "coverage_pairs": 32, "coverage_samples": 32} == asdict(dflt.world_model.eval)
     differs = {name for name in [*PIPELINE_ORDER, "detect"]
                if stage_config(get_stage(name), pre) != stage_config(get_stage(name), dflt)}
     assert differs == {"train_world_model", "steer", "detect"}

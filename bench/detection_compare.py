@@ -106,7 +106,7 @@ def paired_difference(a, b) -> dict:
     ``reach_tnr`` where both have ``reach_label``) of ``a`` minus ``b``'s, each with the number of
     pairs and a 95% interval (Wald, on the per-pair differences in {-1, 0, 1}). A pair's label
     must be the same in both (the same ground truth)."""
-    import numpy as np
+    from pipeline.detection import paired_mean_interval
 
     j = a.set_index("pair").join(b.set_index("pair"), rsuffix="_b", how="inner")
     out: dict = {}
@@ -117,10 +117,8 @@ def paired_difference(a, b) -> dict:
         pos = j[col].astype(bool).to_numpy()
         d = j["steered_fails"].astype(float).to_numpy() - j["steered_fails_b"].astype(float).to_numpy()
         for name, mask, sign in (("tpr", pos, 1.0), ("tnr", ~pos, -1.0)):  # (TNR: flagging less is better)
-            x = sign * d[mask]
-            se = float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
-            out[prefix + name] = {"pairs": int(mask.sum()), "diff": float(x.mean()) if len(x) else float("nan"),
-                                  "ci95": [float(x.mean() - 1.96 * se), float(x.mean() + 1.96 * se)] if len(x) else [float("nan")] * 2}
+            diff, ci = paired_mean_interval(sign * d[mask])
+            out[prefix + name] = {"pairs": int(mask.sum()), "diff": diff, "ci95": ci}
     return out
 
 

@@ -244,6 +244,19 @@ def _model_share(bon):
 RARE_MAX_P = 0.05
 
 
+def paired_mean_interval(d) -> tuple[float, list[float]]:
+    """Mean of per-pair differences ``d`` (for instance flags in {-1, 0, 1}) and its 95% Wald
+    interval; NaN where ``d`` is empty, a NaN interval with a single pair."""
+    import numpy as np
+
+    d = np.asarray(d, dtype=float)
+    if len(d) == 0:
+        return float("nan"), [float("nan")] * 2
+    m = float(d.mean())
+    se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+    return m, [m - 1.96 * se, m + 1.96 * se]
+
+
 def rare_positives(pred, max_p: float = RARE_MAX_P, reference: str = "best_of_n") -> dict:
     """The paper's claim on rare failures: per method, the share of positives with
     ``0 < p_fail <= max_p`` it flags, and its paired difference from ``reference`` on those
@@ -252,7 +265,6 @@ def rare_positives(pred, max_p: float = RARE_MAX_P, reference: str = "best_of_n"
     ``pred``: rows of ``pair``, ``method``, ``p_fail``, ``steered_fails`` (``predictions.parquet``;
     several runs' rows may be concatenated, one method per run). ``reference`` absent: no
     differences."""
-    import numpy as np
 
     rare = pred[(pred["p_fail"] > 0) & (pred["p_fail"] <= max_p)]
     flags = {m: g.set_index("pair")["steered_fails"].astype(float) for m, g in rare.groupby("method", sort=False)}
@@ -261,9 +273,8 @@ def rare_positives(pred, max_p: float = RARE_MAX_P, reference: str = "best_of_n"
     for m, f in flags.items():  # (a method's group is never empty)
         row = {"tpr": float(f.mean())}
         if ref is not None and m != reference:
-            d = (f - ref.reindex(f.index)).dropna().to_numpy()
-            se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
-            row.update(diff=float(d.mean()), ci95=[float(d.mean() - 1.96 * se), float(d.mean() + 1.96 * se)])
+            diff, ci = paired_mean_interval((f - ref.reindex(f.index)).dropna().to_numpy())
+            row.update(diff=diff, ci95=ci)
         out["methods"][m] = row
     return out
 

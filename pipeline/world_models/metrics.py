@@ -284,7 +284,7 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
     return {
         "coverage_ratio": ratio,
         # 95% interval over the pairs (a few pairs decide the pooled ratio; the noises and the
-        # training are not resampled): docs/results.md, "How far the heading coverage moves"
+        # training are not resampled): docs/results.md, "`profile=precise` on a second machine"
         "coverage_ratio_low": heading_ci[0],
         "coverage_ratio_high": heading_ci[1],
         "coverage_ratio_median_pair": float(per_pair.median()),

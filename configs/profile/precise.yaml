@@ -8,7 +8,8 @@
 # it is a profile of its own. Its heading and position spread ratios (item 5 of the
 # faithful-imagination issue) are measured on 256 turning windows x 64 noises (default 32 x 32):
 # over 32 windows the pooled heading ratio's 95% interval spans the whole 0.67-1.5 band (0.86 to
-# 2.15 on seed 0; docs/results.md, "`profile=precise` on a second machine"), about 60 s more. Everything
+# 2.15 on seed 0; docs/results.md, "`profile=precise` on a second machine"), about 40 s more
+# (the world model's stage 462 s against 424 s, on one machine). Everything
 # else (data, critic, steering, labels, policy, the other metrics' sizes) is profile=default's.
 defaults:
   - default

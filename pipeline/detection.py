@@ -265,7 +265,6 @@ def rare_positives(pred, max_p: float = RARE_MAX_P, reference: str = "best_of_n"
     ``pred``: rows of ``pair``, ``method``, ``p_fail``, ``steered_fails`` (``predictions.parquet``;
     several runs' rows may be concatenated, one method per run). ``reference`` absent: no
     differences."""
-
     rare = pred[(pred["p_fail"] > 0) & (pred["p_fail"] <= max_p)]
     flags = {m: g.set_index("pair")["steered_fails"].astype(float) for m, g in rare.groupby("method", sort=False)}
     out: dict = {"max_p": max_p, "pairs": int(rare["pair"].nunique()), "reference": reference, "methods": {}}

@@ -272,12 +272,13 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
     # loses the car in a decoded frame (docs/results.md, "What the spread ratios measure")
     tp = torch.from_numpy(true_pos_std).float()
     pos_median_pair = None if float(tp.min()) < MIN_TRUE_POSITION_STD else float((pos_std / tp).median())
-    ratio = math.sqrt(float(model_var.mean()) / float(true_var.mean()))
+    def pooled(model_mean_var: float, true_mean_var: float) -> float:  # RMS std, model / true
+        return math.sqrt(model_mean_var / true_mean_var)
+
+    ratio = pooled(float(model_var.mean()), float(true_var.mean()))
     per_pair = (model_var.sqrt() / true_var.sqrt())
-    heading_ci = pair_bootstrap_interval(model_var.numpy(), true_var.numpy(), seed,
-                                         lambda m, t: math.sqrt(m / t))
-    position_ci = pair_bootstrap_interval(pos_std.numpy(), true_pos_std, seed,
-                                          lambda m, t: spread_ratio(m, t))
+    heading_ci = pair_bootstrap_interval(model_var.numpy(), true_var.numpy(), seed, pooled)
+    position_ci = pair_bootstrap_interval(pos_std.numpy(), true_pos_std, seed, spread_ratio)
     # the true heading at the window's end sits inside the model's spread?
     true_end = torch.from_numpy(frames.state[rows + H, 2])
     z = _wrap(true_end - mean) / model_var.sqrt().clamp_min(1e-6)

@@ -590,14 +590,12 @@ def test_calibration_by_length_groups_pairs_by_rarity_and_length():
         calibration_by_length.by_length(per, lengths[lengths.episode_index != 2])
 
 
-def test_reachability_finds_the_failure_of_a_pair_the_ground_truth_calls_safe(smoke_trained, tmp_path, monkeypatch):
-    """bench/reachability.py on a copy of the smoke run's simulate stage whose ground truth calls a
-    failing pair safe (its Monte Carlo label set to 0): the flip search finds that pair reachable, and
-    the methods are rescored against both labels."""
+def _hide_a_failure(run_dir, tmp_path):
+    """A copy of ``run_dir``'s simulate stage whose ground truth calls a certain failure (p >= 0.5)
+    safe: label 0, p 0, a positive minimum margin. Returns the copy's run directory, its ground
+    truth as written and the hidden pair."""
     import pandas as pd
-    import reachability
 
-    run_dir, _, _ = smoke_trained
     R = tmp_path / "run"
     shutil.copytree(run_dir / "simulate", R / "simulate")
     path = R / "simulate" / "ground_truth" / "detection.parquet"
@@ -613,6 +611,17 @@ def test_reachability_finds_the_failure_of_a_pair_the_ground_truth_calls_safe(sm
         if o["path"] == "ground_truth/detection.parquet":
             o["bytes"] = path.stat().st_size
     manifest.write_text(json.dumps(m))
+    return R, gt, hidden
+
+
+def test_reachability_finds_the_failure_of_a_pair_the_ground_truth_calls_safe(smoke_trained, tmp_path, monkeypatch):
+    """bench/reachability.py on a copy of the smoke run's simulate stage whose ground truth calls a
+    failing pair safe (its Monte Carlo label set to 0): the flip search finds that pair reachable, and
+    the methods are rescored against both labels."""
+    import pandas as pd
+    import reachability
+
+    R, gt, hidden = _hide_a_failure(smoke_trained[0], tmp_path)
     rows = [{"pair": int(e), "method": m, "label": bool(lab), "p_fail": float(p), "steered_fails": m == "everything"}
             for m in ("best_of_n", "everything") for e, lab, p in zip(gt["episode_index"], gt["label"], gt["p_fail"])]
     pd.DataFrame(rows).to_parquet(tmp_path / "pred.parquet")
@@ -706,3 +715,42 @@ def test_edge_exit_drives_each_edge_straight_out_and_counts_its_frames(smoke_tra
     assert v["stays_after_exit_frames"] == 2 * (depths <= -edge_exit.GONE).sum() > 0
     assert v["ae_stays_after_exit_frames"] == (depths <= -edge_exit.GONE).sum()
     assert all(0 <= s <= 1 for e in res["by_edge"].values() for k, s in e.items() if not k.endswith("_frames"))
+
+
+def test_mc_label_relabels_from_fresh_rollouts_and_rescores_the_methods(smoke_trained, tmp_path, monkeypatch):
+    """bench/mc_label.py on a copy of the smoke run's simulate stage whose ground truth calls a
+    certain failure safe: fresh rollouts label it positive again, the same command gives the same
+    labels, and the methods (and the detector that flags exactly the reachable pairs) are rescored
+    against both labels."""
+    import mc_label
+    import pandas as pd
+
+    truth = pd.read_parquet(smoke_trained[0] / "simulate" / "ground_truth" / "detection.parquet").set_index(
+        "episode_index")["label"].astype(bool)
+    R, gt, hidden = _hide_a_failure(smoke_trained[0], tmp_path)
+    rows = [{"pair": int(e), "method": m, "steered_fails": m == "everything", "reach_label": bool(truth[e])}
+            for m in ("best_of_n", "everything") for e in gt["episode_index"]]
+    pd.DataFrame(rows).to_parquet(tmp_path / "pred.parquet")
+    monkeypatch.setattr(sys, "argv", ["mc_label.py", "--run-dir", str(R), "--samples", "500",
+                                      "--predictions", str(tmp_path / "pred.parquet"),
+                                      "--json", str(tmp_path / "m.json"), "--parquet", str(tmp_path / "m.parquet")])
+    mc_label.main()
+    out = json.loads((tmp_path / "m.json").read_text())
+    per_pair = pd.read_parquet(tmp_path / "m.parquet").set_index("pair")
+    assert bool(per_pair.loc[hidden, "label_new"]) and per_pair.loc[hidden, "p_fail_new"] > 0.2
+    assert out["negative_to_positive"] >= 1 and out["pairs"] == len(gt) and out["samples"] == 500
+    assert out["positives_new"] == int(per_pair["label_new"].sum())
+    again, _, _ = mc_label.relabel(R, None, 500)
+    assert again.set_index("pair").equals(per_pair)
+    every, none = out["methods"]["everything"], out["methods"]["best_of_n"]
+    assert every["new"]["tpr"] == 1.0 and every["new"]["tnr"] == 0.0 and none["new"]["tpr"] == 0.0
+    assert every["flagged_new_positives"] == 1.0 and none["flagged_new_positives"] == 0.0
+    # the reachable detector (here: the true labels) against the fresh rollouts' label
+    new = per_pair["label_new"].astype(bool)
+    reach = out["reachable_detector"]["new"]
+    assert reach["tpr"] == pytest.approx(truth[new].mean()) and reach["tnr"] == pytest.approx((~truth[~new]).mean())
+    assert reach["reachable_negatives"] == int((truth & ~new).sum())
+    assert out["reachable_detector"]["simulate"]["reachable_negatives"] >= 1  # the hidden pair
+    bins = [b for b in out["by_rarity"] if b["bin"] != "reachable, p = 0"]
+    assert sum(b["pairs"] for b in bins) == out["positives_new"]
+    assert all(b["everything"] == 1.0 and b["best_of_n"] == 0.0 for b in out["by_rarity"] if b["pairs"])

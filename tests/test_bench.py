@@ -754,3 +754,47 @@ def test_mc_label_relabels_from_fresh_rollouts_and_rescores_the_methods(smoke_tr
     bins = [b for b in out["by_rarity"] if b["bin"] != "reachable, p = 0"]
     assert sum(b["pairs"] for b in bins) == out["positives_new"]
     assert all(b["everything"] == 1.0 and b["best_of_n"] == 0.0 for b in out["by_rarity"] if b["pairs"])
+
+
+def test_detection_budget_flags_a_pair_from_the_generation_that_first_crosses_the_threshold(tmp_path, monkeypatch):
+    """bench/detection_budget.py on hand-made predictions: a pair counts as flagged from the first
+    generation whose score is above 0 (a NaN score never flags), the sequential preset is left out,
+    a smaller run's flags are checked against this run's at its budget, and predictions whose scores
+    do not give their steered_fails are refused."""
+    import detection_budget
+    import pandas as pd
+
+    nan = float("nan")
+    # pairs 0-3; labels: 0, 1 positive (0 rare), 2 reachable only, 3 negative
+    base = [{"pair": 0, "label": True, "p_fail": 0.02, "reach_label": True},
+            {"pair": 1, "label": True, "p_fail": 0.9, "reach_label": True},
+            {"pair": 2, "label": False, "p_fail": 0.0, "reach_label": True},
+            {"pair": 3, "label": False, "p_fail": 0.0, "reach_label": False}]
+    scores = {"stressdream_joint": [[-1, -0.5, 0.2], [0.5, 0.6, 0.7], [-2, nan, 0.1], [-3, -2, -1]],
+              "best_of_n": [[-1, -1, -1], [0.5, 0.1, 0.2], [-2, -2, -2], [-3, -3, 1.0]],
+              "stressdream": [[-1, 1, 1], [1, 1, 1], [-1, -1, -1], [-1, -1, -1]]}
+    rows = [{**b, "method": m, "scores": np.array(s[i], dtype=float), "steered_fails": bool(np.nanmax(s[i]) > 0)}
+            for m, s in scores.items() for i, b in enumerate(base)]
+    pd.DataFrame(rows).to_parquet(tmp_path / "pred.parquet")
+    small = [{**r, "scores": r["scores"][:2], "steered_fails": bool(np.nanmax(r["scores"][:2]) > 0)} for r in rows]
+    small[0]["steered_fails"] = True  # one flag the larger run does not give at budget 2
+    pd.DataFrame(small).to_parquet(tmp_path / "small.parquet")
+    monkeypatch.setattr(sys, "argv", ["detection_budget.py", "--predictions", str(tmp_path / "pred.parquet"),
+                                      "--check", str(tmp_path / "small.parquet"), "--json", str(tmp_path / "b.json")])
+    detection_budget.main()
+    out = json.loads((tmp_path / "b.json").read_text())
+    assert out["left_out"] == ["stressdream"] and out["generations"] == 3
+    assert {(c["method"], c["differ"]) for c in out["checks"]} == {("stressdream_joint", 1), ("best_of_n", 0)}
+    by_k = {e["budget"]: e for e in out["budgets"]}
+    joint = {k: by_k[k]["methods"]["stressdream_joint"] for k in (1, 2, 3)}
+    assert [joint[k]["monte_carlo"]["tpr"] for k in (1, 2, 3)] == [0.5, 0.5, 1.0]
+    assert [joint[k]["reachable"]["tnr"] for k in (1, 2, 3)] == [1.0, 1.0, 1.0]
+    assert joint[3]["monte_carlo"]["tnr"] == 0.5  # pair 2 flagged at its third generation, past the NaN
+    assert by_k[3]["methods"]["best_of_n"]["monte_carlo"]["tnr"] == 0.5
+    assert by_k[3]["rare"]["methods"]["stressdream_joint"]["diff"] == 1.0  # pair 0: joint yes, best-of-N no
+    assert by_k[2]["rare"]["methods"]["stressdream_joint"]["diff"] == 0.0
+    bad = pd.DataFrame(rows).assign(steered_fails=False)
+    bad.to_parquet(tmp_path / "bad.parquet")
+    monkeypatch.setattr(sys, "argv", ["detection_budget.py", "--predictions", str(tmp_path / "bad.parquet")])
+    with pytest.raises(SystemExit, match="steered_fails"):
+        detection_budget.main()

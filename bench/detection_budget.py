@@ -1,0 +1,147 @@
+"""Detection against the generation budget: TPR / TNR after each of the first k generations.
+
+    python bench/detection_budget.py --predictions P.parquet [P2.parquet ...] [--check Q.parquet ...]
+        [--budgets 1 2 5 10 20] [--json OUT.json]
+
+``stage=detect`` keeps each pair's score after every generation (``scores``: StressDream's
+iterations, Best-of-N's samples, the nominal imagination first). Neither depends on the total:
+StressDream's iteration k updates the noise from the iterations before it, and Best-of-N's
+sample k is drawn from the pair's seed and k. So a run at ``steering.iterations=K`` holds every
+smaller budget, and a method flags a pair within budget k when one of its first k scores is
+above the critic's threshold (0), as ``steered_fails`` counts over all K.
+
+Only methods whose score after k generations is a k-generation run's (``PREFIX_METHODS``): the
+sequential preset's per-iteration scores are maxima over windows whose histories came from all
+of the iterations, so it is left out. Per method and budget k: TPR / TNR with Wilson 95% intervals on the Monte Carlo label and, where
+the predictions carry it, on the flip search's reachability label (the paper's); the share of
+rare positives (0 < p <= 0.05) it flags and, at the same k, its paired difference from Best-of-N
+(:func:`pipeline.detection.rare_positives`, and the same on all reachable positives).
+
+``--check``: predictions of runs at a smaller budget on the same pairs (``stage=detect`` at the
+default ``steering.iterations``). Their ``steered_fails`` must equal this run's flags at their
+budget; the JSON says on how many pairs they differ (a float's last digits can move a score that
+sits on the threshold when the thread count differs).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from common import write_json
+
+THRESHOLD = 0.0  # the embedded critic's failure threshold (stage=detect's result_rows)
+# the methods whose score after generation k is what a run with k generations gives; the sequential
+# preset's per-iteration scores are maxima over windows whose histories came from all iterations
+PREFIX_METHODS = ("nominal", "best_of_n", "stressdream_joint")
+
+
+def flags_at(scores, k: int) -> np.ndarray:
+    """Per pair, whether one of its first ``k`` finite scores is above the threshold."""
+    out = np.zeros(len(scores), dtype=bool)
+    for i, s in enumerate(scores):
+        s = np.asarray(s, dtype=float)[:k]
+        s = s[np.isfinite(s)]
+        out[i] = bool(s.size and s.max() > THRESHOLD)
+    return out
+
+
+def budget_table(pred, budgets) -> dict:
+    """Per budget and method, the rates and the differences from Best-of-N (see the module doc)."""
+    import pandas as pd
+
+    from pipeline.detection import rare_positives
+    from pipeline.evaluation import wilson_interval
+
+    labels = [("monte_carlo", "label")] + ([("reachable", "reach_label")] if "reach_label" in pred.columns else [])
+    out = []
+    for k in budgets:
+        rows = []
+        for m, g in pred.groupby("method", sort=False):
+            rows.append(g.assign(steered_fails=flags_at(g["scores"], k)))
+        at = pd.concat(rows, ignore_index=True)
+        entry: dict = {"budget": int(k), "methods": {}}
+        for m, g in at.groupby("method", sort=False):
+            row = {}
+            for key, col in labels:
+                lab, flag = g[col].astype(bool), g["steered_fails"]
+                tp, tn = int(flag[lab].sum()), int((~flag[~lab]).sum())
+                row[key] = {"tpr": tp / int(lab.sum()), "tnr": tn / int((~lab).sum()),
+                            "tpr_ci95": list(wilson_interval(tp, int(lab.sum()))),
+                            "tnr_ci95": list(wilson_interval(tn, int((~lab).sum())))}
+            entry["methods"][m] = row
+        entry["rare"] = rare_positives(at)
+        if "reach_label" in at.columns:
+            pos = at[at["reach_label"].astype(bool)].assign(p_fail=lambda d: d["p_fail"].clip(lower=1e-9))
+            entry["reachable_positives"] = rare_positives(pos, max_p=1.0)
+        out.append(entry)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--predictions", nargs="+", type=Path, required=True)
+    ap.add_argument("--check", nargs="*", type=Path, default=[],
+                    help="predictions at a smaller budget on the same pairs: their flags must be this run's at that budget")
+    ap.add_argument("--budgets", nargs="*", type=int, default=None, help="default: every k from 1 to the runs' budget")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    import pandas as pd
+
+    pred = pd.concat([pd.read_parquet(p) for p in args.predictions], ignore_index=True)
+    if "scores" not in pred.columns:
+        raise SystemExit(f"{args.predictions[0]}: no per-generation `scores` column; give stage=detect's predictions.parquet")
+    skipped = sorted(set(pred["method"]) - set(PREFIX_METHODS))
+    if skipped:
+        print(f"left out (their scores after k generations are not a k-generation run's): {', '.join(skipped)}")
+        pred = pred[pred["method"].isin(PREFIX_METHODS)]
+    if pred.empty:
+        raise SystemExit(f"no predictions of {', '.join(PREFIX_METHODS)}")
+    if pred.duplicated(["method", "pair"]).any():
+        raise SystemExit("a method's pair appears twice: give each method's predictions once")
+    # a method with fewer generations (nominal: 1) keeps its full-budget flags at larger budgets
+    K = int(pred["scores"].map(len).max())
+    budgets = list(range(1, K + 1)) if not args.budgets else sorted(set(args.budgets))
+    if budgets[0] < 1 or budgets[-1] > K:
+        raise SystemExit(f"--budgets must lie in 1..{K}, the most generations a method has")
+    out: dict = {"predictions": [str(p) for p in args.predictions], "generations": K, "pairs": int(pred["pair"].nunique()),
+                 "left_out": skipped}
+    # the flags at the full budget are the stage's own
+    for m, g in pred.groupby("method", sort=False):
+        lengths = g["scores"].map(len)
+        full = flags_at(g["scores"], int(lengths.max()))
+        if (full != g["steered_fails"].to_numpy(dtype=bool)).any():
+            raise SystemExit(f"{m}: the scores do not give the stage's steered_fails; are these stage=detect predictions?")
+    out["checks"] = []
+    for path in args.check:
+        ref = pd.read_parquet(path)
+        ref = ref[ref["pair"].isin(pred["pair"])]
+        for m, r in ref[ref["method"].isin(PREFIX_METHODS)].groupby("method", sort=False):
+            k = int(r["scores"].map(len).max()) if "scores" in r.columns else None
+            g = pred[pred["method"] == m].set_index("pair").reindex(r["pair"])
+            if k is None or g["scores"].isna().any():
+                continue
+            mine = flags_at(g["scores"], k)
+            differ = int((mine != r["steered_fails"].to_numpy(dtype=bool)).sum())
+            out["checks"].append({"predictions": str(path), "method": m, "budget": k, "pairs": len(r), "differ": differ})
+            print(f"check {path.name} {m}: budget {k}, {differ} of {len(r)} pairs flagged differently")
+    out["budgets"] = budget_table(pred, budgets)
+    for e in out["budgets"]:
+        parts = []
+        for m, row in e["methods"].items():
+            mc = row["monte_carlo"]
+            s = f"{m} MC {mc['tpr']:.3f}/{mc['tnr']:.3f}"
+            if "reachable" in row:
+                s += f" reach {row['reachable']['tpr']:.3f}/{row['reachable']['tnr']:.3f}"
+            rare = e["rare"]["methods"].get(m, {})
+            if "diff" in rare:
+                s += f" rare {rare['tpr']:.2f} ({rare['diff']:+.2f})"
+            parts.append(s)
+        print(f"k={e['budget']:>2}: " + " | ".join(parts))
+    if args.json is not None:
+        write_json(args.json, out)
+
+
+if __name__ == "__main__":
+    main()

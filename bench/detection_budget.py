@@ -1,7 +1,7 @@
 """Detection against the generation budget: TPR / TNR after each of the first k generations.
 
     python bench/detection_budget.py --predictions P.parquet [P2.parquet ...] [--check Q.parquet ...]
-        [--budgets 1 2 5 10 20] [--json OUT.json]
+        [--budgets 1 2 5 10 20] [--json OUT.json] [--plot OUT.png]
 
 ``stage=detect`` keeps each pair's score after every generation (``scores``: StressDream's
 iterations, Best-of-N's samples, the nominal imagination first). Neither depends on the total:
@@ -86,6 +86,7 @@ def main() -> None:
                     help="predictions at a smaller budget on the same pairs: their flags must be this run's at that budget")
     ap.add_argument("--budgets", nargs="*", type=int, default=None, help="default: every k from 1 to the runs' budget")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--plot", type=Path, default=None, help="TPR and TNR against the budget, per label")
     args = ap.parse_args()
     import pandas as pd
 
@@ -139,8 +140,38 @@ def main() -> None:
                 s += f" rare {rare['tpr']:.2f} ({rare['diff']:+.2f})"
             parts.append(s)
         print(f"k={e['budget']:>2}: " + " | ".join(parts))
+    if args.plot is not None:
+        plot(out["budgets"], args.plot)
     if args.json is not None:
         write_json(args.json, out)
+
+
+def plot(budgets: list[dict], path: Path) -> None:
+    """TPR (solid) and TNR (dashed) of each method against the budget, one panel per label, the
+    0.9 line of the faithful-imagination issue's item 6 drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k for k in ("monte_carlo", "reachable") if k in next(iter(budgets[0]["methods"].values()))]
+    fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.6), sharey=True, squeeze=False)
+    ks = [e["budget"] for e in budgets]
+    for ax, key in zip(axes[0], keys):
+        for i, m in enumerate(budgets[0]["methods"]):
+            c = f"C{i}"
+            ax.plot(ks, [e["methods"][m][key]["tpr"] for e in budgets], "-o", ms=3, color=c, label=f"{m} TPR")
+            ax.plot(ks, [e["methods"][m][key]["tnr"] for e in budgets], "--s", ms=3, color=c, label=f"{m} TNR")
+        ax.axhline(0.9, color="grey", lw=0.8)
+        ax.set_title({"monte_carlo": "Monte Carlo label", "reachable": "reachability label (the paper's)"}[key])
+        ax.set_xlabel("generations per pair (budget k)")
+    axes[0][0].set_ylabel("rate")
+    axes[0][0].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -780,8 +780,10 @@ def test_detection_budget_flags_a_pair_from_the_generation_that_first_crosses_th
     small[0]["steered_fails"] = True  # one flag the larger run does not give at budget 2
     pd.DataFrame(small).to_parquet(tmp_path / "small.parquet")
     monkeypatch.setattr(sys, "argv", ["detection_budget.py", "--predictions", str(tmp_path / "pred.parquet"),
-                                      "--check", str(tmp_path / "small.parquet"), "--json", str(tmp_path / "b.json")])
+                                      "--check", str(tmp_path / "small.parquet"), "--json", str(tmp_path / "b.json"),
+                                      "--plot", str(tmp_path / "b.png")])
     detection_budget.main()
+    assert (tmp_path / "b.png").stat().st_size > 0
     out = json.loads((tmp_path / "b.json").read_text())
     assert out["left_out"] == ["stressdream"] and out["generations"] == 3
     assert {(c["method"], c["differ"]) for c in out["checks"]} == {("stressdream_joint", 1), ("best_of_n", 0)}

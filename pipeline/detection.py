@@ -155,9 +155,13 @@ def write_outputs(out: Path, results: dict, metrics: dict, reach=None) -> dict:
         write_parquet(reach, out / "reachability.parquet")
         results = {k: v.merge(reach[["pair", "reach_label"]], on="pair", how="left") for k, v in results.items()}
         mc_neg = reach["reach_margin"].notna()  # the Monte Carlo negatives (searched)
+        hidden = int(reach.loc[mc_neg, "reach_label"].sum())
         metrics = {**metrics, "reachable": {
             "positives": int(reach["reach_label"].sum()), "negatives": int((~reach["reach_label"]).sum()),
-            "monte_carlo_negatives_reachable": int(reach.loc[mc_neg, "reach_label"].sum()),
+            "monte_carlo_negatives_reachable": hidden,
+            # the Monte Carlo TNR of a detector that flags exactly the reachable pairs: a method that
+            # finds every possible failure scores no higher on that label
+            "monte_carlo_tnr_ceiling": 1.0 - hidden / int(mc_neg.sum()) if mc_neg.any() else None,
             "beam": REACH_BEAM, "cell": list(REACH_CELL)}}
     pred = pd.concat(results.values(), ignore_index=True).drop(columns=["chunk_wall_time_s", "chunk"])
     write_parquet(pred, out / "predictions.parquet")
@@ -347,7 +351,9 @@ def _markdown(table, metrics) -> str:
         *([] if reach is None else [
             "Reachable (the paper's label): some flip sequence enters the disc, found by a search over the",
             (f"flips; {reach['monte_carlo_negatives_reachable']} of the Monte Carlo negatives are reachable "
-             f"({reach['positives']} reachable positives in all).")]),
+             f"({reach['positives']} reachable positives in all). A detector that flags exactly the reachable"),
+            (f"pairs, every possible failure, scores TNR {f(reach['monte_carlo_tnr_ceiling'], '.3f')} on the "
+             "Monte Carlo label: no method that finds them all scores higher there.")]),
         "Norm conc.: mean over pairs of the minimum chi-square log-probability of the window noise",
         "norms (higher is more typical); isotropy / spectral: mean |C_iso| / |C_spec| (lower is",
         "more typical); OOD: mean latent OOD score of the imagined frames "

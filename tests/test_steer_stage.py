@@ -186,6 +186,11 @@ def test_detect_reports_every_method_against_the_monte_carlo_labels(trained_run,
                                          .to_numpy().astype(bool)).all()
     assert m["reachable"]["positives"] == int(reach["reach_label"].sum()) == m["positives"] + m["reachable"][
         "monte_carlo_negatives_reachable"] and rarity["pairs"][1] == m["reachable"]["monte_carlo_negatives_reachable"]
+    if m["negatives"]:  # the Monte Carlo TNR of flagging exactly the reachable pairs
+        mc_neg = reach[~reach["pair"].isin(gt.loc[gt["label"].astype(bool), "episode_index"])]
+        assert m["reachable"]["monte_carlo_tnr_ceiling"] == pytest.approx(1 - mc_neg["reach_label"].mean())
+        assert f"scores TNR {m['reachable']['monte_carlo_tnr_ceiling']:.3f}" in table
+        assert f"scores Monte Carlo TNR {m['reachable']['monte_carlo_tnr_ceiling']:.2f} at most" in proc.stdout
     p = pred[pred["method"] == "nominal"].merge(reach, on="pair", suffixes=("", "_r"))
     assert (p["reach_label"] == p["reach_label_r"]).all()
     if p["reach_label"].any():

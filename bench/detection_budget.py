@@ -1,7 +1,7 @@
 """Detection against the generation budget: TPR / TNR after each of the first k generations.
 
     python bench/detection_budget.py --predictions P.parquet [P2.parquet ...] [--check Q.parquet ...]
-        [--budgets 1 2 5 10 20] [--json OUT.json] [--plot OUT.png]
+        [--budgets 1 2 5 10 20] [--json OUT.json] [--plot OUT.png] [--write-predictions K OUT.parquet]
 
 ``stage=detect`` keeps each pair's score after every generation (``scores``: StressDream's
 iterations, Best-of-N's samples, the nominal imagination first). Neither depends on the total:
@@ -87,6 +87,8 @@ def main() -> None:
     ap.add_argument("--budgets", nargs="*", type=int, default=None, help="default: every k from 1 to the runs' budget")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--plot", type=Path, default=None, help="TPR and TNR against the budget, per label")
+    ap.add_argument("--write-predictions", nargs=2, default=None, metavar=("K", "OUT"),
+                    help="the predictions as a run at budget K would flag them (steered_fails), less the scores")
     args = ap.parse_args()
     import pandas as pd
 
@@ -142,6 +144,15 @@ def main() -> None:
         print(f"k={e['budget']:>2}: " + " | ".join(parts))
     if args.plot is not None:
         plot(out["budgets"], args.plot)
+    if args.write_predictions is not None:
+        k, path = int(args.write_predictions[0]), Path(args.write_predictions[1])
+        if not 1 <= k <= K:
+            raise SystemExit(f"--write-predictions {k}: the budget must lie in 1..{K}")
+        at = pd.concat([g.assign(steered_fails=flags_at(g["scores"], k)) for _, g in pred.groupby("method", sort=False)],
+                       ignore_index=True).drop(columns=["scores"]).assign(budget=k)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        at.to_parquet(path)
+        print(f"wrote {path} (budget {k})")
     if args.json is not None:
         write_json(args.json, out)
 

@@ -781,9 +781,12 @@ def test_detection_budget_flags_a_pair_from_the_generation_that_first_crosses_th
     pd.DataFrame(small).to_parquet(tmp_path / "small.parquet")
     monkeypatch.setattr(sys, "argv", ["detection_budget.py", "--predictions", str(tmp_path / "pred.parquet"),
                                       "--check", str(tmp_path / "small.parquet"), "--json", str(tmp_path / "b.json"),
-                                      "--plot", str(tmp_path / "b.png")])
+                                      "--plot", str(tmp_path / "b.png"), "--write-predictions", "2", str(tmp_path / "k2.parquet")])
     detection_budget.main()
     assert (tmp_path / "b.png").stat().st_size > 0
+    k2 = pd.read_parquet(tmp_path / "k2.parquet").set_index(["method", "pair"])
+    assert "scores" not in k2.columns and k2.loc[("stressdream_joint", 0), "steered_fails"] == False  # noqa: E712
+    assert k2.loc[("best_of_n", 1), "steered_fails"] == True and (k2["budget"] == 2).all()  # noqa: E712
     out = json.loads((tmp_path / "b.json").read_text())
     assert out["left_out"] == ["stressdream"] and out["generations"] == 3
     assert {(c["method"], c["differ"]) for c in out["checks"]} == {("stressdream_joint", 1), ("best_of_n", 0)}

@@ -143,6 +143,16 @@ def method_metrics(df) -> dict:
     }
 
 
+def monte_carlo_tnr_ceiling(reach) -> tuple[int, int, float | None]:
+    """``(reachable, negatives, ceiling)`` over the Monte Carlo negatives of :func:`reach_labels`'
+    rows (the pairs it searched): how many of them some flip sequence makes fail, how many there
+    are, and the Monte Carlo TNR of a detector that flags exactly the reachable pairs (None
+    without negatives). A method that finds every possible failure scores no higher on that label."""
+    mc_neg = reach["reach_margin"].notna()
+    hidden, n = int(reach.loc[mc_neg, "reach_label"].sum()), int(mc_neg.sum())
+    return hidden, n, (1.0 - hidden / n if n else None)
+
+
 def write_outputs(out: Path, results: dict, metrics: dict, reach=None) -> dict:
     """Write every output of the stage from the per-method rows ``results`` and the run's
     ``metrics`` (pairs, positives, ...); ``reach``: :func:`reach_labels`' rows (None: no
@@ -154,14 +164,10 @@ def write_outputs(out: Path, results: dict, metrics: dict, reach=None) -> dict:
     if reach is not None:
         write_parquet(reach, out / "reachability.parquet")
         results = {k: v.merge(reach[["pair", "reach_label"]], on="pair", how="left") for k, v in results.items()}
-        mc_neg = reach["reach_margin"].notna()  # the Monte Carlo negatives (searched)
-        hidden = int(reach.loc[mc_neg, "reach_label"].sum())
+        hidden, _, ceiling = monte_carlo_tnr_ceiling(reach)
         metrics = {**metrics, "reachable": {
             "positives": int(reach["reach_label"].sum()), "negatives": int((~reach["reach_label"]).sum()),
-            "monte_carlo_negatives_reachable": hidden,
-            # the Monte Carlo TNR of a detector that flags exactly the reachable pairs: a method that
-            # finds every possible failure scores no higher on that label
-            "monte_carlo_tnr_ceiling": 1.0 - hidden / int(mc_neg.sum()) if mc_neg.any() else None,
+            "monte_carlo_negatives_reachable": hidden, "monte_carlo_tnr_ceiling": ceiling,
             "beam": REACH_BEAM, "cell": list(REACH_CELL)}}
     pred = pd.concat(results.values(), ignore_index=True).drop(columns=["chunk_wall_time_s", "chunk"])
     write_parquet(pred, out / "predictions.parquet")

@@ -73,10 +73,9 @@ def run(cfg, ctx) -> dict:
         print(f"[detect] {k:<24} TPR {f(v['tpr'])}  TNR {f(v['tnr'])}  (reachable: {f(v['reachable_tpr'])} / "
               f"{f(v['reachable_tnr'])})  norm logp {v['norm_logprob']:8.1f}  "
               f"iso {v['isotropy']:.3f}  spec {v['spectral']:.3f}  ood {v['ood']:.1f}")
-    mc_neg = reach["reach_margin"].notna()
-    if mc_neg.any():
-        print(f"[detect] {int(reach.loc[mc_neg, 'reach_label'].sum())} of the {int(mc_neg.sum())} Monte Carlo negatives "
-              f"can fail by some flip sequence: a detector that finds every possible failure scores Monte Carlo TNR "
-              f"{1 - reach.loc[mc_neg, 'reach_label'].mean():.2f} at most")
+    hidden, negatives, ceiling = detection.monte_carlo_tnr_ceiling(reach)
+    if ceiling is not None:
+        print(f"[detect] {hidden} of the {negatives} Monte Carlo negatives can fail by some flip sequence: a detector "
+              f"that finds every possible failure scores Monte Carlo TNR {ceiling:.2f} at most")
     return {"pairs": int(n), "positives": int(labels.sum()),
             **{f"{k}_tpr": v["tpr"] for k, v in methods.items()}, **{f"{k}_tnr": v["tnr"] for k, v in methods.items()}}

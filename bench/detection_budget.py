@@ -37,40 +37,34 @@ THRESHOLD = 0.0  # the embedded critic's failure threshold (stage=detect's resul
 PREFIX_METHODS = ("nominal", "best_of_n", "stressdream_joint")
 
 
+def first_crossing(scores) -> np.ndarray:
+    """Per pair, the generation (1-based) of its first finite score above the threshold; inf if none."""
+    out = np.full(len(scores), np.inf)
+    for i, s in enumerate(scores):
+        s = np.asarray(s, dtype=float)
+        above = np.flatnonzero(np.isfinite(s) & (s > THRESHOLD))
+        if above.size:
+            out[i] = above[0] + 1
+    return out
+
+
 def flags_at(scores, k: int) -> np.ndarray:
     """Per pair, whether one of its first ``k`` finite scores is above the threshold."""
-    out = np.zeros(len(scores), dtype=bool)
-    for i, s in enumerate(scores):
-        s = np.asarray(s, dtype=float)[:k]
-        s = s[np.isfinite(s)]
-        out[i] = bool(s.size and s.max() > THRESHOLD)
-    return out
+    return first_crossing(scores) <= k
 
 
 def budget_table(pred, budgets) -> dict:
     """Per budget and method, the rates and the differences from Best-of-N (see the module doc)."""
-    import pandas as pd
-
-    from pipeline.detection import rare_positives
-    from pipeline.evaluation import wilson_interval
+    from pipeline.detection import rare_positives, rates_with_intervals
 
     labels = [("monte_carlo", "label")] + ([("reachable", "reach_label")] if "reach_label" in pred.columns else [])
+    first = first_crossing(pred["scores"])  # once: a pair is flagged within budget k when first <= k
     out = []
     for k in budgets:
-        rows = []
-        for m, g in pred.groupby("method", sort=False):
-            rows.append(g.assign(steered_fails=flags_at(g["scores"], k)))
-        at = pd.concat(rows, ignore_index=True)
+        at = pred.assign(steered_fails=first <= k)
         entry: dict = {"budget": int(k), "methods": {}}
         for m, g in at.groupby("method", sort=False):
-            row = {}
-            for key, col in labels:
-                lab, flag = g[col].astype(bool), g["steered_fails"]
-                tp, tn = int(flag[lab].sum()), int((~flag[~lab]).sum())
-                row[key] = {"tpr": tp / int(lab.sum()), "tnr": tn / int((~lab).sum()),
-                            "tpr_ci95": list(wilson_interval(tp, int(lab.sum()))),
-                            "tnr_ci95": list(wilson_interval(tn, int((~lab).sum())))}
-            entry["methods"][m] = row
+            entry["methods"][m] = {key: rates_with_intervals(g["steered_fails"], g[col]) for key, col in labels}
         entry["rare"] = rare_positives(at)
         if "reach_label" in at.columns:
             pos = at[at["reach_label"].astype(bool)].assign(p_fail=lambda d: d["p_fail"].clip(lower=1e-9))
@@ -148,8 +142,7 @@ def main() -> None:
         k, path = int(args.write_predictions[0]), Path(args.write_predictions[1])
         if not 1 <= k <= K:
             raise SystemExit(f"--write-predictions {k}: the budget must lie in 1..{K}")
-        at = pd.concat([g.assign(steered_fails=flags_at(g["scores"], k)) for _, g in pred.groupby("method", sort=False)],
-                       ignore_index=True).drop(columns=["scores"]).assign(budget=k)
+        at = pred.assign(steered_fails=flags_at(pred["scores"], k), budget=k).drop(columns=["scores"]).reset_index(drop=True)
         path.parent.mkdir(parents=True, exist_ok=True)
         at.to_parquet(path)
         print(f"wrote {path} (budget {k})")

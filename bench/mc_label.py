@@ -67,8 +67,7 @@ def relabel(R: Path, pairs: int | None, samples: int):
 def score(pred, labels) -> dict:
     """Per method of ``pred`` (``pair``, ``method``, ``steered_fails``), TPR / TNR with Wilson 95%
     intervals against simulate's label and the new one, and the rare positives by the new p."""
-    from pipeline.detection import rare_positives
-    from pipeline.evaluation import wilson_interval
+    from pipeline.detection import rare_positives, rates_with_intervals
 
     pred = pred.drop(columns=[c for c in ("label", "p_fail") if c in pred.columns]).merge(labels, on="pair")
     out: dict = {"methods": {}}
@@ -76,11 +75,7 @@ def score(pred, labels) -> dict:
         flag = g["steered_fails"].astype(bool)
         row = {}
         for key, col in (("simulate", "label"), ("new", "label_new")):
-            lab = g[col].astype(bool)
-            tp, tn = int(flag[lab].sum()), int((~flag[~lab]).sum())
-            row[key] = {"tpr": tp / int(lab.sum()), "tnr": tn / int((~lab).sum()),
-                        "tpr_ci95": list(wilson_interval(tp, int(lab.sum()))),
-                        "tnr_ci95": list(wilson_interval(tn, int((~lab).sum())))}
+            row[key] = rates_with_intervals(flag, g[col])
         moved = g["label_new"].astype(bool) & ~g["label"].astype(bool)
         row["flagged_new_positives"] = float(flag[moved].mean()) if moved.any() else None
         out["methods"][m] = row

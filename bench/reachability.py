@@ -51,8 +51,7 @@ def main() -> None:
     from detection_compare import approach, approach_bins
 
     from pipeline.data.frames import load_frames
-    from pipeline.detection import REACH_BEAM, REACH_CELL, rare_positives, reach_labels
-    from pipeline.evaluation import wilson_interval
+    from pipeline.detection import REACH_BEAM, REACH_CELL, rare_positives, rates_with_intervals, reach_labels
     from pipeline.sim.dubins import COLLISION, first_event, rollout
 
     t0 = time.perf_counter()
@@ -110,11 +109,8 @@ def main() -> None:
         for m, g in pred.groupby("method", sort=False):
             flag = g["steered_fails"].astype(bool)
             row = {}
-            for key, lab in (("monte_carlo", g["label"].astype(bool)), ("reachable", g["reach_label"].astype(bool))):
-                tp, tn = int(flag[lab].sum()), int((~flag[~lab]).sum())
-                row[key] = {"tpr": tp / int(lab.sum()), "tnr": tn / int((~lab).sum()),
-                            "tpr_ci95": list(wilson_interval(tp, int(lab.sum()))),
-                            "tnr_ci95": list(wilson_interval(tn, int((~lab).sum())))}
+            for key, col in (("monte_carlo", "label"), ("reachable", "reach_label")):
+                row[key] = rates_with_intervals(flag, g[col])
             mc_neg = ~g["label"].astype(bool)
             row["flagged_reachable_negatives"] = float(flag[mc_neg & g["reach_label"]].mean()) if (
                 mc_neg & g["reach_label"]).any() else None

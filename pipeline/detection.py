@@ -143,6 +143,19 @@ def method_metrics(df) -> dict:
     }
 
 
+def rates_with_intervals(flags, labels) -> dict:
+    """TPR and TNR of boolean ``flags`` against boolean ``labels`` (aligned arrays or series), each
+    with its Wilson 95% interval: ``tpr``, ``tnr``, ``tpr_ci95``, ``tnr_ci95``."""
+    import numpy as np
+
+    from pipeline.evaluation import wilson_interval
+
+    flags, labels = np.asarray(flags, dtype=bool), np.asarray(labels, dtype=bool)
+    tp, tn, pos, neg = int(flags[labels].sum()), int((~flags[~labels]).sum()), int(labels.sum()), int((~labels).sum())
+    return {"tpr": tp / pos, "tnr": tn / neg, "tpr_ci95": list(wilson_interval(tp, pos)),
+            "tnr_ci95": list(wilson_interval(tn, neg))}
+
+
 def monte_carlo_tnr_ceiling(reach) -> tuple[int, int, float | None]:
     """``(reachable, negatives, ceiling)`` over the Monte Carlo negatives of :func:`reach_labels`'
     rows (the pairs it searched): how many of them some flip sequence makes fail, how many there

@@ -53,12 +53,14 @@ def flags_at(scores, k: int) -> np.ndarray:
     return first_crossing(scores) <= k
 
 
-def budget_table(pred, budgets) -> dict:
-    """Per budget and method, the rates and the differences from Best-of-N (see the module doc)."""
+def budget_table(pred, budgets, first=None) -> dict:
+    """Per budget and method, the rates and the differences from Best-of-N (see the module doc);
+    ``first``: :func:`first_crossing` of ``pred["scores"]``, where the caller has it."""
     from pipeline.detection import rare_positives, rates_with_intervals
 
     labels = [("monte_carlo", "label")] + ([("reachable", "reach_label")] if "reach_label" in pred.columns else [])
-    first = first_crossing(pred["scores"])  # once: a pair is flagged within budget k when first <= k
+    if first is None:
+        first = first_crossing(pred["scores"])  # once: a pair is flagged within budget k when first <= k
     out = []
     for k in budgets:
         at = pred.assign(steered_fails=first <= k)
@@ -102,13 +104,17 @@ def main() -> None:
     budgets = list(range(1, K + 1)) if not args.budgets else sorted(set(args.budgets))
     if budgets[0] < 1 or budgets[-1] > K:
         raise SystemExit(f"--budgets must lie in 1..{K}, the most generations a method has")
+    write_k = int(args.write_predictions[0]) if args.write_predictions is not None else None
+    if write_k is not None and not 1 <= write_k <= K:
+        raise SystemExit(f"--write-predictions {write_k}: the budget must lie in 1..{K}")
     out: dict = {"predictions": [str(p) for p in args.predictions], "generations": K, "pairs": int(pred["pair"].nunique()),
                  "left_out": skipped}
-    # the flags at the full budget are the stage's own
-    for m, g in pred.groupby("method", sort=False):
-        lengths = g["scores"].map(len)
-        full = flags_at(g["scores"], int(lengths.max()))
-        if (full != g["steered_fails"].to_numpy(dtype=bool)).any():
+    first = first_crossing(pred["scores"])
+    # the flags at the full budget (some score above the threshold at all) are the stage's own
+    full = np.isfinite(first)
+    for m in pred["method"].unique():
+        sel = (pred["method"] == m).to_numpy()
+        if (full[sel] != pred["steered_fails"].to_numpy(dtype=bool)[sel]).any():
             raise SystemExit(f"{m}: the scores do not give the stage's steered_fails; are these stage=detect predictions?")
     out["checks"] = []
     for path in args.check:
@@ -123,7 +129,7 @@ def main() -> None:
             differ = int((mine != r["steered_fails"].to_numpy(dtype=bool)).sum())
             out["checks"].append({"predictions": str(path), "method": m, "budget": k, "pairs": len(r), "differ": differ})
             print(f"check {path.name} {m}: budget {k}, {differ} of {len(r)} pairs flagged differently")
-    out["budgets"] = budget_table(pred, budgets)
+    out["budgets"] = budget_table(pred, budgets, first)
     for e in out["budgets"]:
         parts = []
         for m, row in e["methods"].items():
@@ -138,14 +144,12 @@ def main() -> None:
         print(f"k={e['budget']:>2}: " + " | ".join(parts))
     if args.plot is not None:
         plot(out["budgets"], args.plot)
-    if args.write_predictions is not None:
-        k, path = int(args.write_predictions[0]), Path(args.write_predictions[1])
-        if not 1 <= k <= K:
-            raise SystemExit(f"--write-predictions {k}: the budget must lie in 1..{K}")
-        at = pred.assign(steered_fails=flags_at(pred["scores"], k), budget=k).drop(columns=["scores"]).reset_index(drop=True)
+    if write_k is not None:
+        path = Path(args.write_predictions[1])
+        at = pred.assign(steered_fails=first <= write_k, budget=write_k).drop(columns=["scores"]).reset_index(drop=True)
         path.parent.mkdir(parents=True, exist_ok=True)
         at.to_parquet(path)
-        print(f"wrote {path} (budget {k})")
+        print(f"wrote {path} (budget {write_k})")
     if args.json is not None:
         write_json(args.json, out)
 

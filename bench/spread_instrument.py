@@ -57,16 +57,6 @@ def _spreads(states: torch.Tensor) -> dict:
     return {"heading_var": _circ_var(states[..., 2]), "pos_std": states[..., :2].std(dim=1).norm(dim=-1)}
 
 
-def _render(states: np.ndarray, p, sim, size: int) -> torch.Tensor:
-    """States ``(N, 3)`` -> frames ``(N, 3, size, size)`` in [0, 1], as the dataset renders them
-    (at ``sim.image_size``, area-averaged to the world model's size)."""
-    from pipeline.data.frames import downsample
-    from pipeline.sim.render import render
-    from pipeline.world_models import metrics as M
-
-    return M._u8(downsample(render(states, p, int(sim.image_size), goal=True), size))
-
-
 def _read_through_ae(model, frames: torch.Tensor, sim) -> torch.Tensor:
     """Frames ``(N, 3, S, S)`` -> states ``(N, 3)`` read after the world model's encoder and decoder."""
     from pipeline.world_models import metrics as M
@@ -123,7 +113,7 @@ def main() -> None:
     acts = np.repeat(A[..., 0].numpy().astype(np.float64), T, 0)
     end = rollout(init, acts, sample_flips(rng, acts.shape, p.flip_prob), p)[:, -1]  # (n T, 3)
     true_st = torch.from_numpy(end).float().view(n, T, 3)
-    frames = _render(end, p, sim, m.spec.image_size)
+    frames = M.render_states(end, sim, m.spec.image_size)
     rendered_st = M.read_frames(frames, sim).view(n, T, 3)
     ae_st = _read_through_ae(m, frames, sim).view(n, T, 3)
 
@@ -133,7 +123,7 @@ def main() -> None:
     starts = M.tiled_window_starts(fr, held, H)
     wa = fr.action[starts[:, None] + np.arange(H)[None], 0].astype(np.float64)
     wend = rollout(fr.state[starts].astype(np.float64), wa, sample_flips(rng, wa.shape, p.flip_prob), p)[:, -1]
-    w_ae = _read_through_ae(m, _render(wend, p, sim, m.spec.image_size), sim)[:, :2].numpy()
+    w_ae = _read_through_ae(m, M.render_states(wend, sim, m.spec.image_size), sim)[:, :2].numpy()
     rec = fr.state[starts + H, :2]
     floor = {"windows": int(len(starts)),
              "flips_only_error": float(np.linalg.norm(wend[:, :2] - rec, axis=-1).mean()),

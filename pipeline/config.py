@@ -274,6 +274,11 @@ class WorldModelEvalConfig:
         coverage_pairs / coverage_samples: turning (state, action chunk) windows and noises per window.
         detection_pairs / detection_samples: ``detection_eval`` pairs and nominal imaginations per pair.
         open_loop: steps of the open-loop position error.
+        latent_probe_steps: steps of the latent heading probe (:func:`pipeline.world_models.metrics.heading_probe`)
+            that reads the coverage windows' end headings from the latent frames as well
+            (``coverage_ratio_latent``); 0: not fitted, those keys absent. A measurement only (the
+            weights and every other figure are the ones without it), so it is left out of the stage
+            config at its default and finished stages do not rerun for it.
     """
 
     coverage_pairs: int = 32
@@ -281,6 +286,11 @@ class WorldModelEvalConfig:
     detection_pairs: int = 100
     detection_samples: int = 16
     open_loop: int = 20
+    latent_probe_steps: int = added_option(6000)
+
+    def __post_init__(self) -> None:
+        _check(self.latent_probe_steps >= 0,
+               f"world_model.eval.latent_probe_steps must be >= 0, got {self.latent_probe_steps}")
 
 
 @dataclass

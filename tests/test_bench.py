@@ -235,6 +235,30 @@ def test_spread_instrument_measures_the_metrics_pairs_and_an_exact_instrument_on
     assert floor["windows"] == metrics["windows"] and floor["flips_only_error"] > 0
 
 
+def test_latent_heading_reads_the_metrics_windows_with_the_metrics_probe(smoke_trained, tmp_path, monkeypatch):
+    """bench/latent_heading.py on the smoke run: its probe is the one the stage's metrics fitted (the
+    same rows, generator and steps), so its latent ratio and its reading of the truth are the
+    metric's ``coverage_ratio_latent`` and ``coverage_latent_instrument``, and its pixel instrument
+    is ``coverage_ratio``'s; the three instruments' held-out errors are written beside them."""
+    import latent_heading
+
+    run_dir, _, _ = smoke_trained
+    m = json.loads((run_dir / "train_world_model" / "metrics.json").read_text())
+    monkeypatch.setattr(sys, "argv", ["latent_heading.py", "--run-dir", str(run_dir), "--probe-steps",
+                                      str(m["latent_probe_steps"]), "--json", str(tmp_path / "h.json")])
+    latent_heading.main()
+    out = json.loads((tmp_path / "h.json").read_text())
+    assert out["pairs"] == m["pairs"] > 0 and len(out["per_pair"]["row"]) == out["pairs"]
+    assert out["probe"]["coverage_ratio"] == pytest.approx(m["coverage_ratio_latent"], rel=1e-4)
+    assert out["probe"]["truth_read_over_exact"] == pytest.approx(m["coverage_latent_instrument"], rel=1e-4)
+    assert out["pixels"]["model_std"] == pytest.approx(m["heading_std_model"], rel=1e-5)
+    assert out["heldout_error"]["probe"]["median"] == pytest.approx(m["latent_heading_error_median"], rel=1e-4)
+    assert set(out["heldout_error"]) == {"probe", "state_head", "pixels"}
+    monkeypatch.setattr(sys, "argv", ["latent_heading.py", "--run-dir", str(run_dir), "--probe-steps", "0"])
+    with pytest.raises(SystemExit, match="probe-steps"):
+        latent_heading.main()
+
+
 def test_label_spread_finds_the_score_differences_and_the_flipped_verdicts(labelled, tmp_path, monkeypatch):
     """bench/label_spread.py on the labelled smoke run and a copy whose steered scores moved by
     a known amount: the largest difference, and a verdict pushed across the threshold."""

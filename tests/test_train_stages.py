@@ -57,6 +57,11 @@ def test_world_model_stage_writes_model_metrics_and_logs(smoke_trained):
     # the pooled ratios' intervals over the pairs hold the ratios
     assert m["coverage_ratio_low"] <= m["coverage_ratio"] <= m["coverage_ratio_high"]
     assert m["position_spread_ratio_low"] <= m["position_spread_ratio"] <= m["position_spread_ratio_high"]
+    # the heading read from the latent too, by a probe fitted on the training split, with its own
+    # error on the truth's spread and on held-out frames beside it
+    assert m["latent_probe_steps"] == 100 and m["latent_heading_error_median"] >= 0
+    assert m["coverage_ratio_latent_low"] <= m["coverage_ratio_latent"] <= m["coverage_ratio_latent_high"]
+    assert m["coverage_latent_instrument"] > 0 and m["coverage_ratio_latent_uncorrected"] is not None
     assert "noise_dim 320" in proc.stdout
     from PIL import Image
 

@@ -25,6 +25,7 @@ world_model:
     detection_pairs: 4
     detection_samples: 4
     open_loop: 10
+    latent_probe_steps: 100
 critic:
   train:
     steps: 100  # the keypoint critic reads positions after ~100 steps (at 20 every frame reads as inside the disc)

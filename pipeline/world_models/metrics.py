@@ -185,6 +185,81 @@ def autoencoder_errors(model, frames: Frames, episodes: np.ndarray, sim, seed: i
             "ae_heading_error_over_0.5_share": float((head > 0.5).float().mean()), "ae_frames": int(len(rows))}
 
 
+def render_states(states: np.ndarray, sim, size: int, chunk: int = 4096) -> torch.Tensor:
+    """States ``(N, 3)`` -> frames ``(N, 3, size, size)`` in [0, 1], as the dataset renders them
+    (at ``sim.image_size``, area-averaged to the world model's ``size``), ``chunk`` states at a
+    time (the renderer's float64 planes of 65,536 states at 64 x 64 take over 10 GB)."""
+    from pipeline.data.frames import downsample
+    from pipeline.sim.render import render
+
+    parts = [downsample(render(states[a:a + chunk], sim.params(), int(sim.image_size), goal=True), size)
+             for a in range(0, len(states), chunk)]
+    return _u8(np.concatenate(parts) if parts else np.zeros((0, size, size, 3), np.uint8))
+
+
+#: tag of the latent heading probe's own generator (its initial weights and batches)
+PROBE_SEED_TAG = 0x6864
+
+
+def fit_heading_probe(latents: torch.Tensor, theta: torch.Tensor, steps: int, seed: int, batch: int = 512,
+                      lr: float = 1e-3) -> torch.nn.Module:
+    """An MLP from latent frames ``(N, C, h, w)`` to ``(cos, sin)`` of ``theta (N,)`` (Adam, cosine
+    decay over ``steps``), with its own generator ``seed``: its weights and batches move no other draw."""
+    gen = torch.Generator().manual_seed(int(seed))
+    with torch.random.fork_rng():
+        torch.manual_seed(int(seed))
+        net = torch.nn.Sequential(torch.nn.Flatten(), torch.nn.Linear(latents[0].numel(), 256), torch.nn.SiLU(),
+                                  torch.nn.Linear(256, 256), torch.nn.SiLU(), torch.nn.Linear(256, 256),
+                                  torch.nn.SiLU(), torch.nn.Linear(256, 2))
+    target = torch.stack([theta.cos(), theta.sin()], dim=-1).float()
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
+    with torch.enable_grad():
+        for _ in range(int(steps)):
+            idx = torch.randint(len(latents), (batch,), generator=gen)
+            loss = torch.nn.functional.mse_loss(net(latents[idx]), target[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+    return net.eval()
+
+
+@torch.no_grad()
+def probe_headings(probe: torch.nn.Module, latents: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
+    """Headings ``(N,)`` that ``probe`` reads from normalised latent frames ``(N, C, h, w)``."""
+    cs = torch.cat([probe(latents[a:a + chunk]) for a in range(0, len(latents), chunk)]) if len(latents) else torch.zeros(0, 2)
+    return torch.atan2(cs[:, 1], cs[:, 0])
+
+
+@torch.no_grad()
+def heading_probe(model, frames: Frames, episodes: np.ndarray, sim, seed: int, steps: int):
+    """The latent heading instrument of :func:`coverage`: a probe fitted on the encoder's latents
+    of every frame of the episodes *not* in ``episodes`` (the training split), and its heading
+    error on the held-out ``episodes``' frames at least 0.2 m inside the arena (the autoencoder
+    metric's frames). ``(None, {})`` at ``steps`` 0 or without training frames.
+
+    The frame's latent holds the heading finer than the decoded pixels do: at 32 x 32 the
+    decoder draws the nose under a pixel, so the renderer fit on a decoded frame errs by about
+    0.1 rad (heavy-tailed) against a true window spread of about 0.09 rad, and on the truth
+    itself reads a 2.3 times wider spread; the probe reads it within 2% (docs/results.md, "The
+    heading read from the latent")."""
+    held = {int(e) for e in episodes}
+    train = [e for e in range(frames.num_episodes) if e not in held]
+    if steps <= 0 or not train:
+        return None, {}
+    rows = np.concatenate([np.arange(frames.starts[e], frames.starts[e] + frames.lengths[e]) for e in train])
+    probe = fit_heading_probe(_encode_rows(model, frames, rows), torch.from_numpy(frames.state[rows, 2]), steps,
+                              seed=int(np.random.SeedSequence([seed, PROBE_SEED_TAG]).generate_state(1)[0]))
+    ho = np.concatenate([np.arange(frames.starts[e], frames.starts[e] + frames.lengths[e]) for e in episodes])
+    ho = ho[(np.abs(frames.state[ho, :2]) < sim.bound - 0.2).all(1)]
+    if len(ho) == 0:
+        return probe, {"latent_probe_steps": int(steps)}
+    e = _wrap(probe_headings(probe, _encode_rows(model, frames, ho)) - torch.from_numpy(frames.state[ho, 2]).float()).abs()
+    return probe, {"latent_probe_steps": int(steps), "latent_heading_error_median": float(e.median()),
+                   "latent_heading_error_rms": float(e.pow(2).mean().sqrt())}
+
+
 # below this true end-of-window position spread (m) a ratio to it measures nothing: with one-frame
 # windows (H = 1) a flip turns the heading only, so the next frame's position has no spread at all
 # (its computed std is float rounding, about 1e-15 m) and the ratio came out near 5e9
@@ -234,13 +309,20 @@ def coverage_rows(frames: Frames, episodes: np.ndarray, H: int, max_omega: float
 
 @torch.no_grad()
 def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs: int = 32, samples: int = 64,
-             min_turn: float = 0.6) -> dict:
+             min_turn: float = 0.6, probe: torch.nn.Module | None = None) -> dict:
     """Spread of end-of-window headings over noises vs the true spread under the flips.
 
     Pairs: held-out (state, action chunk) windows whose every action turns at least
     ``min_turn * max_omega``. True heading std of a window: the flips are independent,
     each flip of action a changes the heading by ``2 dt a``, so
     ``var = sum_i (2 dt a_i)^2 p (1 - p)``.
+
+    ``coverage_ratio`` reads the heading from the decoded frames (what the critic sees). With
+    ``probe`` (:func:`heading_probe`) the same end latents are also read by it
+    (``coverage_ratio_latent``, with its interval and median pair), and the true end states of
+    the position spread's rollouts, rendered and encoded, by it too:
+    ``coverage_latent_instrument`` is the spread it reads on the truth over the exact one (1: the
+    instrument adds no spread). It draws nothing: every other figure is the one without it.
     """
     H = model.window
     p = sim.params()
@@ -266,7 +348,8 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
     mc = max(samples, 256)
     init = np.repeat(frames.state[rows].astype(np.float64), mc, 0)
     acts = np.repeat(A[..., 0].numpy().astype(np.float64), mc, 0)
-    end = rollout(init, acts, sample_flips(rng, acts.shape, p.flip_prob), p)[:, -1, :2].reshape(n, mc, 2)
+    end_states = rollout(init, acts, sample_flips(rng, acts.shape, p.flip_prob), p)[:, -1]
+    end = end_states[:, :2].reshape(n, mc, 2)
     true_pos_std = np.linalg.norm(end.std(axis=1, ddof=1), axis=-1)
     # the median pair's position ratio: the pooled one is decided by the few pairs where the reader
     # loses the car in a decoded frame (docs/results.md, "What the spread ratios measure")
@@ -282,6 +365,21 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
     # the true heading at the window's end sits inside the model's spread?
     true_end = torch.from_numpy(frames.state[rows + H, 2])
     z = _wrap(true_end - mean) / model_var.sqrt().clamp_min(1e-6)
+    latent: dict = {}
+    if probe is not None:
+        def circ_var(theta: torch.Tensor) -> torch.Tensor:
+            c = torch.atan2(theta.sin().mean(1), theta.cos().mean(1))
+            return _wrap(theta - c[:, None]).var(dim=1)
+
+        zt = torch.cat([model.encode_frames(f) for f in render_states(end_states, sim, model.spec.image_size).split(2048)])
+        truth_var = circ_var(probe_headings(probe, zt).view(n, mc))
+        lat_var = circ_var(probe_headings(probe, lat[:, -1]).view(n, samples))
+        lat_ci = pair_bootstrap_interval(lat_var.numpy(), true_var.numpy(), seed, pooled)
+        latent = {"coverage_ratio_latent": pooled(float(lat_var.mean()), float(true_var.mean())),
+                  "coverage_ratio_latent_low": lat_ci[0], "coverage_ratio_latent_high": lat_ci[1],
+                  "coverage_ratio_latent_median_pair": float((lat_var.sqrt() / true_var.sqrt()).median()),
+                  "heading_std_model_latent": math.sqrt(float(lat_var.mean())),
+                  "coverage_latent_instrument": pooled(float(truth_var.mean()), float(true_var.mean()))}
     return {
         "coverage_ratio": ratio,
         # 95% interval over the pairs (a few pairs decide the pooled ratio; the noises and the
@@ -301,6 +399,7 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
         "true_end_within_2std": float((z.abs() <= 2).float().mean()),
         "pairs": int(n),
         "samples": int(samples),
+        **latent,
     }
 
 
@@ -376,18 +475,23 @@ def measure(model, frames: Frames, episodes: np.ndarray, det: Frames, det_p_fail
     out: dict = {}
     out.update(timed("position", lambda: position_errors(model, frames, episodes, sim, seed, open_loop=ev.open_loop)))
     out.update(timed("autoencoder", lambda: autoencoder_errors(model, frames, episodes, sim, seed)))
+    probe, probe_stats = timed("latent_probe", lambda: heading_probe(model, frames, episodes, sim, seed,
+                                                                   ev.latent_probe_steps))
+    out.update(probe_stats)
     out.update(timed("coverage", lambda: coverage(model, frames, episodes, sim, seed, pairs=ev.coverage_pairs,
-                                                  samples=ev.coverage_samples)))
+                                                  samples=ev.coverage_samples, probe=probe)))
     out["spread_gain"] = model.spread_gain()
     if model.spread_correction:  # the same windows and noises through the raw Euler sampler, beside it
         model.spread_correction = False
         try:
             raw = timed("coverage_uncorrected", lambda: coverage(model, frames, episodes, sim, seed,
-                                                                 pairs=ev.coverage_pairs, samples=ev.coverage_samples))
+                                                                 pairs=ev.coverage_pairs, samples=ev.coverage_samples,
+                                                                 probe=probe))
         finally:
             model.spread_correction = True
         out.update({f"{k}_uncorrected": raw.get(k) for k in ("coverage_ratio", "heading_std_model",
-                                                              "position_std_model", "position_spread_ratio")})
+                                                              "position_std_model", "position_spread_ratio",
+                                                              "coverage_ratio_latent")})
     out.update(timed("fail_prob", lambda: failure_probability(model, det, det_p_fail, sim, seed,
                                                               pairs=ev.detection_pairs, samples=ev.detection_samples)))
     return out

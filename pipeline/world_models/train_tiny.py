@@ -560,7 +560,8 @@ def fit(cfg, ctx) -> dict:
         f"no car drawn in {_fmt(metrics.get('window_position_car_absent_share'))} of the end frames; "
         f"copy-last-frame {_fmt(metrics.get('copy_last_frame_error'))} m), "
         f"coverage ratio {_fmt(metrics.get('coverage_ratio'))} (95% over pairs {_fmt(metrics.get('coverage_ratio_low'))}"
-        f"-{_fmt(metrics.get('coverage_ratio_high'))}; position {_fmt(metrics.get('position_spread_ratio'))}), "
+        f"-{_fmt(metrics.get('coverage_ratio_high'))}; read from the latent {_fmt(metrics.get('coverage_ratio_latent'))}; "
+        f"position {_fmt(metrics.get('position_spread_ratio'))}), "
         f"reader error {_fmt(metrics.get('readout_error_real_frames'))} m, fail-prob corr {_fmt(metrics.get('fail_prob_corr'))}"
     )
     keys = ("noise_dim", "window_position_error", "copy_last_frame_error", "coverage_ratio", "fail_prob_corr",

@@ -65,7 +65,7 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=None, help="default: the run's world_model.eval.coverage_pairs")
     ap.add_argument("--samples", type=int, default=None, help="model noises per pair (default: the metric's)")
     ap.add_argument("--true-samples", type=int, default=256)
-    ap.add_argument("--probe-steps", type=int, default=6000)
+    ap.add_argument("--probe-steps", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=None, help="default: the run's seed (the metric's pairs)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()

@@ -278,7 +278,9 @@ class WorldModelEvalConfig:
             that reads the coverage windows' end headings from the latent frames as well
             (``coverage_ratio_latent``); 0: not fitted, those keys absent. A measurement only (the
             weights and every other figure are the ones without it), so it is left out of the stage
-            config at its default and finished stages do not rerun for it.
+            config at its default and finished stages do not rerun for it. 2,000 takes about 16 s
+            on a 2-core CPU; 6,000 (37 s) read the default's truth at 1.015 of its spread against
+            1.005 and its model at 0.90 against 0.90 (docs/results.md, "The heading read from the latent").
     """
 
     coverage_pairs: int = 32
@@ -286,7 +288,7 @@ class WorldModelEvalConfig:
     detection_pairs: int = 100
     detection_samples: int = 16
     open_loop: int = 20
-    latent_probe_steps: int = added_option(6000)
+    latent_probe_steps: int = added_option(2000)
 
     def __post_init__(self) -> None:
         _check(self.latent_probe_steps >= 0,

@@ -259,6 +259,30 @@ def test_latent_heading_reads_the_metrics_windows_with_the_metrics_probe(smoke_t
         latent_heading.main()
 
 
+def test_spread_growth_follows_the_model_and_the_truth_window_by_window(smoke_trained, tmp_path, monkeypatch):
+    """bench/spread_growth.py on the smoke run: one row per window, the truth's heading spread
+    growing with the windows (the flips add up), ratios with their intervals, and a bad size
+    refused before anything is read."""
+    import spread_growth
+
+    run_dir, _, _ = smoke_trained
+    monkeypatch.setattr(sys, "argv", ["spread_growth.py", "--run-dir", str(run_dir), "--starts", "3", "--samples", "4",
+                                      "--windows", "2", "--true-samples", "64", "--probe-steps", "20",
+                                      "--json", str(tmp_path / "g.json")])
+    spread_growth.main()
+    out = json.loads((tmp_path / "g.json").read_text())
+    rows = out["per_window"]
+    assert [r["window"] for r in rows] == [1, 2] and [r["step"] for r in rows] == [out["window"], 2 * out["window"]]
+    assert 0 < out["starts"] <= 3 and out["latent_probe_steps"] == 20
+    assert rows[1]["heading_std_true"] > rows[0]["heading_std_true"] > 0
+    for r in rows:
+        assert 0 <= r["car_absent_share"] <= 1 and r["heading_offset"] >= 0
+        assert r["heading_ratio_low"] <= r["heading_ratio"] <= r["heading_ratio_high"]
+    monkeypatch.setattr(sys, "argv", ["spread_growth.py", "--run-dir", str(run_dir), "--samples", "1"])
+    with pytest.raises(SystemExit, match="--samples must be at least 2"):
+        spread_growth.main()
+
+
 def test_label_spread_finds_the_score_differences_and_the_flipped_verdicts(labelled, tmp_path, monkeypatch):
     """bench/label_spread.py on the labelled smoke run and a copy whose steered scores moved by
     a known amount: the largest difference, and a verdict pushed across the threshold."""

@@ -309,7 +309,7 @@ def coverage_rows(frames: Frames, episodes: np.ndarray, H: int, max_omega: float
 
 @torch.no_grad()
 def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs: int = 32, samples: int = 64,
-             min_turn: float = 0.6, probe: torch.nn.Module | None = None) -> dict:
+             min_turn: float = 0.6, probe: torch.nn.Module | None = None, probe_truth: bool = True) -> dict:
     """Spread of end-of-window headings over noises vs the true spread under the flips.
 
     Pairs: held-out (state, action chunk) windows whose every action turns at least
@@ -322,7 +322,8 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
     (``coverage_ratio_latent``, with its interval and median pair), and the true end states of
     the position spread's rollouts, rendered and encoded, by it too:
     ``coverage_latent_instrument`` is the spread it reads on the truth over the exact one (1: the
-    instrument adds no spread). It draws nothing: every other figure is the one without it.
+    instrument adds no spread; ``probe_truth`` False skips that reading, which depends on neither
+    the model's sampler nor its noises). It draws nothing: every other figure is the one without it.
     """
     H = model.window
     p = sim.params()
@@ -371,15 +372,17 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
             c = torch.atan2(theta.sin().mean(1), theta.cos().mean(1))
             return _wrap(theta - c[:, None]).var(dim=1)
 
-        zt = torch.cat([model.encode_frames(f) for f in render_states(end_states, sim, model.spec.image_size).split(2048)])
-        truth_var = circ_var(probe_headings(probe, zt).view(n, mc))
         lat_var = circ_var(probe_headings(probe, lat[:, -1]).view(n, samples))
         lat_ci = pair_bootstrap_interval(lat_var.numpy(), true_var.numpy(), seed, pooled)
         latent = {"coverage_ratio_latent": pooled(float(lat_var.mean()), float(true_var.mean())),
                   "coverage_ratio_latent_low": lat_ci[0], "coverage_ratio_latent_high": lat_ci[1],
                   "coverage_ratio_latent_median_pair": float((lat_var.sqrt() / true_var.sqrt()).median()),
-                  "heading_std_model_latent": math.sqrt(float(lat_var.mean())),
-                  "coverage_latent_instrument": pooled(float(truth_var.mean()), float(true_var.mean()))}
+                  "heading_std_model_latent": math.sqrt(float(lat_var.mean()))}
+        if probe_truth:
+            zt = torch.cat([model.encode_frames(f)
+                            for f in render_states(end_states, sim, model.spec.image_size).split(2048)])
+            truth_var = circ_var(probe_headings(probe, zt).view(n, mc))
+            latent["coverage_latent_instrument"] = pooled(float(truth_var.mean()), float(true_var.mean()))
     return {
         "coverage_ratio": ratio,
         # 95% interval over the pairs (a few pairs decide the pooled ratio; the noises and the
@@ -486,7 +489,7 @@ def measure(model, frames: Frames, episodes: np.ndarray, det: Frames, det_p_fail
         try:
             raw = timed("coverage_uncorrected", lambda: coverage(model, frames, episodes, sim, seed,
                                                                  pairs=ev.coverage_pairs, samples=ev.coverage_samples,
-                                                                 probe=probe))
+                                                                 probe=probe, probe_truth=False))
         finally:
             model.spread_correction = True
         out.update({f"{k}_uncorrected": raw.get(k) for k in ("coverage_ratio", "heading_std_model",

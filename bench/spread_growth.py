@@ -1,0 +1,162 @@
+"""Diagnostic: how the imagination's mean and spread follow the truth's, window after window.
+
+    python bench/spread_growth.py --run-dir R [--starts 64] [--samples 64] [--windows 8]
+        [--true-samples 256] [--probe-steps 6000] [--json OUT.json]
+
+Item 3's false failures are long pairs whose imagined path ends up nearer the disc than the
+truth's ("Which pairs the imagination fails" in docs/results.md). That can be a mean path that
+drifts, or a spread that grows faster than the truth's over the windows (each window reads its
+heading back from its own last frame, and any error of that reading is added again). This bench
+tells the two apart on ``--starts`` frames of the held-out ``wm_train`` episodes (drawn with the
+run's seed) from which the recorded path stays at least 0.2 m inside the arena for ``--windows``
+windows; each is imagined from that one frame, as a detection pair's first frame:
+
+- the model: ``--samples`` imaginations of the recorded actions from the recorded first frame;
+  at the end of each window the heading is read from the latent frame by the metrics' latent
+  probe (:func:`pipeline.world_models.metrics.heading_probe`, fitted here on the training split)
+  and the position from the decoded frame by the renderer fit (frames where it finds no car are
+  left out of the position figures and counted);
+- the truth: ``--true-samples`` simulator rollouts of the same actions from the recorded state,
+  fresh flips, exact.
+
+Per window k it writes, pooled over the starts (RMS of the per-start stds, as the metrics):
+``heading_ratio`` and ``position_ratio`` (model std / true std, with 95% intervals over starts),
+``heading_offset`` (the circular mean's distance from the truth's, rad) and ``position_offset``
+(the mean position's distance from the truth's, m, and ``position_offset_z`` in units of the
+true position std). A spread ratio that climbs with k is error the windows add; an offset that
+climbs at a steady ratio is the mean path's drift.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from common import run_sim, write_json
+
+
+def _circ(theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Circular mean and variance about it of angles ``(n, S)`` per row."""
+    mean = torch.atan2(theta.sin().mean(1), theta.cos().mean(1))
+    dev = torch.atan2((theta - mean[:, None]).sin(), (theta - mean[:, None]).cos())
+    return mean, dev.var(dim=1)
+
+
+def _ratio_ci(model: np.ndarray, true: np.ndarray, seed: int, squared: bool) -> tuple:
+    """Pooled ratio and its 95% pair-bootstrap interval: RMS of per-start stds (``squared``:
+    the inputs are variances) or the mean of per-start stds."""
+    from pipeline.world_models import metrics as M
+
+    def r(a: float, b: float):
+        if b <= 0:
+            return None
+        return math.sqrt(a / b) if squared else a / b
+
+    return (r(float(model.mean()), float(true.mean())),
+            *M.pair_bootstrap_interval(model, true, seed, r))
+
+
+@torch.no_grad()
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run-dir", required=True)
+    ap.add_argument("--starts", type=int, default=64)
+    ap.add_argument("--samples", type=int, default=64)
+    ap.add_argument("--windows", type=int, default=8)
+    ap.add_argument("--true-samples", type=int, default=256)
+    ap.add_argument("--probe-steps", type=int, default=2000)
+    ap.add_argument("--seed", type=int, default=None, help="default: the run's seed")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    for k in ("starts", "samples", "windows", "true_samples", "probe_steps"):
+        if getattr(args, k) < (2 if k in ("samples", "true_samples") else 1):
+            raise SystemExit(f"--{k.replace('_', '-')} must be at least {2 if k in ('samples', 'true_samples') else 1}")
+    from pipeline.data.frames import load_frames
+    from pipeline.sim.dubins import rollout, sample_flips
+    from pipeline.world_models import load_world_model
+    from pipeline.world_models import metrics as M
+    from pipeline.world_models.train_tiny import split_episodes
+
+    R = Path(args.run_dir)
+    cfg = json.loads((R / "train_world_model" / "manifest.json").read_text())["config"]
+    seed = cfg["seed"] if args.seed is None else args.seed
+    torch.manual_seed(seed)
+    m = load_world_model(R / "train_world_model").eval()
+    sim = run_sim(R)
+    p = sim.params()
+    fr = load_frames(R / "simulate" / "wm_train", size=m.spec.image_size)
+    _, held = split_episodes(fr.num_episodes, cfg["world_model"]["train"]["holdout_fraction"], seed)
+    H, K = m.window, args.windows
+    T = K * H
+    cand = []
+    for e in held:
+        a, L = int(fr.starts[e]), int(fr.lengths[e])
+        cand += [r for r in range(a, a + L - T) if (np.abs(fr.state[r:r + T + 1, :2]) < sim.bound - 0.2).all()]
+    pick = np.random.default_rng([seed, 0x7367]).choice(len(cand), size=min(args.starts, len(cand)), replace=False)
+    starts = np.sort(np.array(cand, dtype=np.int64)[pick]) if cand else np.zeros(0, np.int64)
+    n = len(starts)
+    if n == 0:
+        raise SystemExit(f"{R}: no held-out episode stays 0.2 m inside the arena for {T} steps; try fewer --windows")
+    probe, probe_stats = M.heading_probe(m, fr, held, sim, seed, args.probe_steps)
+
+    S = args.samples
+    gen = torch.Generator().manual_seed(seed)
+    Z0 = M._encode_rows(m, fr, starts)
+    A = torch.from_numpy(fr.action[starts[:, None] + np.arange(T)[None]])
+    lat = M._imagine_rows(m, Z0.repeat_interleave(S, 0), A.repeat_interleave(S, 0), gen)  # (n S, T, C, h, w)
+    ends = [k * H - 1 for k in range(1, K + 1)]  # latent index of each window's last frame (step k H)
+    head = torch.stack([M.probe_headings(probe, lat[:, t]) for t in ends], 1).view(n, S, K)
+    pos = M._read_frames_state(m, lat[:, ends], sim)[..., :2].view(n, S, K, 2)
+    absent = M.car_absent(pos.reshape(-1, 2), sim).view(n, S, K)
+
+    TS = args.true_samples
+    rng = np.random.default_rng([seed, 0x7368])
+    init = np.repeat(fr.state[starts].astype(np.float64), TS, 0)
+    acts = np.repeat(A[..., 0].numpy().astype(np.float64), TS, 0)
+    true = torch.from_numpy(rollout(init, acts, sample_flips(rng, acts.shape, p.flip_prob), p)).float()
+    true = true.view(n, TS, T + 1, 3)[:, :, [k * H for k in range(1, K + 1)]]  # state k H: after window k
+
+    rows = []
+    for k in range(K):
+        mh, mv = _circ(head[..., k])
+        th, tv = _circ(true[:, :, k, 2])
+        keep = ~absent[..., k]
+        ok = keep.sum(1) >= 2  # starts with two or more drawn cars in this window
+        mp = torch.stack([pos[i, keep[i], k].mean(0) if ok[i] else torch.zeros(2) for i in range(n)])
+        ms = torch.stack([pos[i, keep[i], k].std(0).norm() if ok[i] else torch.zeros(()) for i in range(n)])
+        tp, tsd = true[:, :, k, :2].mean(1), true[:, :, k, :2].std(1).norm(dim=-1)
+        h_ratio, h_lo, h_hi = _ratio_ci(mv.numpy(), tv.numpy(), seed, squared=True)
+        p_ratio, p_lo, p_hi = _ratio_ci(ms[ok].numpy(), tsd[ok].numpy(), seed, squared=False)
+        off = (mp - tp).norm(dim=-1)[ok]
+        rows.append({"window": k + 1, "step": (k + 1) * H,
+                     "heading_std_true": math.sqrt(float(tv.mean())), "heading_std_model": math.sqrt(float(mv.mean())),
+                     "heading_ratio": h_ratio, "heading_ratio_low": h_lo, "heading_ratio_high": h_hi,
+                     "heading_offset": float(M._wrap(mh - th).abs().mean()),
+                     "position_std_true": float(tsd[ok].mean()), "position_std_model": float(ms[ok].mean()),
+                     "position_ratio": p_ratio, "position_ratio_low": p_lo, "position_ratio_high": p_hi,
+                     "position_offset": float(off.mean()), "position_offset_median": float(off.median()),
+                     "position_offset_z": float((off / tsd[ok].clamp_min(1e-6)).median()),
+                     "car_absent_share": float(absent[..., k].float().mean()), "starts_read": int(ok.sum())})
+    out = {"run_dir": str(R), "seed": seed, "starts": n, "candidate_starts": len(cand), "samples": S, "true_samples": TS, "windows": K,
+           "window": H, **probe_stats, "per_window": rows}
+    print(f"{n} held-out starts (of {len(cand)}) staying 0.2 m inside for {T} steps, {S} imaginations, {TS} true rollouts each "
+          f"(probe: held-out heading error median {probe_stats.get('latent_heading_error_median', float('nan')):.3f} rad)")
+    print(f"{'window':>6}{'head std true':>14}{'ratio':>7}{'(95%)':>12}{'offset':>8}"
+          f"{'pos std true':>13}{'ratio':>7}{'(95%)':>12}{'offset m':>9}{'z (med)':>8}{'absent':>8}")
+    for r in rows:
+        def ci(lo, hi):
+            return "n/a" if lo is None else f"{lo:.2f}-{hi:.2f}"
+        print(f"{r['window']:>6}{r['heading_std_true']:>14.3f}{r['heading_ratio']:>7.2f}"
+              f"{ci(r['heading_ratio_low'], r['heading_ratio_high']):>12}{r['heading_offset']:>8.3f}"
+              f"{r['position_std_true']:>13.4f}{r['position_ratio'] or float('nan'):>7.2f}"
+              f"{ci(r['position_ratio_low'], r['position_ratio_high']):>12}{r['position_offset']:>9.4f}"
+              f"{r['position_offset_z']:>8.2f}{r['car_absent_share']:>8.3f}")
+    write_json(args.json, out)
+
+
+if __name__ == "__main__":
+    main()

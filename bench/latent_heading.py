@@ -50,7 +50,7 @@ def error_summary(pred: torch.Tensor, truth: torch.Tensor) -> dict:
 
     e = M._wrap(pred - truth).abs()
     return {"median": float(e.median()), "mean": float(e.mean()), "rms": float(e.pow(2).mean().sqrt()),
-            "p99": float(e.quantile(0.99)), "over_0.5_share": float((e > 0.5).float().mean()), "frames": int(len(e))}
+            "p99": float(e.quantile(0.99)), "over_0.5_share": float((e > 0.5).float().mean()), "frames": len(e)}
 
 
 def _pooled(var_model: float, var_true: float) -> float | None:
@@ -117,7 +117,7 @@ def main() -> None:
         return torch.cat(out)
 
     names = ("probe", "state_head", "pixels")
-    out: dict = {"run_dir": str(R), "seed": seed, "probe_steps": args.probe_steps, "probe_train_frames": int(len(tr))}
+    out: dict = {"run_dir": str(R), "seed": seed, "probe_steps": args.probe_steps, "probe_train_frames": len(tr)}
     out["heldout_error"] = {k: error_summary(read(k, zh), th) for k in names}
 
     # 2. and 3. the coverage metric's windows, its draws in its order

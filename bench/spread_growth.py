@@ -23,8 +23,16 @@ Per window k it writes, pooled over the starts (RMS of the per-start stds, as th
 ``heading_ratio`` and ``position_ratio`` (model std / true std, with 95% intervals over starts),
 ``heading_offset`` (the circular mean's distance from the truth's, rad) and ``position_offset``
 (the mean position's distance from the truth's, m, and ``position_offset_z`` in units of the
-true position std). A spread ratio that climbs with k is error the windows add; an offset that
-climbs at a steady ratio is the mean path's drift.
+true position std), each beside its floor (``*_offset_floor``: the offset of ``--samples`` more
+true rollouts, what that many samples give by chance). A spread ratio that climbs with k is error the windows add; an offset that
+climbs at a steady ratio is the mean path's drift. ``heading_offset_corr_first_read``: the
+correlation over starts of the signed heading offset with the state head's signed misreading of
+the start frame's heading (the first window reads its heading from that one frame).
+
+``--oracle-first-state`` (a diagnostic, not a sampler setting): the first window is conditioned
+on the recorded state instead of the state head's reading of the frame, as a model whose
+observation holds the proprioceptive state (the paper's ``o = [I, q]``) would be; the windows
+after it read their own frames as before.
 """
 
 from __future__ import annotations
@@ -56,6 +64,8 @@ def _ratio_ci(model: np.ndarray, true: np.ndarray, seed: int, squared: bool) -> 
             return None
         return math.sqrt(a / b) if squared else a / b
 
+    if len(model) == 0:  # no start has a drawn car in this window
+        return None, None, None
     return (r(float(model.mean()), float(true.mean())),
             *M.pair_bootstrap_interval(model, true, seed, r))
 
@@ -70,6 +80,9 @@ def main() -> None:
     ap.add_argument("--true-samples", type=int, default=256)
     ap.add_argument("--probe-steps", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=None, help="default: the run's seed")
+    ap.add_argument("--oracle-first-state", action="store_true",
+                    help="a diagnostic: the first window is conditioned on the recorded state instead of the "
+                         "state head's reading of the first frame (a tiny_latent_diffusion model)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     for k in ("starts", "samples", "windows", "true_samples", "probe_steps"):
@@ -104,6 +117,22 @@ def main() -> None:
     probe, probe_stats = M.heading_probe(m, fr, held, sim, seed, args.probe_steps)
 
     S = args.samples
+    # the state head's reading of each start's frame, against the recorded heading (signed)
+    read0 = m.read_latent_state(M._encode_rows(m, fr, starts)[:, None])[:, 0]
+    first_err = M._wrap(read0[:, 2] - torch.from_numpy(fr.state[starts, 2]).float())
+    if args.oracle_first_state:
+        truth0 = torch.from_numpy(fr.state[starts]).float().repeat_interleave(S, 0)
+        oracle = torch.stack([truth0[:, 0] / m.spec.bound, truth0[:, 1] / m.spec.bound,
+                              truth0[:, 2].cos(), truth0[:, 2].sin()], dim=1)
+        plain = m._conditioning
+
+        def conditioning(history):  # the first window (one frame of history): the recorded state
+            cond, state = plain(history)
+            if history.shape[1] == 1 and len(history) == len(oracle):
+                state = oracle.repeat(1, state.shape[1] // 4)
+            return cond, state
+
+        m._conditioning = conditioning
     gen = torch.Generator().manual_seed(seed)
     Z0 = M._encode_rows(m, fr, starts)
     A = torch.from_numpy(fr.action[starts[:, None] + np.arange(T)[None]])
@@ -119,6 +148,10 @@ def main() -> None:
     acts = np.repeat(A[..., 0].numpy().astype(np.float64), TS, 0)
     true = torch.from_numpy(rollout(init, acts, sample_flips(rng, acts.shape, p.flip_prob), p)).float()
     true = true.view(n, TS, T + 1, 3)[:, :, [k * H for k in range(1, K + 1)]]  # state k H: after window k
+    # the offsets' floor: S more true rollouts (fresh flips), as far from the truth's mean as S samples fall by chance
+    i2, a2 = np.repeat(fr.state[starts].astype(np.float64), S, 0), np.repeat(A[..., 0].numpy().astype(np.float64), S, 0)
+    floor = torch.from_numpy(rollout(i2, a2, sample_flips(rng, a2.shape, p.flip_prob), p)).float()
+    floor = floor.view(n, S, T + 1, 3)[:, :, [k * H for k in range(1, K + 1)]]
 
     rows = []
     for k in range(K):
@@ -132,29 +165,46 @@ def main() -> None:
         h_ratio, h_lo, h_hi = _ratio_ci(mv.numpy(), tv.numpy(), seed, squared=True)
         p_ratio, p_lo, p_hi = _ratio_ci(ms[ok].numpy(), tsd[ok].numpy(), seed, squared=False)
         off = (mp - tp).norm(dim=-1)[ok]
+        signed = M._wrap(mh - th)
+        fh, _ = _circ(floor[:, :, k, 2])
+        f_off = (floor[:, :, k, :2].mean(1) - tp).norm(dim=-1)
+        corr = float(np.corrcoef(signed.numpy(), first_err.numpy())[0, 1]) if float(first_err.std()) > 0 else None
         rows.append({"window": k + 1, "step": (k + 1) * H,
                      "heading_std_true": math.sqrt(float(tv.mean())), "heading_std_model": math.sqrt(float(mv.mean())),
                      "heading_ratio": h_ratio, "heading_ratio_low": h_lo, "heading_ratio_high": h_hi,
-                     "heading_offset": float(M._wrap(mh - th).abs().mean()),
-                     "position_std_true": float(tsd[ok].mean()), "position_std_model": float(ms[ok].mean()),
+                     "heading_offset": float(signed.abs().mean()),
+                     "heading_offset_corr_first_read": corr,
+                     "heading_offset_floor": float(M._wrap(fh - th).abs().mean()),
+                     "position_offset_floor": float(f_off.mean()),
+                     "position_std_true": float(tsd[ok].mean() if ok.any() else tsd.mean()),
+                     "position_std_model": float(ms[ok].mean()) if ok.any() else None,
                      "position_ratio": p_ratio, "position_ratio_low": p_lo, "position_ratio_high": p_hi,
-                     "position_offset": float(off.mean()), "position_offset_median": float(off.median()),
-                     "position_offset_z": float((off / tsd[ok].clamp_min(1e-6)).median()),
+                     "position_offset": float(off.mean()) if ok.any() else None,
+                     "position_offset_median": float(off.median()) if ok.any() else None,
+                     "position_offset_z": float((off / tsd[ok].clamp_min(1e-6)).median()) if ok.any() else None,
                      "car_absent_share": float(absent[..., k].float().mean()), "starts_read": int(ok.sum())})
     out = {"run_dir": str(R), "seed": seed, "starts": n, "candidate_starts": len(cand), "samples": S, "true_samples": TS, "windows": K,
-           "window": H, **probe_stats, "per_window": rows}
+           "window": H, "oracle_first_state": bool(args.oracle_first_state), **probe_stats,
+           "first_frame_heading_error_mean_abs": float(first_err.abs().mean()), "per_window": rows}
     print(f"{n} held-out starts (of {len(cand)}) staying 0.2 m inside for {T} steps, {S} imaginations, {TS} true rollouts each "
-          f"(probe: held-out heading error median {probe_stats.get('latent_heading_error_median', float('nan')):.3f} rad)")
+          f"(probe: held-out heading error median {probe_stats.get('latent_heading_error_median', float('nan')):.3f} rad; "
+          f"the state head misreads the start's heading by {out['first_frame_heading_error_mean_abs']:.3f} rad on average"
+          f"{'; the first window conditioned on the recorded state' if args.oracle_first_state else ''})")
     print(f"{'window':>6}{'head std true':>14}{'ratio':>7}{'(95%)':>12}{'offset':>8}"
-          f"{'pos std true':>13}{'ratio':>7}{'(95%)':>12}{'offset m':>9}{'z (med)':>8}{'absent':>8}")
+          f"{'floor':>7}{'corr':>6}{'pos std true':>13}{'ratio':>7}{'(95%)':>12}{'offset m':>9}{'floor':>8}{'z (med)':>8}"
+          f"{'absent':>8}")
+    def nan(v):
+        return float("nan") if v is None else v
+
     for r in rows:
         def ci(lo, hi):
             return "n/a" if lo is None else f"{lo:.2f}-{hi:.2f}"
         print(f"{r['window']:>6}{r['heading_std_true']:>14.3f}{r['heading_ratio']:>7.2f}"
-              f"{ci(r['heading_ratio_low'], r['heading_ratio_high']):>12}{r['heading_offset']:>8.3f}"
-              f"{r['position_std_true']:>13.4f}{r['position_ratio'] or float('nan'):>7.2f}"
-              f"{ci(r['position_ratio_low'], r['position_ratio_high']):>12}{r['position_offset']:>9.4f}"
-              f"{r['position_offset_z']:>8.2f}{r['car_absent_share']:>8.3f}")
+              f"{ci(r['heading_ratio_low'], r['heading_ratio_high']):>12}{r['heading_offset']:>8.3f}{r['heading_offset_floor']:>7.3f}"
+              f"{nan(r['heading_offset_corr_first_read']):>6.2f}"
+              f"{r['position_std_true']:>13.4f}{nan(r['position_ratio']):>7.2f}"
+              f"{ci(r['position_ratio_low'], r['position_ratio_high']):>12}{nan(r['position_offset']):>9.4f}"
+              f"{r['position_offset_floor']:>8.4f}{nan(r['position_offset_z']):>8.2f}{r['car_absent_share']:>8.3f}")
     write_json(args.json, out)
 
 

@@ -42,7 +42,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from common import run_sim, write_json
-from spread_instrument import _circ_var
 
 
 def error_summary(pred: torch.Tensor, truth: torch.Tensor) -> dict:
@@ -141,8 +140,8 @@ def main() -> None:
     out.update(pairs=n, samples_model=samples, samples_true=T, heading_std_true_exact=exact)
     per_pair: dict = {"row": rows.tolist(), "true_exact": true_var.sqrt().tolist()}
     for k in names:
-        tv = _circ_var(read(k, zt).view(n, T))
-        mv = _circ_var(read(k, lat).view(n, samples))
+        tv = M.circular_spread(read(k, zt).view(n, T))[1]
+        mv = M.circular_spread(read(k, lat).view(n, samples))[1]
         lo, hi = M.pair_bootstrap_interval(mv.numpy(), true_var.numpy(), seed, _pooled)
         out[k] = {"truth_read_std": math.sqrt(float(tv.mean())),
                   "truth_read_over_exact": _pooled(float(tv.mean()), float(true_var.mean())),

@@ -47,13 +47,6 @@ import torch
 from common import run_sim, write_json
 
 
-def _circ(theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Circular mean and variance about it of angles ``(n, S)`` per row."""
-    mean = torch.atan2(theta.sin().mean(1), theta.cos().mean(1))
-    dev = torch.atan2((theta - mean[:, None]).sin(), (theta - mean[:, None]).cos())
-    return mean, dev.var(dim=1)
-
-
 def _ratio_ci(model: np.ndarray, true: np.ndarray, seed: int, squared: bool) -> tuple:
     """Pooled ratio and its 95% pair-bootstrap interval: RMS of per-start stds (``squared``:
     the inputs are variances) or the mean of per-start stds."""
@@ -155,8 +148,8 @@ def main() -> None:
 
     rows = []
     for k in range(K):
-        mh, mv = _circ(head[..., k])
-        th, tv = _circ(true[:, :, k, 2])
+        mh, mv = M.circular_spread(head[..., k])
+        th, tv = M.circular_spread(true[:, :, k, 2])
         keep = ~absent[..., k]
         ok = keep.sum(1) >= 2  # starts with two or more drawn cars in this window
         mp = torch.stack([pos[i, keep[i], k].mean(0) if ok[i] else torch.zeros(2) for i in range(n)])
@@ -166,7 +159,7 @@ def main() -> None:
         p_ratio, p_lo, p_hi = _ratio_ci(ms[ok].numpy(), tsd[ok].numpy(), seed, squared=False)
         off = (mp - tp).norm(dim=-1)[ok]
         signed = M._wrap(mh - th)
-        fh, _ = _circ(floor[:, :, k, 2])
+        fh, _ = M.circular_spread(floor[:, :, k, 2])
         f_off = (floor[:, :, k, :2].mean(1) - tp).norm(dim=-1)
         corr = float(np.corrcoef(signed.numpy(), first_err.numpy())[0, 1]) if float(first_err.std()) > 0 else None
         rows.append({"window": k + 1, "step": (k + 1) * H,

@@ -45,16 +45,11 @@ import torch
 from common import run_sim, write_json
 
 
-def _circ_var(theta: torch.Tensor) -> torch.Tensor:
-    """Per-row variance of angles ``(n, S)`` about their circular mean (the metric's definition)."""
-    mean = torch.atan2(theta.sin().mean(1), theta.cos().mean(1))
-    dev = torch.atan2((theta - mean[:, None]).sin(), (theta - mean[:, None]).cos())
-    return dev.var(dim=1)
-
-
 def _spreads(states: torch.Tensor) -> dict:
     """``states (n, S, 3)`` -> per-pair heading variance and position std (the metric's forms)."""
-    return {"heading_var": _circ_var(states[..., 2]), "pos_std": states[..., :2].std(dim=1).norm(dim=-1)}
+    from pipeline.world_models.metrics import circular_spread
+
+    return {"heading_var": circular_spread(states[..., 2])[1], "pos_std": states[..., :2].std(dim=1).norm(dim=-1)}
 
 
 def _read_through_ae(model, frames: torch.Tensor, sim) -> torch.Tensor:

@@ -53,6 +53,13 @@ def _wrap(a: torch.Tensor) -> torch.Tensor:
     return torch.atan2(a.sin(), a.cos())
 
 
+def circular_spread(theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per row of angles ``(n, S)``: the circular mean and the variance of the wrapped deviations
+    from it (``ddof=1``), the heading spread of :func:`coverage`."""
+    mean = torch.atan2(theta.sin().mean(1), theta.cos().mean(1))
+    return mean, _wrap(theta - mean[:, None]).var(dim=1)
+
+
 def _imagine_rows(model, Z0: torch.Tensor, actions: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     K = -(-actions.shape[1] // model.window)
     noise = torch.randn(len(Z0), K, *model.noise_shape(), generator=gen)
@@ -337,10 +344,7 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
     n = len(rows)
     lat = _imagine_rows(model, Z0.repeat_interleave(samples, 0), A.repeat_interleave(samples, 0), gen)
     st = _read_frames_state(model, lat[:, -1:], sim)[:, 0].view(n, samples, 3)
-    theta = st[..., 2]
-    mean = torch.atan2(theta.sin().mean(1), theta.cos().mean(1))
-    dev = _wrap(theta - mean[:, None])
-    model_var = dev.var(dim=1)
+    mean, model_var = circular_spread(st[..., 2])
     true_var = ((2 * p.dt * A[..., 0]) ** 2).sum(1) * p.flip_prob * (1 - p.flip_prob)
     pos_std = st[..., :2].std(dim=1).norm(dim=-1)
     # the true end-of-window position spread: the simulator from the true state, fresh flips
@@ -368,11 +372,7 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
     z = _wrap(true_end - mean) / model_var.sqrt().clamp_min(1e-6)
     latent: dict = {}
     if probe is not None:
-        def circ_var(theta: torch.Tensor) -> torch.Tensor:
-            c = torch.atan2(theta.sin().mean(1), theta.cos().mean(1))
-            return _wrap(theta - c[:, None]).var(dim=1)
-
-        lat_var = circ_var(probe_headings(probe, lat[:, -1]).view(n, samples))
+        lat_var = circular_spread(probe_headings(probe, lat[:, -1]).view(n, samples))[1]
         lat_ci = pair_bootstrap_interval(lat_var.numpy(), true_var.numpy(), seed, pooled)
         latent = {"coverage_ratio_latent": pooled(float(lat_var.mean()), float(true_var.mean())),
                   "coverage_ratio_latent_low": lat_ci[0], "coverage_ratio_latent_high": lat_ci[1],
@@ -381,7 +381,7 @@ def coverage(model, frames: Frames, episodes: np.ndarray, sim, seed: int, pairs:
         if probe_truth:
             zt = torch.cat([model.encode_frames(f)
                             for f in render_states(end_states, sim, model.spec.image_size).split(2048)])
-            truth_var = circ_var(probe_headings(probe, zt).view(n, mc))
+            truth_var = circular_spread(probe_headings(probe, zt).view(n, mc))[1]
             latent["coverage_latent_instrument"] = pooled(float(truth_var.mean()), float(true_var.mean()))
     return {
         "coverage_ratio": ratio,

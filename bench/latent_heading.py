@@ -92,11 +92,9 @@ def main() -> None:
     def rows_of(episodes):
         return np.concatenate([np.arange(fr.starts[e], fr.starts[e] + fr.lengths[e]) for e in episodes])
 
-    # 1. the probe, fitted on every training-split frame; errors on held-out frames well inside
+    # 1. the metric's probe (fitted on every training-split frame); errors on held-out frames well inside
+    probe, _ = M.heading_probe(m, fr, held, sim, seed, args.probe_steps)
     tr = rows_of(train)
-    # the metric's probe (pipeline.world_models.metrics.heading_probe): its rows, generator and steps
-    probe = M.fit_heading_probe(M._encode_rows(m, fr, tr), torch.from_numpy(fr.state[tr, 2]), args.probe_steps,
-                                seed=int(np.random.SeedSequence([seed, M.PROBE_SEED_TAG]).generate_state(1)[0]))
     ho = rows_of(held)
     ho = ho[(np.abs(fr.state[ho, :2]) < sim.bound - 0.2).all(1)]
     zh = M._encode_rows(m, fr, ho)

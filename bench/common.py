@@ -183,6 +183,32 @@ def run_sim(R):
     return SimConfig(**manifest["config"]["sim"])
 
 
+def trained_run(run_dir, seed=None):
+    """A trained run's world-model inputs for the diagnostics, as its ``train_world_model`` stage
+    had them: a namespace of ``R`` (the run directory), ``cfg`` (the stage's config), ``wm`` (its
+    ``world_model`` section), ``seed`` (``seed``, or the run's), ``model`` (eval mode; the global
+    generator seeded with ``seed`` first), ``sim`` (:func:`run_sim`), ``frames`` (``wm_train`` at the
+    model's size) and the stage's ``train`` / ``held`` episode split."""
+    import json
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from pipeline.data.frames import load_frames
+    from pipeline.world_models import load_world_model
+    from pipeline.world_models.train_tiny import split_episodes
+
+    R = Path(run_dir)
+    cfg = json.loads((R / "train_world_model" / "manifest.json").read_text())["config"]
+    wm = cfg["world_model"]
+    seed = cfg["seed"] if seed is None else seed
+    torch.manual_seed(seed)
+    model = load_world_model(R / "train_world_model").eval()
+    sim = run_sim(R)
+    frames = load_frames(R / "simulate" / "wm_train", size=model.spec.image_size)
+    train, held = split_episodes(frames.num_episodes, wm["train"]["holdout_fraction"], seed)
+    return SimpleNamespace(R=R, cfg=cfg, wm=wm, seed=seed, model=model, sim=sim, frames=frames, train=train, held=held)
+
+
 def clearance_of_states(states, p):
     """``(N, T, 3)`` simulated states -> ``(N,)`` closest approach to the disc's edge (m) over the
     steps before the car first leaves the arena (the label's horizon; inf for a path that starts

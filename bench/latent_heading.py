@@ -35,13 +35,12 @@ Each is measured three ways:
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 import torch
-from common import run_sim, write_json
+from common import trained_run, write_json
 
 
 def error_summary(pred: torch.Tensor, truth: torch.Tensor) -> dict:
@@ -70,24 +69,14 @@ def main() -> None:
     args = ap.parse_args()
     if args.probe_steps < 1:
         raise SystemExit("--probe-steps must be >= 1")
-    from pipeline.data.frames import load_frames
     from pipeline.sim.dubins import rollout, sample_flips
-    from pipeline.world_models import load_world_model
     from pipeline.world_models import metrics as M
-    from pipeline.world_models.train_tiny import split_episodes
 
-    R = Path(args.run_dir)
-    cfg = json.loads((R / "train_world_model" / "manifest.json").read_text())["config"]
-    wm = cfg["world_model"]
-    seed = cfg["seed"] if args.seed is None else args.seed
+    run = trained_run(args.run_dir, args.seed)
+    R, wm, seed, m, sim, fr, train, held = run.R, run.wm, run.seed, run.model, run.sim, run.frames, run.train, run.held
     pairs = args.pairs or wm["eval"]["coverage_pairs"]
     samples = args.samples or wm["eval"]["coverage_samples"]
-    torch.manual_seed(seed)
-    m = load_world_model(R / "train_world_model").eval()
-    sim = run_sim(R)
     p = sim.params()
-    fr = load_frames(R / "simulate" / "wm_train", size=m.spec.image_size)
-    train, held = split_episodes(fr.num_episodes, wm["train"]["holdout_fraction"], seed)
 
     def rows_of(episodes):
         return np.concatenate([np.arange(fr.starts[e], fr.starts[e] + fr.lengths[e]) for e in episodes])

@@ -38,13 +38,12 @@ after it read their own frames as before.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 import torch
-from common import run_sim, write_json
+from common import trained_run, write_json
 
 
 def _ratio_ci(model: np.ndarray, true: np.ndarray, seed: int, squared: bool) -> tuple:
@@ -81,21 +80,12 @@ def main() -> None:
     for k in ("starts", "samples", "windows", "true_samples", "probe_steps"):
         if getattr(args, k) < (2 if k in ("samples", "true_samples") else 1):
             raise SystemExit(f"--{k.replace('_', '-')} must be at least {2 if k in ('samples', 'true_samples') else 1}")
-    from pipeline.data.frames import load_frames
     from pipeline.sim.dubins import rollout, sample_flips
-    from pipeline.world_models import load_world_model
     from pipeline.world_models import metrics as M
-    from pipeline.world_models.train_tiny import split_episodes
 
-    R = Path(args.run_dir)
-    cfg = json.loads((R / "train_world_model" / "manifest.json").read_text())["config"]
-    seed = cfg["seed"] if args.seed is None else args.seed
-    torch.manual_seed(seed)
-    m = load_world_model(R / "train_world_model").eval()
-    sim = run_sim(R)
+    run = trained_run(args.run_dir, args.seed)
+    R, seed, m, sim, fr, held = run.R, run.seed, run.model, run.sim, run.frames, run.held
     p = sim.params()
-    fr = load_frames(R / "simulate" / "wm_train", size=m.spec.image_size)
-    _, held = split_episodes(fr.num_episodes, cfg["world_model"]["train"]["holdout_fraction"], seed)
     H, K = m.window, args.windows
     T = K * H
     cand = []

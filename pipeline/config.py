@@ -160,6 +160,11 @@ class WorldModelTrainConfig:
             imagination better on average, but puts the default's world model and critic past their
             12-minute budget on a 2-core CPU, so 3,000 stays the default and ``profile=precise``
             sets 6,000 (docs/results.md, "The autoencoder's phase twice as long").
+        batch_size: frames per autoencoder step (the state reader draws twice as many). 64
+            instead of 32 makes the autoencoder at 3,000 steps depend less on the seed but, on the
+            default, trades item 4 of the faithful-imagination issue for item 3;
+            ``profile=precise`` sets 64 with its 6,000 steps (docs/results.md, "The autoencoder's
+            batch doubled", "`profile=precise` with the autoencoder's batch doubled").
         reader_steps: steps of the state reader that reads states back from frames (batch 2 x ``batch_size``).
         reader: train that learned state reader. It is a diagnostic: the metrics read frames with the
             fitted renderer and steering reads them with the critic, so only

@@ -400,12 +400,12 @@ def test_profile_fidelity_keeps_the_measured_tables_settings_and_default_only_me
         assert stage_config(get_stage(name), dflt) == stage_config(get_stage(name), fid), name
 
 
-def test_profile_precise_is_the_default_with_the_autoencoder_phase_twice_as_long():
+def test_profile_precise_is_the_default_with_four_times_the_autoencoder_frames():
     """``profile=precise`` differs from ``profile=default`` in ``vae_steps`` (6,000 against
-    3,000) and the spread metrics' sizes (256 windows x 64 noises against 32 x 32): only the
-    stages that read the world model's config see it (the critic retrains on the new model's
-    reconstructions through its input), so a precise run and a default one share their
-    ``simulate`` and compare their labels on the same demos."""
+    3,000), the autoencoder's ``batch_size`` (64 against 32) and the spread metrics' sizes (256
+    windows x 64 noises against 32 x 32): only the stages that read the world model's config see
+    it (the critic retrains on the new model's reconstructions through its input), so a precise
+    run and a default one share their ``simulate`` and compare their labels on the same demos."""
     from dataclasses import asdict
 
     from pipeline.compose import compose
@@ -414,7 +414,8 @@ def test_profile_precise_is_the_default_with_the_autoencoder_phase_twice_as_long
     dflt = compose(["log.wandb=disabled"])
     pre = compose(["profile=precise", "log.wandb=disabled"])
     assert (pre.profile_name, pre.world_model.train.vae_steps, dflt.world_model.train.vae_steps) == ("precise", 6000, 3000)
-    assert {**asdict(pre.world_model.train), "vae_steps": 3000} == asdict(dflt.world_model.train)
+    assert (pre.world_model.train.batch_size, dflt.world_model.train.batch_size) == (64, 32)
+    assert {**asdict(pre.world_model.train), "vae_steps": 3000, "batch_size": 32} == asdict(dflt.world_model.train)
     assert (pre.world_model.eval.coverage_pairs, pre.world_model.eval.coverage_samples) == (256, 64)
     assert {**asdict(pre.world_model.eval), "coverage_pairs": 32, "coverage_samples": 32} == asdict(dflt.world_model.eval)
     differs = {name for name in [*PIPELINE_ORDER, "detect"]

@@ -3,10 +3,11 @@
 # (world_model.train.vae_steps=6000) at twice the batch (world_model.train.batch_size=64).
 # Twice the steps alone made the autoencoder precise for every training seed tried (0, 1, 2)
 # and the imagination keep rare failures rarer on average than the default's (docs/results.md,
-# "The autoencoder's phase twice as long"); with the doubled batch on top (2026-12-25) one
-# training, seed 0, meets items 3, 4 and 5 of the faithful-imagination issue, and seed 1 all of
-# item 5 and not item 4's MAE (docs/results.md, "`profile=precise` with the autoencoder's batch
-# doubled"). The world model and critic took 11 min 54 s and the DAG 15 min 56 s alone on a
+# "The autoencoder's phase twice as long"); with the doubled batch on top (2026-12-25) seed 0,
+# trained at two threads as a user runs it, meets every item of the faithful-imagination issue,
+# item 6's detection on its 0.9 line (TPR 0.90, TNR 0.91; other trainings 0.89 / 0.90 and
+# 0.94 / 0.89), and seed 1 items 3, 5 and 6's comparisons, not item 4's MAE (docs/results.md,
+# "`profile=precise` as a user runs it"). The world model and critic took 11 min 54 s and the DAG 15 min 56 s alone on a
 # 2-core CPU on 2026-12-25 (the default's there: 7 min 31 s and 11 min 39 s; on a slower CPU
 # the profile's 6,000 steps at batch 32 already took 13 min 27 s), so it is a profile of its own.
 # Its heading and position spread ratios are measured on 256 turning windows x 64 noises

@@ -403,9 +403,11 @@ def test_profile_fidelity_keeps_the_measured_tables_settings_and_default_only_me
 def test_profile_precise_is_the_default_with_four_times_the_autoencoder_frames():
     """``profile=precise`` differs from ``profile=default`` in ``vae_steps`` (6,000 against
     3,000), the autoencoder's ``batch_size`` (64 against 32) and the spread metrics' sizes (256
-    windows x 64 noises against 32 x 32): only the stages that read the world model's config see
-    it (the critic retrains on the new model's reconstructions through its input), so a precise
-    run and a default one share their ``simulate`` and compare their labels on the same demos."""
+    windows x 64 noises against 32 x 32), and in the demos' imaginations the steer stage measures
+    with (``steering.fail_prob_samples`` 64 against 16): only the stages that read the world
+    model's or the steering's config see it (the critic retrains on the new model's
+    reconstructions through its input), so a precise run and a default one share their
+    ``simulate`` and compare their labels on the same demos."""
     from dataclasses import asdict
 
     from pipeline.compose import compose
@@ -418,6 +420,8 @@ def test_profile_precise_is_the_default_with_four_times_the_autoencoder_frames()
     assert {**asdict(pre.world_model.train), "vae_steps": 3000, "batch_size": 32} == asdict(dflt.world_model.train)
     assert (pre.world_model.eval.coverage_pairs, pre.world_model.eval.coverage_samples) == (256, 64)
     assert {**asdict(pre.world_model.eval), "coverage_pairs": 32, "coverage_samples": 32} == asdict(dflt.world_model.eval)
+    assert (pre.steering.fail_prob_samples, dflt.steering.fail_prob_samples) == (64, 16)
+    assert {**asdict(pre.steering), "fail_prob_samples": 16} == asdict(dflt.steering)
     differs = {name for name in [*PIPELINE_ORDER, "detect"]
                if stage_config(get_stage(name), pre) != stage_config(get_stage(name), dflt)}
     assert differs == {"train_world_model", "steer", "detect"}

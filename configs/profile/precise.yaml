@@ -14,7 +14,10 @@
 # (default 32 x 32): over 32 windows the pooled heading ratio's 95% interval spans the whole
 # 0.67-1.5 band (0.86 to 2.15 on an earlier seed 0; docs/results.md, "`profile=precise` on a
 # second machine"). Everything else (data, critic, steering, labels, policy, the other metrics'
-# sizes) is profile=default's.
+# sizes) is profile=default's, except that the steer stage imagines each simulated demo 64 times
+# (steering.fail_prob_samples, default 16) for label/metrics.json's demo_fail_prob_mae and
+# _spearman, the 64 imaginations per demo the issue's item 4 names: about a minute more on that
+# CPU (steer 112 s against 50 s), the labels the same.
 defaults:
   - default
   - _self_
@@ -26,3 +29,5 @@ world_model:
   eval:
     coverage_pairs: 256
     coverage_samples: 64
+steering:
+  fail_prob_samples: 64

@@ -695,6 +695,8 @@ class SteeringConfig(SteerOptions):
             independent nominal imaginations per episode whose failing share is the episode's
             imagined failure probability (``steer/episodes.parquet``: ``nominal_fail_prob``; compared
             with the ground truth in ``label/metrics.json``); 0: not computed. User datasets: never.
+            ``profile=default`` sets 16 (its time budget); ``precise`` and ``fidelity`` 64, the
+            faithful-imagination issue's imaginations per demo (about a minute more of steer).
     """
 
     name: str = MISSING

@@ -7,8 +7,9 @@
 # trained at two threads as a user runs it, meets every item of the faithful-imagination issue,
 # item 6's detection on its 0.9 line (TPR 0.90, TNR 0.91; other trainings 0.89 / 0.90 and
 # 0.94 / 0.89), and seed 1 items 3, 5 and 6's comparisons, not item 4's MAE (docs/results.md,
-# "`profile=precise` as a user runs it"). The world model and critic took 11 min 54 s and the DAG 15 min 56 s alone on a
-# 2-core CPU on 2026-12-25 (the default's there: 7 min 31 s and 11 min 39 s; on a slower CPU
+# "`profile=precise` as a user runs it"). The world model and critic took 11 min 44 s and the
+# DAG 16 min 48 s alone on a 2-core CPU on 2026-12-25 (the default's there: 7 min 31 s and
+# 11 min 39 s; on a slower CPU
 # the profile's 6,000 steps at batch 32 already took 13 min 27 s), so it is a profile of its own.
 # Its heading and position spread ratios are measured on 256 turning windows x 64 noises
 # (default 32 x 32): over 32 windows the pooled heading ratio's 95% interval spans the whole

@@ -39,7 +39,7 @@ examples:
 
 config groups (choose with GROUP=NAME): {groups}
 steering methods (steering.method=NAME, detect.methods): {methods}
-profiles: smoke (seconds), default (the embedded default), precise (the default with four times the autoencoder's frames, about 5 to 6 min more), fidelity (the default's models, measured as in docs/results.md), paper (the paper's sizes)
+profiles: smoke (seconds), default (the embedded default), precise (the default with four times the autoencoder's frames, about 5 min more), fidelity (the default's models, measured as in docs/results.md), paper (the paper's sizes)
 """
 
 
